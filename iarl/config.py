@@ -1,0 +1,156 @@
+"""Typed configuration with the paper's defaults, and the presets of `iarl up`.
+
+Every number that comes from the paper says where; the ones we chose say why.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+# --- observation layout (supplement Table S1) --------------------------------------------------------
+DEPTH_H, DEPTH_W = 30, 45  # the 45 x 30 depth image, stored row-major as (H, W)
+N_BINS = 20  # every scalar feature is discretised into 20 two-hot bins
+# order of the 120 binned features: body vx, body vy (forward, right), ultrasonic left/front/right, goal angle
+FEATURE_NAMES = ("vel_fwd", "vel_right", "us_left", "us_front", "us_right", "goal_angle")
+N_FEATURES = N_BINS * len(FEATURE_NAMES)  # 120
+ACTION_DIM = 2  # (pitch, roll) in [-1, 1]; +pitch flies forward (+y), +roll flies right (+x)
+SEQ_LEN = 25  # the LSTM sees the last 25 frames (2.5 s)
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """The simulated world of paper section 5.1 and DESIGN section 3."""
+
+    dt: float = 0.1  # decisions at 10 Hz
+    physics_hz: int = 240  # inner attitude / altitude / yaw loops (paper section 4.1: >= 240 Hz)
+    max_steps: int = 600  # 60 s
+    arena_x: tuple[float, float] = (0.0, 10.0)
+    arena_y: tuple[float, float] = (0.0, 10.0)
+    start: tuple[float, float] = (5.0, -1.0)
+    goal: tuple[float, float] = (5.0, 11.0)
+    goal_y: float = 11.0  # success when y >= goal_y
+    height: float = 1.0
+    heading: float = 1.5707963267948966  # +y, radians from world +x
+    drone_radius: float = 0.19  # 0.38 m frame
+    mass: float = 1.6
+    max_tilt: float = 0.1  # action 1.0 means 0.1 rad
+    # Aerodynamic drag per unit mass: linear + quadratic, so speed at full tilt settles near 1.16 m/s.
+    drag_linear: float = 0.5
+    drag_quadratic: float = 0.3
+    collision_checks_per_step: int = 4  # contact queries per 0.1 s: at <= 1.2 m/s that is <= 3 cm apart
+    # sensors
+    hfov_deg: float = 87.0  # RealSense D4xx depth
+    depth_max: float = 10.0  # clip range (m); depth is scaled to [0, 1] by this
+    depth_near: float = 0.1
+    ultrasonic_max: float = 4.0
+    vel_range: float = 1.2  # body velocity bins span [-vel_range, vel_range] m/s
+    depth_noise: float = 0.0  # std of additive noise on the scaled depth
+    scalar_noise: float = 0.0  # std of additive noise on the scalars before binning (in their units)
+    obs_delay_steps: int = 0  # the real drone saw 0.3-0.4 s: set 3 or 4 for sim-to-real studies
+    # reward (paper section 5.1)
+    collision_penalty: float = 25.0
+    intervention_penalty: float = 5.0  # b in r_mix = r - b g
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    n_scenes: int = 100
+    n_train: int = 90
+    base_seed: int = 2018
+    min_obstacles: int = 6
+    max_obstacles: int = 12
+    wall_thickness: float = 0.1  # the paper gives width x height only; thin walls
+    # obstacles are placed with centres in this box, keeping the start and goal areas clear
+    place_x: tuple[float, float] = (0.5, 9.5)
+    place_y: tuple[float, float] = (1.0, 9.0)
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    grid: int = 300  # 300 x 300 cells (supplement)
+    grid_y: tuple[float, float] = (-1.5, 11.5)  # the grid covers the arena plus the start and the goal line
+    inflate_margin: float = 0.15  # obstacles are inflated by drone radius + this margin
+    # The supplement plans at 0.20 m/s. The start-to-goal line alone is 12 m, which at 0.20 m/s takes the
+    # whole 600-step limit, so an expert at that speed could never reach the goal. We plan at 0.30 m/s.
+    ref_speed: float = 0.30
+    mpc_horizon: int = 3  # the next three planned positions are the targets
+    mpc_input_weight: float = 1e-3
+    # simulated safety pilot (labels for G)
+    pilot_lookahead_s: float = 1.0
+    pilot_take_over_clearance: float = 0.30  # predicted clearance (m) below which the pilot takes over
+    pilot_hand_back_clearance: float = 0.60  # hysteresis: hand back only when clear by this much
+    pilot_reaction_steps: int = 2  # 0.2 s reaction time
+    pilot_min_hold_steps: int = 5  # once in, the pilot keeps control at least 0.5 s
+    gate_frames: int = 50_000
+    n_nearest: int = 10  # top-10 nearest obstacles are G's features
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Policy and value nets share this structure, with separate parameters (paper section 4.2)."""
+
+    conv_channels: tuple[int, int, int, int] = (16, 32, 32, 64)  # four conv + pool layers
+    lstm_hidden: int = 128
+    frame_embed: int = 128  # per-frame embedding (conv output + 120 features, projected) fed to the LSTM
+
+
+@dataclass(frozen=True)
+class AlgoConfig:
+    """IARL-PPO and the baselines (supplement Table S2)."""
+
+    algo: str = "iarl"  # iarl | iarl-noim | ppo | sl | dagger
+    gamma: float = 0.96
+    lam: float = 0.98
+    lr_policy: float = 1e-4
+    lr_value: float = 1e-3
+    minibatch: int = 32
+    epochs: int = 20
+    iteration_frames: int = 10_000
+    d_targ: float = 0.003
+    beta_init: float = 1.0
+    alpha: float = 2.0  # imitation weight; 0 for iarl-noim
+    sigma2_init: float = 1.8
+    seq_mode: str = "chunk"  # chunk | window
+    seq_len: int = SEQ_LEN
+    sl_epochs: int = 50
+    dagger_aggregate_frames: int = 50_000
+    max_policy_lag: int = 2  # chunks older than this many versions are dropped
+    drop_collided_iarl_episodes: bool = True  # the paper dropped the ~5% collided IARL episodes
+    device: str = "cpu"
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    sim: SimConfig = field(default_factory=SimConfig)
+    scenarios: ScenarioConfig = field(default_factory=ScenarioConfig)
+    expert: ExpertConfig = field(default_factory=ExpertConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    algo: AlgoConfig = field(default_factory=AlgoConfig)
+    total_frames: int = 1_000_000
+    actors: int = 2
+    eval_every: int = 1  # evaluate every k-th weights version
+
+
+def _with(cfg: Any, **changes: Any) -> Any:
+    return dataclasses.replace(cfg, **changes)
+
+
+def preset(name: str) -> RunConfig:
+    """`smoke`: a couple of minutes; `quick`: the README's job; `paper`: the paper's 1M frames."""
+    base = RunConfig()
+    if name == "paper":
+        return base
+    if name == "quick":
+        return _with(base, total_frames=60_000, algo=_with(base.algo, iteration_frames=4_000, epochs=4))
+    if name == "smoke":
+        return _with(base, total_frames=3_000, algo=_with(base.algo, iteration_frames=1_000, epochs=1))
+    raise ValueError(f"unknown preset {name!r}: choose smoke, quick or paper")
+
+
+PRESETS = ("smoke", "quick", "paper")
+
+
+def to_dict(cfg: Any) -> dict:
+    return dataclasses.asdict(cfg)
