@@ -13,11 +13,15 @@ import numpy as np
 
 from iarl.config import ACTION_DIM, DEPTH_H, DEPTH_W, N_FEATURES, SEQ_LEN
 
+MAX_RAW_ACTION = 20.0
+
 # name -> (dtype, shape with "T" for the chunk length, "K" for the context length, "S" for state rows x hidden)
 STEP_ARRAYS: dict[str, tuple[str, tuple]] = {
     "depth": ("float32", ("T", DEPTH_H, DEPTH_W)),
     "features": ("float32", ("T", N_FEATURES)),
-    "action": ("float32", ("T", ACTION_DIM)),  # a_mix: the action actually flown
+    # a_mix: the policy's raw Gaussian sample where g = 0 (flown clipped to [-1, 1]; logp is of the raw
+    # sample), a_ref where g = 1
+    "action": ("float32", ("T", ACTION_DIM)),
     "a_ref": ("float32", ("T", ACTION_DIM)),  # the expert's action (zeros where no expert ran)
     "g": ("uint8", ("T",)),  # 1 where the expert had control
     "reward": ("float32", ("T",)),  # env reward r, with the -25 collision end; r_mix = r - b g is derived
@@ -83,7 +87,9 @@ class Chunk:
         for name in ("depth", "features", "action", "a_ref", "reward", "logp", "next_depth", "next_features", "state"):
             if not np.all(np.isfinite(getattr(self, name))):
                 raise ValueError(f"{name} has non-finite values")
-        if np.any(np.abs(self.action) > 1.0 + 1e-6) or np.any(np.abs(self.a_ref) > 1.0 + 1e-6):
-            raise ValueError("actions must lie in [-1, 1]")
+        if np.any(np.abs(self.a_ref) > 1.0 + 1e-6):
+            raise ValueError("a_ref must lie in [-1, 1]")
+        if np.any(np.abs(self.action) > MAX_RAW_ACTION):
+            raise ValueError(f"raw actions beyond +-{MAX_RAW_ACTION} are not a Gaussian sample of ours")
         if np.any(self.g > 1):
             raise ValueError("g must be 0 or 1")
