@@ -59,8 +59,8 @@ class ScenarioConfig:
     n_scenes: int = 100
     n_train: int = 90
     base_seed: int = 2018
-    min_obstacles: int = 6
-    max_obstacles: int = 12
+    min_obstacles: int = 8
+    max_obstacles: int = 15
     wall_thickness: float = 0.1  # the paper gives width x height only; thin walls
     # obstacles are placed with centres in this box, keeping the start and goal areas clear
     place_x: tuple[float, float] = (0.5, 9.5)
