@@ -76,7 +76,7 @@ class ExpertConfig:
     # whole 600-step limit, so an expert at that speed could never reach the goal. We plan at 0.30 m/s.
     ref_speed: float = 0.30
     mpc_horizon: int = 3  # the next three planned positions are the targets
-    mpc_input_weight: float = 1e-3
+    mpc_input_weight: float = 1e-4
     # simulated safety pilot (labels for G)
     pilot_lookahead_s: float = 1.0
     pilot_take_over_clearance: float = 0.30  # predicted clearance (m) below which the pilot takes over

@@ -54,8 +54,12 @@ class NavigationEnv(gym.Env):
         cfg: SimConfig | None = None,
         scenes: Sequence[scen.Scenario] | None = None,
         scenario_cfg: ScenarioConfig | None = None,
+        render: bool = True,
     ) -> None:
+        """`render=False` skips the depth camera (zeros instead) for users that need no images, such as
+        the gate's data collection and the expert's check."""
         super().__init__()
+        self.render_depth = render
         self.cfg = cfg or SimConfig()
         self.scenario_cfg = scenario_cfg or ScenarioConfig()
         self.scenes = tuple(scenes) if scenes is not None else scen.split(scen.generate(self.scenario_cfg), self.scenario_cfg)[0]
@@ -69,6 +73,7 @@ class NavigationEnv(gym.Env):
         self.world = World(self.cfg)
         self.drone = Drone(self.cfg)
         self.sensors = Sensors(self.world, self.cfg)
+        self._blank = np.full((DEPTH_H, DEPTH_W), self.cfg.depth_max, np.float32)
         self.scene: scen.Scenario | None = None
         self.geometry: scen.Obstacles | None = None
         self._loaded: int | None = None
@@ -131,4 +136,6 @@ class NavigationEnv(gym.Env):
 
     def _observe(self) -> dict[str, np.ndarray]:
         rng = self.np_random if (self.cfg.depth_noise > 0 or self.cfg.scalar_noise > 0) else None
-        return self.sensors.observe(self.drone.s, rng)
+        s = self.drone.s
+        depth = self.world.depth(s) if self.render_depth else self._blank
+        return self.sensors.encode(depth, self.sensors.scalars(s), rng)

@@ -1,0 +1,84 @@
+"""One interface for every expert: given privileged state, return (g, a_ref, p_intervene).
+
+The simulated expert is the reference policy pi_ref (cost-to-go planner + MPC) plus the intervention model:
+`gated` draws g ~ Bernoulli(G(s)) from the XGBoost model (the paper's setting), `rule` uses the simulated
+safety pilot directly, `always` hands every step to pi_ref (SL data), `never` only reports a_ref (DAgger
+labels, the Normal Test). A real drone's expert is its safety pilot (RC switch = g, sticks = a_ref).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from iarl.config import ExpertConfig, ScenarioConfig, SimConfig
+from iarl.expert.gate import GateModel, SafetyPilot, gate_features
+from iarl.expert.mpc import MPC
+from iarl.expert.planner import plan_for
+from iarl.sim import scenarios as scen
+from iarl.sim.env import Privileged
+
+MODES = ("gated", "rule", "always", "never")
+
+
+@dataclass(frozen=True)
+class Decision:
+    g: int
+    a_ref: np.ndarray  # float32 (2,) in [-1, 1]
+    p: float  # probability of intervention
+
+
+class Expert:
+    def __init__(
+        self,
+        sim: SimConfig | None = None,
+        ecfg: ExpertConfig | None = None,
+        scfg: ScenarioConfig | None = None,
+        gate: GateModel | None = None,
+        mode: str = "gated",
+        seed: int = 0,
+    ) -> None:
+        if mode not in MODES:
+            raise ValueError(f"unknown expert mode {mode!r}: choose one of {', '.join(MODES)}")
+        if mode == "gated" and gate is None:
+            raise ValueError("the gated expert needs a gate model (iarl gate fit)")
+        self.sim, self.ecfg, self.scfg = sim or SimConfig(), ecfg or ExpertConfig(), scfg or ScenarioConfig()
+        self.gate, self.mode = gate, mode
+        self.rng = np.random.default_rng(seed)
+        self.scenes = scen.generate(self.scfg, self.sim, self.ecfg)
+        self.mpc = MPC(self.sim, self.ecfg)
+        self.pilot = SafetyPilot(self.sim, self.ecfg)
+        self.scenario: int | None = None
+        self.geometry: scen.Obstacles | None = None
+        self.plan = None
+        self._spacing = self.ecfg.ref_speed * self.sim.dt
+
+    def reset(self, scenario: int) -> None:
+        """Start of an episode in scene `scenario` (0..99)."""
+        if scenario != self.scenario:
+            scene = self.scenes[scenario]
+            self.geometry = scene.geometry(self.scfg, self.sim)
+            self.plan = plan_for(scene, self.sim, self.ecfg, self.scfg)
+            self.scenario = scenario
+        self.pilot.reset()
+
+    def reference_action(self, priv: Privileged) -> np.ndarray:
+        """a_ref: the MPC's first action toward the next three planned positions."""
+        s = priv.state
+        targets = np.array(self.plan.targets(s.x, s.y, self.ecfg.mpc_horizon, self._spacing))
+        return self.mpc.first_action(s, targets)
+
+    def act(self, priv: Privileged) -> Decision:
+        if priv.scenario != self.scenario:
+            self.reset(priv.scenario)
+        a_ref = self.reference_action(priv)
+        if self.mode == "always":
+            return Decision(1, a_ref, 1.0)
+        if self.mode == "never":
+            return Decision(0, a_ref, 0.0)
+        if self.mode == "rule":
+            g = int(self.pilot.decide(priv.state, self.geometry))
+            return Decision(g, a_ref, float(g))
+        p = self.gate.prob(gate_features(priv.state, self.geometry, self.ecfg.n_nearest))
+        return Decision(int(self.rng.random() < p), a_ref, p)

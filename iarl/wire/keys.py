@@ -1,0 +1,111 @@
+"""Zenoh key expressions of one run (DESIGN section 6).
+
+Everything of a run lives under `iarl/<run>/`, so two runs sharing a router never see each other's traffic:
+
+    iarl/<run>/traj/<actor>            trajectory chunks, put by an actor
+    iarl/<run>/weights                 weights broadcast, put by the learner
+    iarl/<run>/weights/latest          queryable served by the learner: a late joiner asks for the current weights
+    iarl/<run>/expert/<actor>          queryable served by the expert of one actor
+    iarl/<run>/eval                    evaluation results, put by the evaluator
+    iarl/<run>/ack/<actor>             which chunk sequence numbers the learner took, put by the learner
+    iarl/<run>/alive/<role>/<name>     liveliness tokens: a dead peer is seen, not waited on
+
+Names are validated here, once, because a name with `/`, `*`, `$` or `?` would silently widen a key expression
+(an actor called `*` would subscribe to everyone's trajectories).
+"""
+
+from __future__ import annotations
+
+import re
+
+PREFIX = "iarl"
+NAME_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
+# the roles the services use; any valid name is accepted, so a tool can announce itself too
+ROLES = ("router", "learner", "actor", "expert", "evaluator")
+
+
+def check_name(name: object, what: str = "name") -> str:
+    """Return `name` if it is 1-64 characters of letters, digits, `_` or `-`; raise ValueError otherwise."""
+    if not isinstance(name, str) or NAME_RE.fullmatch(name) is None:
+        raise ValueError(
+            f"invalid {what} {name!r}: use 1 to 64 characters from A-Z a-z 0-9 _ - (no '/', '*', spaces or dots)"
+        )
+    return name
+
+
+def check_role(role: object) -> str:
+    return check_name(role, "role")
+
+
+def run_prefix(run: str) -> str:
+    return f"{PREFIX}/{check_name(run, 'run name')}"
+
+
+def traj(run: str, actor: str) -> str:
+    return f"{run_prefix(run)}/traj/{check_name(actor, 'actor name')}"
+
+
+def traj_all(run: str) -> str:
+    """What the learner subscribes to: every actor's chunks."""
+    return f"{run_prefix(run)}/traj/*"
+
+
+def weights(run: str) -> str:
+    return f"{run_prefix(run)}/weights"
+
+
+def weights_latest(run: str) -> str:
+    return f"{run_prefix(run)}/weights/latest"
+
+
+def expert(run: str, actor: str) -> str:
+    return f"{run_prefix(run)}/expert/{check_name(actor, 'actor name')}"
+
+
+def eval_results(run: str) -> str:
+    return f"{run_prefix(run)}/eval"
+
+
+def ack(run: str, actor: str) -> str:
+    return f"{run_prefix(run)}/ack/{check_name(actor, 'actor name')}"
+
+
+def alive(run: str, role: str, name: str) -> str:
+    return f"{run_prefix(run)}/alive/{check_role(role)}/{check_name(name, f'{role} name')}"
+
+
+def alive_all(run: str, role: str | None = None) -> str:
+    """Liveliness selector for one role (or every role when `role` is None)."""
+    if role is None:
+        return f"{run_prefix(run)}/alive/*/*"
+    return f"{run_prefix(run)}/alive/{check_role(role)}/*"
+
+
+def _last(run: str, key: str, middle: str) -> str:
+    """The last chunk of `iarl/<run>/<middle>/<x>`; ValueError if `key` has another shape."""
+    head = f"{run_prefix(run)}/{middle}/"
+    key = str(key)
+    if not key.startswith(head):
+        raise ValueError(f"key {key!r} is not under {head!r}")
+    return check_name(key[len(head) :], "name in key")
+
+
+def actor_of_traj_key(run: str, key: str) -> str:
+    """The actor a trajectory key names: the learner checks it against the chunk's own `actor` field."""
+    return _last(run, key, "traj")
+
+
+def actor_of_ack_key(run: str, key: str) -> str:
+    return _last(run, key, "ack")
+
+
+def parse_alive_key(run: str, key: str) -> tuple[str, str]:
+    """(role, name) of a liveliness token key."""
+    head = f"{run_prefix(run)}/alive/"
+    key = str(key)
+    if not key.startswith(head):
+        raise ValueError(f"key {key!r} is not under {head!r}")
+    parts = key[len(head) :].split("/")
+    if len(parts) != 2:
+        raise ValueError(f"liveliness key {key!r} is not {head}<role>/<name>")
+    return check_role(parts[0]), check_name(parts[1], "name in key")
