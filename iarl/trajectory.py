@@ -76,7 +76,11 @@ class Chunk:
         if self.next_depth.shape != (DEPTH_H, DEPTH_W) or self.next_features.shape != (N_FEATURES,):
             raise ValueError("next observation has the wrong shape")
         k = self.context_depth.shape[0]
-        if k > SEQ_LEN - 1 or self.context_depth.shape[1:] != (DEPTH_H, DEPTH_W) or self.context_features.shape != (k, N_FEATURES):
+        if (
+            k > SEQ_LEN - 1
+            or self.context_depth.shape[1:] != (DEPTH_H, DEPTH_W)
+            or self.context_features.shape != (k, N_FEATURES)
+        ):
             raise ValueError("window context has the wrong shape")
         if self.state.ndim != 2 or self.state.shape[0] not in (0, 4):
             raise ValueError("LSTM state must have 0 or 4 rows")
@@ -84,7 +88,17 @@ class Chunk:
             raise ValueError(f"LSTM state hidden size {self.state.shape[1]} != {hidden}")
         if np.any(self.terminated[:-1] | self.truncated[:-1]):
             raise ValueError("an episode end may only be the chunk's last step")
-        for name in ("depth", "features", "action", "a_ref", "reward", "logp", "next_depth", "next_features", "state"):
+        for name in (
+            "depth",
+            "features",
+            "action",
+            "a_ref",
+            "reward",
+            "logp",
+            "next_depth",
+            "next_features",
+            "state",
+        ):
             if not np.all(np.isfinite(getattr(self, name))):
                 raise ValueError(f"{name} has non-finite values")
         if np.any(np.abs(self.a_ref) > 1.0 + 1e-6):

@@ -61,7 +61,9 @@ class SafetyPilot:
     def reset(self) -> None:
         self.in_control = False
         self._held = 0
-        self._seen: collections.deque = collections.deque([False] * (self.ecfg.pilot_reaction_steps + 1), maxlen=self.ecfg.pilot_reaction_steps + 1)
+        self._seen: collections.deque = collections.deque(
+            [False] * (self.ecfg.pilot_reaction_steps + 1), maxlen=self.ecfg.pilot_reaction_steps + 1
+        )
 
     def predicted_gap(self, state: DroneState, geom: scen.Obstacles) -> float:
         """Smallest gap between the drone's frame and any obstacle if it kept its velocity for the horizon."""
@@ -87,7 +89,13 @@ class ImperfectDriver:
     """Stands in for the paper's not-yet-converged RL policy: half the expert, half a goal-seeker that
     ignores obstacles, plus slowly varying (Ornstein-Uhlenbeck) noise. It collides often on its own."""
 
-    def __init__(self, rng: np.random.Generator, sim: SimConfig | None = None, expert_weight: float = 0.4, noise: float = 0.35) -> None:
+    def __init__(
+        self,
+        rng: np.random.Generator,
+        sim: SimConfig | None = None,
+        expert_weight: float = 0.4,
+        noise: float = 0.35,
+    ) -> None:
         self.rng, self.sim = rng, sim or SimConfig()
         self.expert_weight, self.noise = expert_weight, noise
         self._ou = np.zeros(2)
@@ -166,7 +174,9 @@ def collect(
     eps: list = []
     with mp.get_context("fork").Pool(workers) as pool:
         # imap keeps results in episode order, so the data set is the same for any worker count
-        for bx, by, be in pool.imap(_collect_episodes, [(w, c, sim, ecfg, scfg) for w, c in enumerate(chunks)]):
+        for bx, by, be in pool.imap(
+            _collect_episodes, [(w, c, sim, ecfg, scfg) for w, c in enumerate(chunks)]
+        ):
             xs += bx
             ys += by
             eps += be
@@ -174,7 +184,9 @@ def collect(
                 progress(min(len(ys), frames))
             if len(ys) >= frames:
                 break
-    return GateData(np.array(xs[:frames], np.float32), np.array(ys[:frames], np.float32), np.array(eps[:frames]))
+    return GateData(
+        np.array(xs[:frames], np.float32), np.array(ys[:frames], np.float32), np.array(eps[:frames])
+    )
 
 
 def _auc(y: np.ndarray, p: np.ndarray) -> float:
@@ -206,7 +218,9 @@ def fit(data: GateData, out: Path, rounds: int = 300, seed: int = 0) -> dict:
         "nthread": min(2, os.cpu_count() or 1),
         "seed": seed,
     }
-    booster = xgb.train(params, dtrain, rounds, evals=[(dheld, "held")], early_stopping_rounds=30, verbose_eval=False)
+    booster = xgb.train(
+        params, dtrain, rounds, evals=[(dheld, "held")], early_stopping_rounds=30, verbose_eval=False
+    )
     p = booster.predict(dheld, iteration_range=(0, booster.best_iteration + 1))
     y = data.y[held]
     eps = 1e-7
@@ -264,5 +278,7 @@ def ensure_default_gate(frames: int | None = None, log: Callable[[str], None] = 
     frames = frames or ExpertConfig().gate_frames
     log(f"iarl: no gate model at {path}; fitting one on {frames} frames (once, then cached)")
     stats = fit(collect(frames), path)
-    log(f"iarl: gate model saved: held-out log-loss {stats['heldout_logloss']:.3f}, AUC {stats['heldout_auc']:.3f}")
+    log(
+        f"iarl: gate model saved: held-out log-loss {stats['heldout_logloss']:.3f}, AUC {stats['heldout_auc']:.3f}"
+    )
     return path

@@ -44,7 +44,9 @@ def cost_to_go(free: np.ndarray, goal: np.ndarray, cell: tuple[float, float]) ->
         rows.append(src)
         cols.append(src + di * ny + dj)
         weights.append(np.full(src.shape, math.hypot(di * cell[0], dj * cell[1])))
-    graph = coo_matrix((np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))), shape=(nx * ny, nx * ny)).tocsr()
+    graph = coo_matrix(
+        (np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))), shape=(nx * ny, nx * ny)
+    ).tocsr()
     sources = idx[goal & free]
     if sources.size == 0:
         return np.full((nx, ny), np.inf)
@@ -60,7 +62,9 @@ def successors(cost: np.ndarray, cell: tuple[float, float]) -> np.ndarray:
     base = np.arange(nx * ny).reshape(nx, ny)
     succ = base.copy()
     for di, dj in NEIGHBOURS:
-        neighbour = padded[1 + di : 1 + di + nx, 1 + dj : 1 + dj + ny] + math.hypot(di * cell[0], dj * cell[1])
+        neighbour = padded[1 + di : 1 + di + nx, 1 + dj : 1 + dj + ny] + math.hypot(
+            di * cell[0], dj * cell[1]
+        )
         better = neighbour < best - 1e-12
         best = np.where(better, neighbour, best)
         succ = np.where(better, base + di * ny + dj, succ)
@@ -134,7 +138,12 @@ class Plan:
 
 
 @functools.lru_cache(maxsize=128)
-def plan_for(scene: scen.Scenario, sim: SimConfig | None = None, ecfg: ExpertConfig | None = None, scfg: ScenarioConfig | None = None) -> Plan:
+def plan_for(
+    scene: scen.Scenario,
+    sim: SimConfig | None = None,
+    ecfg: ExpertConfig | None = None,
+    scfg: ScenarioConfig | None = None,
+) -> Plan:
     """The scene's plan, computed once per process (about 0.2 s) and cached."""
     sim, ecfg = sim or SimConfig(), ecfg or ExpertConfig()
     return Plan(scene.geometry(scfg, sim), sim, ecfg)

@@ -58,7 +58,9 @@ class Drone:
 
     def reset(self, x: float, y: float, z: float | None = None, yaw: float | None = None) -> None:
         cfg = self.cfg
-        self.s = DroneState(x=x, y=y, z=cfg.height if z is None else z, yaw=cfg.heading if yaw is None else yaw)
+        self.s = DroneState(
+            x=x, y=y, z=cfg.height if z is None else z, yaw=cfg.heading if yaw is None else yaw
+        )
         self._alt_integral = 0.0
 
     def step(self, pitch_cmd: float, roll_cmd: float, substeps: int | None = None) -> None:
@@ -89,7 +91,9 @@ class Drone:
             cr, sr, cp, sp = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
             z_err = z_ref - z
             integral += z_err * h
-            thrust = (GRAVITY + self.ALT_KP * z_err - self.ALT_KD * vz + self.ALT_KI * integral) / max(cr * cp, 0.5)
+            thrust = (GRAVITY + self.ALT_KP * z_err - self.ALT_KD * vz + self.ALT_KI * integral) / max(
+                cr * cp, 0.5
+            )
             thrust = min(max(thrust, 0.0), 2.0 * GRAVITY)
             # thrust along the body's up axis, written in the heading frame (forward f, right r, up z)
             a_fwd, a_right, a_up = thrust * sp * cr, thrust * sr, thrust * cp * cr

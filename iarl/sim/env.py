@@ -62,7 +62,11 @@ class NavigationEnv(gym.Env):
         self.render_depth = render
         self.cfg = cfg or SimConfig()
         self.scenario_cfg = scenario_cfg or ScenarioConfig()
-        self.scenes = tuple(scenes) if scenes is not None else scen.split(scen.generate(self.scenario_cfg), self.scenario_cfg)[0]
+        self.scenes = (
+            tuple(scenes)
+            if scenes is not None
+            else scen.split(scen.generate(self.scenario_cfg), self.scenario_cfg)[0]
+        )
         self.observation_space = gym.spaces.Dict(
             {
                 "depth": gym.spaces.Box(0.0, 1.0, (DEPTH_H, DEPTH_W), np.float32),
@@ -80,7 +84,9 @@ class NavigationEnv(gym.Env):
         self.steps = 0
         self._delayed: collections.deque = collections.deque(maxlen=self.cfg.obs_delay_steps + 1)
         checks = max(1, self.cfg.collision_checks_per_step)
-        self._substeps_per_check = [len(part) for part in np.array_split(np.arange(self.drone.substeps), checks)]
+        self._substeps_per_check = [
+            len(part) for part in np.array_split(np.arange(self.drone.substeps), checks)
+        ]
 
     # --- gymnasium API ---------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict, dict]:

@@ -46,7 +46,9 @@ class Obstacles:
     def __len__(self) -> int:
         return int(self.kind.shape[0])
 
-    def closest_points(self, px: np.ndarray | float, py: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def closest_points(
+        self, px: np.ndarray | float, py: np.ndarray | float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Closest point on each obstacle to each query point, and the (signed for circles) surface distance.
 
         Broadcasts query points of shape (...,) against obstacles (N,), returning arrays of shape (..., N).
@@ -89,7 +91,9 @@ class Scenario:
         return {
             "index": self.index,
             "seed": self.seed,
-            "obstacles": [{"kind": KIND_NAMES[k], "x": x, "y": y, "yaw": yaw} for k, x, y, yaw in self.obstacles],
+            "obstacles": [
+                {"kind": KIND_NAMES[k], "x": x, "y": y, "yaw": yaw} for k, x, y, yaw in self.obstacles
+            ],
         }
 
 
@@ -108,7 +112,10 @@ def _geometry(obstacles: tuple, scfg: ScenarioConfig, sim: SimConfig) -> Obstacl
     cols = list(zip(*rows, strict=True))
     return Obstacles(
         kind=np.array(cols[0], dtype=np.int64),
-        **{name: np.array(col, dtype=np.float64) for name, col in zip(("x", "y", "yaw", "hx", "hy", "radius", "height"), cols[1:], strict=True)},
+        **{
+            name: np.array(col, dtype=np.float64)
+            for name, col in zip(("x", "y", "yaw", "hx", "hy", "radius", "height"), cols[1:], strict=True)
+        },
     )
 
 
@@ -119,7 +126,8 @@ def _random_obstacles(rng: np.random.Generator, scfg: ScenarioConfig) -> tuple:
     ys = rng.uniform(*scfg.place_y, size=count)
     yaws = rng.uniform(0.0, np.pi, size=count)
     return tuple(
-        (int(k), round(float(x), 3), round(float(y), 3), round(float(a), 3)) for k, x, y, a in zip(kinds, xs, ys, yaws, strict=True)
+        (int(k), round(float(x), 3), round(float(y), 3), round(float(a), 3))
+        for k, x, y, a in zip(kinds, xs, ys, yaws, strict=True)
     )
 
 
@@ -155,7 +163,9 @@ def has_path(occ: np.ndarray, sim: SimConfig, ecfg: ExpertConfig) -> bool:
 
 
 @functools.lru_cache(maxsize=4)
-def generate(scfg: ScenarioConfig | None = None, sim: SimConfig | None = None, ecfg: ExpertConfig | None = None) -> tuple[Scenario, ...]:
+def generate(
+    scfg: ScenarioConfig | None = None, sim: SimConfig | None = None, ecfg: ExpertConfig | None = None
+) -> tuple[Scenario, ...]:
     """The `n_scenes` valid scenes; attempts whose scene has no path are dropped."""
     scfg, sim, ecfg = scfg or ScenarioConfig(), sim or SimConfig(), ecfg or ExpertConfig()
     scenes: list[Scenario] = []
@@ -169,7 +179,9 @@ def generate(scfg: ScenarioConfig | None = None, sim: SimConfig | None = None, e
     return tuple(scenes)
 
 
-def split(scenes: tuple[Scenario, ...], scfg: ScenarioConfig | None = None) -> tuple[tuple[Scenario, ...], tuple[Scenario, ...]]:
+def split(
+    scenes: tuple[Scenario, ...], scfg: ScenarioConfig | None = None
+) -> tuple[tuple[Scenario, ...], tuple[Scenario, ...]]:
     """Fixed split: the first `n_train` scenes train, the rest test."""
     n_train = (scfg or ScenarioConfig()).n_train
     return scenes[:n_train], scenes[n_train:]

@@ -46,9 +46,13 @@ class Sensors:
         v_fwd = state.vx * cy + state.vy * sy
         v_right = state.vx * sy - state.vy * cy
         us = self.world.ultrasonic(state)
-        return np.array([v_fwd, v_right, us[0], us[1], us[2], goal_angle(state, self.cfg.goal)], dtype=np.float64)
+        return np.array(
+            [v_fwd, v_right, us[0], us[1], us[2], goal_angle(state, self.cfg.goal)], dtype=np.float64
+        )
 
-    def encode(self, depth_m: np.ndarray, scalars: np.ndarray, rng: np.random.Generator | None = None) -> dict[str, np.ndarray]:
+    def encode(
+        self, depth_m: np.ndarray, scalars: np.ndarray, rng: np.random.Generator | None = None
+    ) -> dict[str, np.ndarray]:
         cfg = self.cfg
         depth = depth_m / cfg.depth_max
         if rng is not None and cfg.depth_noise > 0:

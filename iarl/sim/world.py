@@ -6,12 +6,13 @@ depth camera never sees its own frame); its pose is set from `drone.py`'s integr
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
-import pybullet as pb
 
 from iarl.config import DEPTH_H, DEPTH_W, SimConfig
+from iarl.sim.bullet import pb
 from iarl.sim.drone import DroneState
 from iarl.sim.scenarios import Obstacles
 
@@ -23,14 +24,20 @@ def camera_vertical_fov(hfov_deg: float, width: int = DEPTH_W, height: int = DEP
     return math.degrees(2.0 * math.atan(math.tan(math.radians(hfov_deg) / 2.0) * height / width))
 
 
-def body_axes(state: DroneState) -> tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]:
+def body_axes(
+    state: DroneState,
+) -> tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]:
     """World-frame forward, right and up axes of the tilted body (same convention as the dynamics)."""
     cy, sy = math.cos(state.yaw), math.sin(state.yaw)
     cr, sr, cp, sp = math.cos(state.roll), math.sin(state.roll), math.cos(state.pitch), math.sin(state.pitch)
     f, r = (cy, sy), (sy, -cy)
     up = (sp * cr * f[0] + sr * r[0], sp * cr * f[1] + sr * r[1], cp * cr)
     fwd = (cp * f[0], cp * f[1], -sp)
-    right = (up[1] * fwd[2] - up[2] * fwd[1], up[2] * fwd[0] - up[0] * fwd[2], up[0] * fwd[1] - up[1] * fwd[0])
+    right = (
+        up[1] * fwd[2] - up[2] * fwd[1],
+        up[2] * fwd[0] - up[0] * fwd[2],
+        up[0] * fwd[1] - up[1] * fwd[0],
+    )
     return fwd, right, up
 
 
@@ -43,13 +50,19 @@ class World:
         pb.setGravity(0, 0, 0, physicsClientId=self.client)
         self._obstacle_ids: list[int] = []
         c = self.client
-        floor_col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[_FLOOR_HALF, _FLOOR_HALF, 0.05], physicsClientId=c)
-        floor_vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=[_FLOOR_HALF, _FLOOR_HALF, 0.05], physicsClientId=c)
+        floor_col = pb.createCollisionShape(
+            pb.GEOM_BOX, halfExtents=[_FLOOR_HALF, _FLOOR_HALF, 0.05], physicsClientId=c
+        )
+        floor_vis = pb.createVisualShape(
+            pb.GEOM_BOX, halfExtents=[_FLOOR_HALF, _FLOOR_HALF, 0.05], physicsClientId=c
+        )
         self.floor_id = pb.createMultiBody(0, floor_col, floor_vis, [5.0, 5.0, -0.05], physicsClientId=c)
         sphere = pb.createCollisionShape(pb.GEOM_SPHERE, radius=self.cfg.drone_radius, physicsClientId=c)
         # mass > 0 so PyBullet computes its contacts with the static obstacles; gravity is off and the pose is
         # always set from our own integration, so the solver never moves it
-        self.drone_id = pb.createMultiBody(self.cfg.mass, sphere, -1, [5.0, -1.0, self.cfg.height], physicsClientId=c)
+        self.drone_id = pb.createMultiBody(
+            self.cfg.mass, sphere, -1, [5.0, -1.0, self.cfg.height], physicsClientId=c
+        )
         self._projection = pb.computeProjectionMatrixFOV(
             fov=camera_vertical_fov(self.cfg.hfov_deg),
             aspect=DEPTH_W / DEPTH_H,
@@ -64,10 +77,8 @@ class World:
         self.client = None
 
     def __del__(self) -> None:  # best effort; PyBullet clients are a process-wide resource
-        try:
+        with contextlib.suppress(Exception):
             self.close()
-        except Exception:
-            pass
 
     def load(self, geom: Obstacles) -> None:
         """Replace the obstacles (including the side walls) with `geom`'s."""
@@ -78,8 +89,12 @@ class World:
         for i in range(len(geom)):
             h = float(geom.height[i])
             if geom.radius[i] > 0:
-                col = pb.createCollisionShape(pb.GEOM_CYLINDER, radius=float(geom.radius[i]), height=h, physicsClientId=c)
-                vis = pb.createVisualShape(pb.GEOM_CYLINDER, radius=float(geom.radius[i]), length=h, physicsClientId=c)
+                col = pb.createCollisionShape(
+                    pb.GEOM_CYLINDER, radius=float(geom.radius[i]), height=h, physicsClientId=c
+                )
+                vis = pb.createVisualShape(
+                    pb.GEOM_CYLINDER, radius=float(geom.radius[i]), length=h, physicsClientId=c
+                )
             else:
                 half = [float(geom.hx[i]), float(geom.hy[i]), h / 2]
                 col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=c)
@@ -89,7 +104,9 @@ class World:
             self._obstacle_ids.append(pb.createMultiBody(0, col, vis, pos, orn, physicsClientId=c))
 
     def place_drone(self, x: float, y: float, z: float) -> None:
-        pb.resetBasePositionAndOrientation(self.drone_id, [x, y, z], [0, 0, 0, 1], physicsClientId=self.client)
+        pb.resetBasePositionAndOrientation(
+            self.drone_id, [x, y, z], [0, 0, 0, 1], physicsClientId=self.client
+        )
 
     def in_contact(self, x: float, y: float, z: float) -> bool:
         """Any contact between the drone and an obstacle, a wall or the floor at this position."""

@@ -1,0 +1,261 @@
+"""`iarl`: one command, one verb per service or tool (DESIGN section 7).
+
+Verbs are registered with the function that builds their parser and the function that runs them; modules
+are imported lazily so `iarl --help` and each service start fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+
+class UserError(Exception):
+    """A mistake the user can fix: printed as one line, exit code 2."""
+
+
+def _print_json_or(args: argparse.Namespace, result: dict, text: Callable[[dict], str]) -> None:
+    if getattr(args, "json", False):
+        print(json.dumps(result, indent=2, sort_keys=True))
+    else:
+        print(text(result))
+
+
+# --- tools -----------------------------------------------------------------------------------------------
+def _scenarios(args: argparse.Namespace) -> int:
+    from iarl.config import ExpertConfig, ScenarioConfig, SimConfig
+    from iarl.sim import scenarios as scen
+
+    scfg, sim, ecfg = ScenarioConfig(), SimConfig(), ExpertConfig()
+    scenes = scen.generate(scfg, sim, ecfg)
+    train, test = scen.split(scenes, scfg)
+    valid = [scen.has_path(scen.occupancy(s.geometry(scfg, sim), sim, ecfg), sim, ecfg) for s in scenes]
+    result = {
+        "scenes": len(scenes),
+        "train": len(train),
+        "test": len(test),
+        "valid_paths": int(sum(valid)),
+        "attempts": scenes[-1].seed + 1,
+        "dropped": scenes[-1].seed + 1 - len(scenes),
+        "content_hash": scen.content_hash(scenes),
+        "obstacles_mean": sum(len(s.obstacles) for s in scenes) / len(scenes),
+        "test_indices": [s.index for s in test],
+    }
+    if args.full:
+        result["scenario_list"] = [s.to_dict() for s in scenes]
+    _print_json_or(
+        args,
+        result,
+        lambda r: (
+            f"{r['scenes']} scenes ({r['train']} train, {r['test']} test), {r['valid_paths']} with a valid path, "
+            f"{r['dropped']} dropped of {r['attempts']} attempts, {r['obstacles_mean']:.1f} obstacles on average\n"
+            f"content hash {r['content_hash']}"
+        ),
+    )
+    return 0
+
+
+def _gate_fit(args: argparse.Namespace) -> int:
+    from iarl.expert import gate
+    from iarl.progress import Progress
+
+    out = Path(args.out) if args.out else gate.default_gate_path()
+    bar = Progress(args.frames, "gate data", unit="frames", quiet=args.json)
+    data = gate.collect(args.frames, progress=bar.update)
+    bar.close()
+    stats = gate.fit(data, out)
+    _print_json_or(
+        args,
+        stats,
+        lambda r: (
+            f"G fitted on {r['train_frames']} frames ({r['positive_rate']:.1%} intervened), held-out "
+            f"{r['heldout_frames']} frames: log-loss {r['heldout_logloss']:.4f}, AUC {r['heldout_auc']:.4f}\nsaved {r['path']}"
+        ),
+    )
+    return 0
+
+
+def _resolve_gate(path: str | None, quiet: bool = False) -> Path:
+    from iarl.expert import gate
+
+    if path:
+        p = Path(path)
+        if not p.is_file():
+            raise UserError(
+                f"gate model {p} not found: create it with `iarl gate fit --out {p}` or omit --gate for the default"
+            )
+        return p
+    return gate.ensure_default_gate(log=(lambda _m: None) if quiet else (lambda m: print(m, file=sys.stderr)))
+
+
+def _expert_check(args: argparse.Namespace) -> int:
+    from iarl.expert import check
+    from iarl.progress import Progress
+
+    gate_path = _resolve_gate(args.gate, args.json)
+    bar = Progress(3 * args.scenes, "expert check", unit="episodes", quiet=args.json)
+    result = check.run(gate_path, n_scenes=args.scenes, progress=lambda done, _total: bar.update(done))
+    bar.close()
+
+    def text(r: dict) -> str:
+        ref, drv, mix = r["reference"], r["driver_alone"], r["driver_with_expert"]
+        return (
+            f"reference policy alone: {ref['successes']}/{r['scenes']} reached the goal, {ref['collisions']} collisions, "
+            f"mean reward {ref['mean_reward']:.1f}, mean steps {ref['mean_steps']:.1f}\n"
+            f"imperfect driver alone: {drv['collisions']} collisions; with the gated expert: {mix['collisions']} collisions "
+            f"({mix['collisions_avoided']:.1%} avoided), intervention rate {mix['intervention_rate']:.1%}"
+        )
+
+    _print_json_or(args, result, text)
+    return 0
+
+
+def _bench(args: argparse.Namespace) -> int:
+    if args.what == "sim":
+        from iarl.bench import sim
+
+        gate_path = _resolve_gate(args.gate, args.json)
+        result = sim.run(args.seconds, str(gate_path))
+        text = lambda r: (  # noqa: E731
+            f"env {r['env_steps_per_s']:.0f} steps/s ({r['realtime_factor']:.0f}x real time) vs bare PyBullet "
+            f"{r['bound_steps_per_s']:.0f} steps/s: ratio {r['ratio_to_bound']:.2f}; expert "
+            f"{r['expert_ms_per_decision_median']:.2f} ms/decision (p95 {r['expert_ms_per_decision_p95']:.2f})"
+        )
+    elif args.what == "learner":
+        from iarl.bench import learner
+
+        result = learner.run(args.mode, device=args.device)
+        text = lambda r: json.dumps(r, indent=2)  # noqa: E731
+    elif args.what == "transport":
+        from iarl.bench import transport
+
+        result = transport.run(args.seconds)
+        text = lambda r: json.dumps(r, indent=2)  # noqa: E731
+    else:
+        from iarl.bench import cluster
+
+        result = cluster.run(args)
+        text = lambda r: json.dumps(r, indent=2)  # noqa: E731
+    _print_json_or(args, result, text)
+    return 0
+
+
+# --- services: each module exposes build_parser(parser) and main(args) --------------------------------------
+SERVICES = {
+    "router": ("services.router.main", "a Zenoh router, for machines without the official router image"),
+    "learner": ("services.learner.main", "the learner: ingest chunks, update, checkpoint, broadcast weights"),
+    "actor": (
+        "services.actor.main",
+        "an actor: fly a drone with the current policy, its expert may take over",
+    ),
+    "expert": ("services.expert.main", "one actor's simulated expert, served as a Zenoh queryable"),
+    "evaluator": (
+        "services.evaluator.main",
+        "Normal Test and Intervention Aided Test of each weights version",
+    ),
+    "up": ("services.up", "the whole cluster on this machine as local processes over loopback"),
+    "eval": ("services.evaluator.offline", "evaluate a checkpoint offline on the test scenes"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="iarl",
+        description="Intervention Aided Reinforcement Learning over Zenoh (Wang et al., CoRL 2018).",
+    )
+    verbs = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
+
+    p = verbs.add_parser("scenarios", help="generate the 100 scenes and report the split and content hash")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--full", action="store_true", help="include every scene's obstacles")
+    p.set_defaults(run=_scenarios)
+
+    gate_p = verbs.add_parser("gate", help="the intervention model G")
+    gate_verbs = gate_p.add_subparsers(dest="gate_verb", required=True, metavar="ACTION")
+    p = gate_verbs.add_parser(
+        "fit", help="collect frames flown by an imperfect driver with the simulated pilot, fit G"
+    )
+    p.add_argument(
+        "--frames", type=int, default=50_000, help="frames to collect (default: 50000, as the paper)"
+    )
+    p.add_argument(
+        "--out", help="where to save the XGBoost JSON model (default: the cache, used by every verb)"
+    )
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.set_defaults(run=_gate_fit)
+
+    expert_p = verbs.add_parser(
+        "expert", help="the simulated expert: `check`, or `serve` (the expert service)"
+    )
+    expert_verbs = expert_p.add_subparsers(dest="expert_verb", required=True, metavar="ACTION")
+    p = expert_verbs.add_parser(
+        "check", help="fly pi_ref alone, and the imperfect driver with and without the gated expert"
+    )
+    p.add_argument("--scenes", type=int, default=100, help="scenes to fly (default: all 100)")
+    p.add_argument("--gate", help="gate model file (default: the cached default, fitted on first use)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.set_defaults(run=_expert_check)
+    module, help_text = SERVICES["expert"]
+    p = expert_verbs.add_parser("serve", help=help_text)
+    _mount_service(p, module)
+
+    p = verbs.add_parser("bench", help="benchmarks: sim, learner, transport, cluster")
+    p.add_argument("what", choices=("sim", "learner", "transport", "cluster"), help="what to measure")
+    p.add_argument("--seconds", type=float, default=3.0, help="seconds per timed section (default: 3)")
+    p.add_argument(
+        "--mode",
+        choices=("window", "chunk", "both"),
+        default="both",
+        help="learner sequence mode (bench learner)",
+    )
+    p.add_argument("--device", default="cpu", help="torch device for bench learner (default: cpu)")
+    p.add_argument("--gate", help="gate model file (bench sim; default: the cached default)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.set_defaults(run=_bench)
+
+    for verb, (module, help_text) in SERVICES.items():
+        if verb == "expert":
+            continue
+        p = verbs.add_parser(verb, help=help_text, description=help_text)
+        _mount_service(p, module)
+    return parser
+
+
+def _mount_service(p: argparse.ArgumentParser, module: str) -> None:
+    def run(args: argparse.Namespace) -> int:
+        return int(importlib.import_module(module).main(args) or 0)
+
+    try:
+        importlib.import_module(module).build_parser(p)
+    except ModuleNotFoundError:
+        p.set_defaults(run=lambda _a: _missing(module))
+        return
+    p.set_defaults(run=run)
+
+
+def _missing(module: str) -> int:
+    raise UserError(f"{module} is not part of this build")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.run(args) or 0)
+    except UserError as e:
+        print(f"iarl: error: {e}", file=sys.stderr)
+        return 2
+    except FileNotFoundError as e:
+        print(f"iarl: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("iarl: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
