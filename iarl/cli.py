@@ -172,7 +172,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = verbs.add_parser("scenarios", help="generate the 100 scenes and report the split and content hash")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--full", action="store_true", help="include every scene's obstacles")
-    p.set_defaults(run=_scenarios)
+    p.set_defaults(_handler=_scenarios)
 
     gate_p = verbs.add_parser("gate", help="the intervention model G")
     gate_verbs = gate_p.add_subparsers(dest="gate_verb", required=True, metavar="ACTION")
@@ -186,7 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--out", help="where to save the XGBoost JSON model (default: the cache, used by every verb)"
     )
     p.add_argument("--json", action="store_true", help="print the result as JSON")
-    p.set_defaults(run=_gate_fit)
+    p.set_defaults(_handler=_gate_fit)
 
     expert_p = verbs.add_parser(
         "expert", help="the simulated expert: `check`, or `serve` (the expert service)"
@@ -198,7 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenes", type=int, default=100, help="scenes to fly (default: all 100)")
     p.add_argument("--gate", help="gate model file (default: the cached default, fitted on first use)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
-    p.set_defaults(run=_expert_check)
+    p.set_defaults(_handler=_expert_check)
     module, help_text = SERVICES["expert"]
     p = expert_verbs.add_parser("serve", help=help_text)
     _mount_service(p, module)
@@ -215,7 +215,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="torch device for bench learner (default: cpu)")
     p.add_argument("--gate", help="gate model file (bench sim; default: the cached default)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
-    p.set_defaults(run=_bench)
+    p.set_defaults(_handler=_bench)
 
     for verb, (module, help_text) in SERVICES.items():
         if verb == "expert":
@@ -227,14 +227,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _mount_service(p: argparse.ArgumentParser, module: str) -> None:
     def run(args: argparse.Namespace) -> int:
-        return int(importlib.import_module(module).main(args) or 0)
+        mod = importlib.import_module(module)
+        return int(getattr(mod, "run", mod.main)(args) or 0)
 
     try:
         importlib.import_module(module).build_parser(p)
     except ModuleNotFoundError:
-        p.set_defaults(run=lambda _a: _missing(module))
+        p.set_defaults(_handler=lambda _a: _missing(module))
         return
-    p.set_defaults(run=run)
+    p.set_defaults(_handler=run)
 
 
 def _missing(module: str) -> int:
@@ -245,7 +246,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return int(args.run(args) or 0)
+        return int(args._handler(args) or 0)
     except UserError as e:
         print(f"iarl: error: {e}", file=sys.stderr)
         return 2

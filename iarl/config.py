@@ -6,7 +6,9 @@ Every number that comes from the paper says where; the ones we chose say why.
 from __future__ import annotations
 
 import dataclasses
+import os
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 # --- observation layout (supplement Table S1) --------------------------------------------------------
@@ -150,6 +152,11 @@ def preset(name: str) -> RunConfig:
 
 
 PRESETS = ("smoke", "quick", "paper")
+
+
+def cache_dir() -> Path:
+    """Where generated artefacts (scenes, the default gate model) are cached: $IARL_CACHE or ~/.cache/iarl."""
+    return Path(os.environ.get("IARL_CACHE", Path.home() / ".cache" / "iarl"))
 
 
 def to_dict(cfg: Any) -> dict:

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from iarl.config import ExpertConfig, ScenarioConfig, SimConfig
+from iarl.config import ExpertConfig, ScenarioConfig, SimConfig, cache_dir
 from iarl.sim import scenarios as scen
 from iarl.sim.drone import DroneState
 
@@ -228,7 +228,7 @@ def fit(data: GateData, out: Path, rounds: int = 300, seed: int = 0) -> dict:
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(".tmp.json")
-    booster.save_model(str(tmp))
+    booster[: booster.best_iteration + 1].save_model(str(tmp))  # the model the metrics above describe
     os.replace(tmp, out)
     return {
         "frames": int(len(data.y)),
@@ -260,10 +260,6 @@ class GateModel:
 
     def probs(self, features: np.ndarray) -> np.ndarray:
         return np.asarray(self.booster.inplace_predict(features))
-
-
-def cache_dir() -> Path:
-    return Path(os.environ.get("IARL_CACHE", Path.home() / ".cache" / "iarl"))
 
 
 def default_gate_path() -> Path:

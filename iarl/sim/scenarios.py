@@ -8,14 +8,16 @@ scene is bit-identical on every machine (numpy's PCG64 stream is platform-indepe
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import json
+import os
 from dataclasses import dataclass
 
 import numpy as np
 
-from iarl.config import ExpertConfig, ScenarioConfig, SimConfig
+from iarl.config import ExpertConfig, ScenarioConfig, SimConfig, cache_dir
 
 # obstacle kinds; 0 is "no obstacle" in G's features, SIDE_WALL the arena's side walls
 WALL_1M, WALL_3M, BUCKET, SIDE_WALL = 1, 2, 3, 4
@@ -25,6 +27,7 @@ BUCKET_RADIUS = 0.35
 BUCKET_HEIGHT = 1.5
 SIDE_WALL_THICKNESS = 0.2
 SIDE_WALL_SPAN = (-2.0, 12.0)  # y extent of the side walls
+_GENERATOR_VERSION = 1  # bump when the generation procedure changes, to invalidate disk caches
 
 
 @dataclass(frozen=True)
@@ -166,8 +169,32 @@ def has_path(occ: np.ndarray, sim: SimConfig, ecfg: ExpertConfig) -> bool:
 def generate(
     scfg: ScenarioConfig | None = None, sim: SimConfig | None = None, ecfg: ExpertConfig | None = None
 ) -> tuple[Scenario, ...]:
-    """The `n_scenes` valid scenes; attempts whose scene has no path are dropped."""
+    """The `n_scenes` valid scenes; attempts whose scene has no path are dropped.
+
+    Generation takes several seconds (the path check rasterises every candidate), and every process of a
+    cluster needs the scenes, so the result is cached on disk as JSON, keyed by the configs that shape it.
+    """
     scfg, sim, ecfg = scfg or ScenarioConfig(), sim or SimConfig(), ecfg or ExpertConfig()
+    key = hashlib.sha256(repr((scfg, sim, ecfg, _GENERATOR_VERSION)).encode()).hexdigest()[:16]
+    path = cache_dir() / f"scenarios-{key}.json"
+    with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+        rows = json.loads(path.read_text())
+        return tuple(
+            Scenario(r["index"], r["seed"], tuple((int(k), x, y, a) for k, x, y, a in r["obstacles"]))
+            for r in rows
+        )
+    scenes = _generate(scfg, sim, ecfg)
+    with contextlib.suppress(OSError):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(
+            json.dumps([{"index": s.index, "seed": s.seed, "obstacles": s.obstacles} for s in scenes])
+        )
+        os.replace(tmp, path)
+    return scenes
+
+
+def _generate(scfg: ScenarioConfig, sim: SimConfig, ecfg: ExpertConfig) -> tuple[Scenario, ...]:
     scenes: list[Scenario] = []
     attempt = 0
     while len(scenes) < scfg.n_scenes:

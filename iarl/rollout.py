@@ -1,0 +1,179 @@
+"""Flying one episode with the policy and, optionally, an expert that may take over (paper Algorithm 1).
+
+Shared by the actor service (which records chunks), the evaluator (Normal Test and Intervention Aided
+Test) and offline tools, so every place blends actions the same way: where the expert takes over (g = 1)
+the drone flies a_ref, otherwise the policy's sample; the policy still sees every frame, so its LSTM state
+follows the whole flight.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from iarl.config import ACTION_DIM, SEQ_LEN
+from iarl.expert.expert import Decision
+from iarl.policy.model import PolicyRunner
+from iarl.sim.env import NavigationEnv, Privileged, mixed_reward
+from iarl.trajectory import Chunk
+
+# decides for one step from privileged state; None means no expert in the loop
+ExpertFn = Callable[[Privileged], Decision]
+_NO_REF = np.zeros(ACTION_DIM, np.float32)
+
+
+@dataclass
+class EpisodeStats:
+    scenario: int
+    steps: int = 0
+    reward: float = 0.0  # sum of r (the Normal Test's R_NT)
+    reward_mix: float = 0.0  # sum of r_mix = r - b g (the Intervention Aided Test's R_IAT)
+    interventions: int = 0
+    collision: bool = False
+    success: bool = False
+
+    @property
+    def intervention_rate(self) -> float:
+        return self.interventions / max(1, self.steps)
+
+
+@dataclass
+class ChunkRecorder:
+    """Cuts an episode into self-contained chunks of at most SEQ_LEN steps."""
+
+    actor: str
+    episode: int
+    version: int
+    scenario: int
+    emit: Callable[[Chunk], None]
+    seq_start: int = 0
+    t: int = 0
+    chunks: int = 0
+    _rows: dict = field(default_factory=dict)
+    _start: dict = field(default_factory=dict)
+
+    def before_step(self, runner: PolicyRunner, obs: dict) -> None:
+        if not self._rows:
+            ctx_d, ctx_f = runner.context()
+            self._start = {
+                "t0": self.t,
+                "state": runner.chunk_start_state(),
+                "context_depth": ctx_d,
+                "context_features": ctx_f,
+            }
+            self._rows = {
+                k: []
+                for k in (
+                    "depth",
+                    "features",
+                    "action",
+                    "a_ref",
+                    "g",
+                    "reward",
+                    "terminated",
+                    "truncated",
+                    "logp",
+                )
+            }
+        self._rows["depth"].append(obs["depth"])
+        self._rows["features"].append(obs["features"])
+
+    def after_step(
+        self,
+        action: np.ndarray,
+        a_ref: np.ndarray,
+        g: int,
+        r: float,
+        terminated: bool,
+        truncated: bool,
+        logp: float,
+        next_obs: dict,
+    ) -> None:
+        rows = self._rows
+        rows["action"].append(action)
+        rows["a_ref"].append(a_ref)
+        rows["g"].append(g)
+        rows["reward"].append(r)
+        rows["terminated"].append(terminated)
+        rows["truncated"].append(truncated)
+        rows["logp"].append(logp)
+        self.t += 1
+        if len(rows["reward"]) == SEQ_LEN or terminated or truncated:
+            self._flush(next_obs)
+
+    def _flush(self, next_obs: dict) -> None:
+        r = self._rows
+        chunk = Chunk(
+            actor=self.actor,
+            episode=self.episode,
+            seq=self.seq_start + self.chunks,
+            version=self.version,
+            scenario=self.scenario,
+            t0=self._start["t0"],
+            depth=np.stack(r["depth"]).astype(np.float32),
+            features=np.stack(r["features"]).astype(np.float32),
+            action=np.stack(r["action"]).astype(np.float32),
+            a_ref=np.stack(r["a_ref"]).astype(np.float32),
+            g=np.array(r["g"], np.uint8),
+            reward=np.array(r["reward"], np.float32),
+            terminated=np.array(r["terminated"], np.uint8),
+            truncated=np.array(r["truncated"], np.uint8),
+            logp=np.array(r["logp"], np.float32),
+            next_depth=next_obs["depth"].astype(np.float32),
+            next_features=next_obs["features"].astype(np.float32),
+            state=self._start["state"],
+            context_depth=self._start["context_depth"],
+            context_features=self._start["context_features"],
+        )
+        self.chunks += 1
+        self._rows = {}
+        self.emit(chunk)
+
+
+def run_episode(
+    env: NavigationEnv,
+    runner: PolicyRunner,
+    expert: ExpertFn | None,
+    rng: np.random.Generator,
+    scene=None,
+    deterministic: bool = False,
+    recorder: ChunkRecorder | None = None,
+    should_stop: Callable[[], bool] | None = None,
+    on_step: Callable[[int, Decision | None], None] | None = None,
+) -> EpisodeStats:
+    """Fly one episode; `expert=None` is the Normal Test / pure RL, otherwise Algorithm 1's blend."""
+    obs, info = env.reset(
+        seed=int(rng.integers(2**31)), options={"scene": scene} if scene is not None else None
+    )
+    runner.reset()
+    stats = EpisodeStats(scenario=info["scenario"])
+    while True:
+        decision = expert(env.privileged()) if expert is not None else None
+        if recorder is not None:
+            recorder.before_step(runner, obs)
+        action, logp, _mu = runner.step(obs["depth"], obs["features"], rng, deterministic=deterministic)
+        g = decision.g if decision is not None else 0
+        a_ref = decision.a_ref if decision is not None else _NO_REF
+        flown = a_ref if g else action
+        next_obs, r, terminated, truncated, info = env.step(np.clip(flown, -1.0, 1.0))
+        stats.steps += 1
+        stats.reward += r
+        stats.reward_mix += mixed_reward(r, g, env.cfg)
+        stats.interventions += g
+        if recorder is not None:
+            stored = (
+                a_ref if g else action
+            )  # a_mix as stored: a_ref where the expert flew, the raw sample otherwise
+            recorder.after_step(
+                np.asarray(stored, np.float32), a_ref, g, r, terminated, truncated, logp, next_obs
+            )
+        if on_step is not None:
+            on_step(g, decision)
+        obs = next_obs
+        if terminated or truncated:
+            stats.collision, stats.success = bool(info["collision"]), bool(info["success"])
+            return stats
+        if should_stop is not None and should_stop():
+            return stats

@@ -1,0 +1,304 @@
+"""`iarl actor`: fly a simulated drone over the training scenes with the current policy; its expert may take
+over at any step (paper Algorithm 1). Publishes self-contained trajectory chunks on `iarl/<run>/traj/<actor>`.
+
+Weights: fetched from the learner's `weights/latest` queryable at start (a late joiner does not wait for the
+next broadcast) and picked up from the broadcast between episodes. The expert: asked every step on
+`iarl/<run>/expert/<actor>` with a deadline; if it does not answer the drone holds (the simulation does not
+advance) and, past `--expert-wait`, the actor stops with an error: it never flies unsupervised in the modes
+that need an expert.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+import time
+import zlib
+
+from services.common import (
+    ServiceError,
+    add_standard_args,
+    limit_threads,
+    open_zenoh,
+    run_service,
+    setup_logging,
+    start_metrics,
+)
+
+log = logging.getLogger("actor")
+
+# which algorithms need an expert in the loop, and what they use it for
+NEEDS_EXPERT = {"iarl": True, "iarl-noim": True, "sl": True, "dagger": True, "ppo": False}
+
+
+def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    p = p or argparse.ArgumentParser(prog="iarl actor", description=__doc__)
+    p.add_argument("--actor", required=True, help="this actor's name (also its expert's key)")
+    p.add_argument(
+        "--algo",
+        choices=tuple(NEEDS_EXPERT),
+        default="iarl",
+        help="algorithm being trained (decides whether an expert is asked)",
+    )
+    p.add_argument(
+        "--seq-mode",
+        choices=("chunk", "window"),
+        default="chunk",
+        help="must match the learner's (default: chunk)",
+    )
+    p.add_argument(
+        "--backend", choices=("sim",), default="sim", help="drone backend (default: the PyBullet simulation)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed for scene choice and exploration noise")
+    p.add_argument(
+        "--expert-timeout",
+        type=float,
+        default=1.0,
+        help="deadline of one expert query in seconds (default: 1)",
+    )
+    p.add_argument(
+        "--expert-wait",
+        type=float,
+        default=30.0,
+        help="seconds to hold for an absent expert before failing (default: 30)",
+    )
+    p.add_argument(
+        "--weights-wait",
+        type=float,
+        default=120.0,
+        help="seconds to wait for the learner's weights at start (default: 120)",
+    )
+    p.add_argument(
+        "--keep-collided",
+        action="store_true",
+        help="publish IARL episodes that ended in a collision (the paper dropped them; default: drop)",
+    )
+    p.add_argument(
+        "--max-episodes", type=int, default=0, help="stop after this many episodes (0 = run until stopped)"
+    )
+    add_standard_args(p)
+    return p
+
+
+def main(args: argparse.Namespace) -> int:
+    setup_logging(args.log_level, f"actor[{args.actor}]")
+    return run_service("actor", lambda stop: _run(args, stop))
+
+
+class ExpertAbsent(ServiceError):
+    pass
+
+
+class RemoteExpert:
+    """The ExpertFn of `iarl.rollout` backed by the expert service over Zenoh."""
+
+    def __init__(
+        self, session, run: str, actor: str, timeout_s: float, wait_s: float, stop: threading.Event, m
+    ) -> None:
+        from iarl.wire import keys
+
+        self.session, self.actor, self.key = session, actor, keys.expert(run, actor)
+        self.timeout_s, self.wait_s, self.stop, self.m = timeout_s, wait_s, stop, m
+        self.query_id = 0
+
+    def __call__(self, priv):
+        import numpy as np
+
+        from iarl.expert.expert import Decision
+        from iarl.wire import codec
+        from iarl.wire.session import query
+
+        s = priv.state
+        started = time.monotonic()
+        while not self.stop.is_set():
+            self.query_id += 1
+            req = codec.ExpertQuery(
+                self.actor,
+                self.query_id,
+                priv.scenario,
+                priv.step,
+                np.array([s.x, s.y, s.z]),
+                np.array([s.vx, s.vy, s.vz]),
+                np.array([s.roll, s.pitch, s.yaw]),
+            )
+            t0 = time.perf_counter()
+            data = query(
+                self.session, self.key, timeout_s=self.timeout_s, payload=codec.encode_expert_query(req)
+            )
+            if data is not None:
+                try:
+                    rep = codec.decode_expert_reply(data, query_id=self.query_id)
+                    self.m["expert_latency"].observe(time.perf_counter() - t0)
+                    return Decision(rep.g, rep.a_ref, rep.p)
+                except codec.WireError as e:
+                    self.m["rejects"].reject(e.reason, e.detail)
+            self.m["expert_timeouts"].inc()
+            waited = time.monotonic() - started
+            if waited > self.wait_s:
+                raise ExpertAbsent(
+                    f"the expert on {self.key} has not answered for {waited:.0f}s: start `iarl expert serve --actor {self.actor}`; not flying unsupervised"
+                )
+            log.warning("expert not answering on %s: holding (%.0fs of %.0fs)", self.key, waited, self.wait_s)
+        raise InterruptedError
+
+
+def _fetch_weights(session, run: str, runner, wait_s: float, stop: threading.Event, rejects):
+    from iarl.wire import codec, keys
+    from iarl.wire.session import query
+
+    deadline = time.monotonic() + wait_s
+    shapes = {k: v.shape for k, v in runner.export_weights().items()}
+    while not stop.is_set():
+        data = query(session, keys.weights_latest(run), timeout_s=1.0)
+        if data is not None:
+            try:
+                return codec.decode_weights(data, expected_shapes=shapes)
+            except codec.WireError as e:
+                rejects.reject(e.reason, e.detail)
+        if time.monotonic() > deadline:
+            raise ServiceError(
+                f"no weights from a learner on {keys.weights_latest(run)} within {wait_s:.0f}s: is `iarl learner --run {run}` running?"
+            )
+        stop.wait(0.5)
+    return None
+
+
+def _run(args: argparse.Namespace, stop: threading.Event) -> int:
+    limit_threads(1)
+    import numpy as np
+
+    from iarl import metrics
+    from iarl.config import AlgoConfig, ModelConfig
+    from iarl.policy.model import PolicyRunner
+    from iarl.rollout import ChunkRecorder, run_episode
+    from iarl.sim import scenarios as scen
+    from iarl.sim.env import NavigationEnv
+    from iarl.wire import codec, keys
+    from iarl.wire.session import BoundedQueue, declare_alive, subscribe_to_queue
+
+    keys.check_name(args.actor, "actor")
+    start_metrics(args.metrics_port)
+    label = {"actor": args.actor}
+    m = {
+        "frames": metrics.counter("iarl_actor_frames_total", "frames flown", ["actor"]).labels(**label),
+        "episodes": metrics.counter("iarl_actor_episodes_total", "episodes flown", ["actor"]).labels(**label),
+        "interventions": metrics.counter(
+            "iarl_actor_interventions_total", "frames where the expert had control", ["actor"]
+        ).labels(**label),
+        "collisions": metrics.counter(
+            "iarl_actor_collisions_total", "episodes ended by a collision", ["actor"]
+        ).labels(**label),
+        "chunks": metrics.counter(
+            "iarl_actor_chunks_published_total", "trajectory chunks published", ["actor"]
+        ).labels(**label),
+        "dropped_collided": metrics.counter(
+            "iarl_actor_chunks_dropped_collided_total",
+            "chunks of collided IARL episodes not published",
+            ["actor"],
+        ).labels(**label),
+        "fps": metrics.gauge(
+            "iarl_actor_frames_per_second", "frames per second over the last episode", ["actor"]
+        ).labels(**label),
+        "version": metrics.gauge("iarl_actor_weights_version", "weights version in use", ["actor"]).labels(
+            **label
+        ),
+        "expert_timeouts": metrics.counter(
+            "iarl_actor_expert_timeouts_total", "expert queries unanswered by their deadline", ["actor"]
+        ).labels(**label),
+        "expert_latency": metrics.histogram(
+            "iarl_actor_expert_latency_seconds", "expert query round trip", ["actor"]
+        ).labels(**label),
+        "rejects": metrics.Rejections("weights", log),
+    }
+    algo_cfg = AlgoConfig(seq_mode=args.seq_mode)
+    runner = PolicyRunner(ModelConfig(), args.seq_mode)
+    shapes = {k: v.shape for k, v in runner.export_weights().items()}
+    scenes = scen.split(scen.generate())[0]
+    env = NavigationEnv(scenes=scenes)
+    rng = np.random.default_rng([args.seed, zlib.crc32(args.actor.encode())])
+
+    session = open_zenoh(args)
+    token = declare_alive(session, args.run, "actor", args.actor)
+    weights_q = BoundedQueue(1, "drop_oldest")  # only the newest broadcast matters
+    weights_sub = subscribe_to_queue(
+        session,
+        keys.weights(args.run),
+        weights_q,
+        max_bytes=codec.MAX_BYTES["weights"],
+        on_reject=m["rejects"].reject,
+    )
+    publisher = session.declare_publisher(keys.traj(args.run, args.actor))
+    expert = (
+        RemoteExpert(session, args.run, args.actor, args.expert_timeout, args.expert_wait, stop, m)
+        if NEEDS_EXPERT[args.algo]
+        else None
+    )
+    drop_collided = (
+        args.algo in ("iarl", "iarl-noim") and not args.keep_collided and algo_cfg.drop_collided_iarl_episodes
+    )
+    # Sequence numbers and episode ids start from the wall clock (ms) so a restarted actor never reuses one.
+    seq = episode_id = int(time.time() * 1000) * 1000
+    try:
+        w = _fetch_weights(session, args.run, runner, args.weights_wait, stop, m["rejects"])
+        if w is None:
+            return 0
+        runner.load_weights(w.tensors)
+        version = w.version
+        m["version"].set(version)
+        log.info("flying with weights version %d", version)
+        episodes = 0
+        while not stop.is_set() and (args.max_episodes == 0 or episodes < args.max_episodes):
+            # pick up the newest broadcast between episodes
+            while not weights_q.empty():
+                msg = weights_q.get_nowait()
+                try:
+                    nw = codec.decode_weights(msg.payload, expected_shapes=shapes)
+                except codec.WireError as e:
+                    m["rejects"].reject(e.reason, e.detail)
+                    continue
+                if nw.version > version:
+                    runner.load_weights(nw.tensors)
+                    version = nw.version
+                    m["version"].set(version)
+            held: list = []
+            recorder = ChunkRecorder(args.actor, episode_id, version, -1, held.append, seq_start=seq)
+            scene = scenes[int(rng.integers(len(scenes)))]
+            recorder.scenario = scene.index
+            t0 = time.perf_counter()
+            try:
+                stats = run_episode(
+                    env, runner, expert, rng, scene=scene, recorder=recorder, should_stop=stop.is_set
+                )
+            except InterruptedError:
+                break
+            seq += recorder.chunks
+            episode_id += 1
+            episodes += 1
+            m["frames"].inc(stats.steps)
+            m["episodes"].inc()
+            m["interventions"].inc(stats.interventions)
+            m["fps"].set(stats.steps / max(time.perf_counter() - t0, 1e-9))
+            if stats.collision:
+                m["collisions"].inc()
+            if stats.collision and drop_collided:
+                m["dropped_collided"].inc(len(held))
+                continue
+            for chunk in held:
+                publisher.put(codec.encode_chunk(chunk))
+                m["chunks"].inc()
+            log.debug(
+                "episode %d: %d steps, IR %.2f, collision %s",
+                episode_id,
+                stats.steps,
+                stats.intervention_rate,
+                stats.collision,
+            )
+    finally:
+        publisher.undeclare()
+        weights_sub.undeclare()
+        token.undeclare()
+        session.close()
+        env.close()
+    log.info("stopped")
+    return 0

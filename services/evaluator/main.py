@@ -1,0 +1,188 @@
+"""`iarl evaluator`: the paper's Normal Test and Intervention Aided Test of each new weights version on the 10
+test scenes. Results go to `iarl/<run>/eval`, to a JSON-lines file, and to Prometheus gauges.
+
+A version that arrives while another is being evaluated waits; when several wait, only the newest is kept
+(`--every k` evaluates only versions divisible by k, and always the last one seen when the learner ends).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import threading
+import time
+from pathlib import Path
+
+from services.common import (
+    add_standard_args,
+    limit_threads,
+    open_zenoh,
+    run_service,
+    setup_logging,
+    start_metrics,
+)
+
+log = logging.getLogger("evaluator")
+
+
+def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    p = p or argparse.ArgumentParser(prog="iarl evaluator", description=__doc__)
+    p.add_argument("--every", type=int, default=1, help="evaluate every k-th weights version (default: 1)")
+    p.add_argument(
+        "--out",
+        default="runs/default/eval.jsonl",
+        help="JSON-lines file results are appended to (default: runs/default/eval.jsonl)",
+    )
+    p.add_argument(
+        "--gate", help="G's XGBoost JSON model for the Intervention Aided Test (default: the cached default)"
+    )
+    p.add_argument(
+        "--seq-mode",
+        choices=("chunk", "window"),
+        default="chunk",
+        help="must match the learner's (default: chunk)",
+    )
+    p.add_argument(
+        "--scenes", type=int, default=10, help="how many of the 10 test scenes to fly (default: 10)"
+    )
+    p.add_argument(
+        "--max-evals", type=int, default=0, help="stop after this many evaluations (0 = run until stopped)"
+    )
+    p.add_argument(
+        "--weights-wait",
+        type=float,
+        default=120.0,
+        help="seconds to wait for the learner's first weights (default: 120)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the Bernoulli draws of G")
+    add_standard_args(p)
+    return p
+
+
+def main(args: argparse.Namespace) -> int:
+    setup_logging(args.log_level, "evaluator")
+    return run_service("evaluator", lambda stop: _run(args, stop))
+
+
+def _run(args: argparse.Namespace, stop: threading.Event) -> int:
+    limit_threads(1)
+    from iarl import metrics
+    from iarl.config import ModelConfig
+    from iarl.evaluation import evaluate
+    from iarl.expert.expert import Expert
+    from iarl.expert.gate import GateModel, ensure_default_gate
+    from iarl.policy.model import PolicyRunner
+    from iarl.sim import scenarios as scen
+    from iarl.sim.env import NavigationEnv
+    from iarl.wire import codec, keys
+    from iarl.wire.session import BoundedQueue, declare_alive, query, subscribe_to_queue
+
+    start_metrics(args.metrics_port)
+    gauges = {
+        name: metrics.gauge(f"iarl_eval_{name}", doc)
+        for name, doc in (
+            ("version", "weights version of the latest evaluation"),
+            ("r_nt", "mean Normal Test return R_NT over the test scenes"),
+            ("r_iat", "mean Intervention Aided Test return R_IAT over the test scenes"),
+            ("ir", "mean intervention rate IR in the Intervention Aided Test"),
+            ("collision_rate", "fraction of test scenes ending in a collision in the Normal Test"),
+            ("success_rate", "fraction of test scenes reaching the goal in the Normal Test"),
+            ("seconds", "seconds the latest evaluation took"),
+        )
+    }
+    evals_total = metrics.counter("iarl_eval_evaluations_total", "evaluations completed")
+    skipped = metrics.counter(
+        "iarl_eval_versions_skipped_total", "versions superseded before they could be evaluated"
+    )
+    rejects = metrics.Rejections("weights", log)
+
+    gate = GateModel(args.gate) if args.gate else GateModel(ensure_default_gate(log=log.info))
+    expert = Expert(gate=gate, mode="gated", seed=args.seed)
+    runner = PolicyRunner(ModelConfig(), args.seq_mode)
+    shapes = {k: v.shape for k, v in runner.export_weights().items()}
+    test_scenes = scen.split(scen.generate())[1][: args.scenes]
+    env = NavigationEnv(scenes=test_scenes)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+
+    session = open_zenoh(args)
+    token = declare_alive(session, args.run, "evaluator", "evaluator")
+    q = BoundedQueue(1, "drop_oldest", on_drop=skipped.inc)
+    sub = subscribe_to_queue(
+        session, keys.weights(args.run), q, max_bytes=codec.MAX_BYTES["weights"], on_reject=rejects.reject
+    )
+    pub = session.declare_publisher(keys.eval_results(args.run))
+    last_version, n_evals = -1, 0
+    deadline = time.monotonic() + args.weights_wait
+    initial = None
+    while initial is None and not stop.is_set() and time.monotonic() < deadline:
+        initial = query(session, keys.weights_latest(args.run), timeout_s=1.0)
+        if initial is None:
+            stop.wait(0.5)
+    try:
+        while not stop.is_set() and (args.max_evals == 0 or n_evals < args.max_evals):
+            if initial is not None:
+                payload, initial = initial, None
+            else:
+                try:
+                    payload = q.get(timeout=0.2).payload
+                except Exception:
+                    continue
+            try:
+                w = codec.decode_weights(payload, expected_shapes=shapes)
+            except codec.WireError as e:
+                rejects.reject(e.reason, e.detail)
+                continue
+            if w.version <= last_version or w.version % args.every:
+                continue
+            runner.load_weights(w.tensors)
+            t0 = time.perf_counter()
+            report = evaluate(
+                runner, w.version, env, expert, test_scenes, seed=args.seed, should_stop=stop.is_set
+            )
+            if report is None:
+                break
+            elapsed = time.perf_counter() - t0
+            last_version, n_evals = w.version, n_evals + 1
+            pub.put(codec.encode_eval(codec.EvalResult(**_eval_fields(report))))
+            row = {**report.to_dict(), "time": time.time(), "seconds": elapsed}
+            with out.open("a") as f:
+                f.write(json.dumps(row) + "\n")
+                f.flush()
+                os.fsync(f.fileno())
+            for name in ("r_nt", "r_iat", "ir", "version"):
+                gauges[name].set(getattr(report, name))
+            gauges["collision_rate"].set(report.collision_rate_nt)
+            gauges["success_rate"].set(report.success_rate_nt)
+            gauges["seconds"].set(elapsed)
+            evals_total.inc()
+            log.info(
+                "version %d: R_NT %.1f, R_IAT %.1f, IR %.3f, collisions %.0f%%, success %.0f%% (%.0fs)",
+                report.version,
+                report.r_nt,
+                report.r_iat,
+                report.ir,
+                100 * report.collision_rate_nt,
+                100 * report.success_rate_nt,
+                elapsed,
+            )
+    finally:
+        sub.undeclare()
+        pub.undeclare()
+        token.undeclare()
+        session.close()
+        env.close()
+    log.info("stopped after %d evaluations", n_evals)
+    return 0
+
+
+def _eval_fields(report) -> dict:
+    """The eval message's fields from a report (the wire schema carries the summary figures)."""
+    import dataclasses
+
+    from iarl.wire import codec
+
+    names = {f.name for f in dataclasses.fields(codec.EvalResult)}
+    return {k: v for k, v in report.to_dict().items() if k in names}

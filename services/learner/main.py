@@ -1,0 +1,309 @@
+"""`iarl learner`: ingest trajectory chunks, run the algorithm's update every N frames, checkpoint atomically,
+broadcast the new weights.
+
+Zenoh's callback only offers chunks to a bounded queue (drops are counted); this thread validates them
+(schema, shapes, finite values, sizes), drops duplicates by (actor, sequence number) and chunks older than
+`--max-lag` weights versions, and forms iterations. After each update the full training state (weights,
+optimizers, beta, version, counters) goes to `<run-dir>/checkpoints/latest.pt` in one atomic write; a
+restarted learner resumes from it and continues the version count. The current weights are also served on
+`iarl/<run>/weights/latest`, so a late-joining actor gets them at once.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import queue
+import threading
+import time
+from pathlib import Path
+
+from services.common import (
+    ServiceError,
+    add_standard_args,
+    limit_threads,
+    open_zenoh,
+    run_service,
+    setup_logging,
+    start_metrics,
+)
+
+log = logging.getLogger("learner")
+ACK_EVERY_S = 0.5
+STATUS_EVERY_S = 1.0
+
+
+def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    p = p or argparse.ArgumentParser(prog="iarl learner", description=__doc__)
+    p.add_argument(
+        "--algo",
+        choices=("iarl", "iarl-noim", "ppo", "sl", "dagger"),
+        default="iarl",
+        help="algorithm (default: iarl)",
+    )
+    p.add_argument(
+        "--preset",
+        choices=("smoke", "quick", "paper"),
+        default="paper",
+        help="defaults for the sizes below (default: paper)",
+    )
+    p.add_argument("--iteration-frames", type=int, help="frames per iteration (paper: 10000)")
+    p.add_argument("--epochs", type=int, help="epochs per iteration (paper: 20)")
+    p.add_argument(
+        "--total-frames", type=int, help="stop after training on this many frames (paper: 1,000,000)"
+    )
+    p.add_argument(
+        "--seq-mode",
+        choices=("chunk", "window"),
+        default="chunk",
+        help="LSTM sequence mode; actors must match (default: chunk)",
+    )
+    p.add_argument("--device", default="cpu", help="torch device, e.g. cuda (default: cpu)")
+    p.add_argument("--threads", type=int, default=2, help="torch threads (default: 2)")
+    p.add_argument("--max-lag", type=int, help="drop chunks more than this many versions old (default: 2)")
+    p.add_argument("--queue", type=int, default=512, help="bounded ingest queue, in chunks (default: 512)")
+    p.add_argument(
+        "--run-dir",
+        default="runs/default",
+        help="checkpoints go to <run-dir>/checkpoints (default: runs/default)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the initial weights and minibatch order")
+    add_standard_args(p)
+    return p
+
+
+def main(args: argparse.Namespace) -> int:
+    setup_logging(args.log_level, "learner")
+    return run_service("learner", lambda stop: _run(args, stop))
+
+
+def algo_config(args: argparse.Namespace):
+    from iarl.config import preset
+
+    cfg = preset(args.preset)
+    changes = {"algo": args.algo, "seq_mode": args.seq_mode, "device": args.device}
+    for flag, field in (
+        ("iteration_frames", "iteration_frames"),
+        ("epochs", "epochs"),
+        ("max_lag", "max_policy_lag"),
+    ):
+        if getattr(args, flag) is not None:
+            changes[field] = getattr(args, flag)
+    if args.epochs is not None and args.algo == "sl":
+        changes["sl_epochs"] = args.epochs
+    return dataclasses.replace(cfg.algo, **changes), args.total_frames or cfg.total_frames, cfg
+
+
+def _run(args: argparse.Namespace, stop: threading.Event) -> int:
+    limit_threads(args.threads)
+    import torch
+
+    from iarl import metrics
+    from iarl.algos import Batch, load_checkpoint, make_algorithm, save_checkpoint
+    from iarl.config import ModelConfig
+    from iarl.wire import codec, keys
+    from iarl.wire.session import BoundedQueue, declare_alive, serve_bytes, subscribe_to_queue
+
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        raise ServiceError("--device cuda asked for, but torch sees no CUDA device: use --device cpu")
+    algo_cfg, total_frames, run_cfg = algo_config(args)
+    model_cfg = ModelConfig()
+    algo = make_algorithm(args.algo, model_cfg, algo_cfg, seed=args.seed)
+    ckpt_path = Path(args.run_dir) / "checkpoints" / "latest.pt"
+    version, frames_total = 0, 0
+    if ckpt_path.is_file():
+        try:
+            ckpt = load_checkpoint(ckpt_path)
+            algo.load_state_dict(ckpt["state"])
+        except (ValueError, RuntimeError, KeyError) as e:
+            raise ServiceError(f"cannot resume from {ckpt_path}: {e}; move it away to start fresh") from None
+        version, frames_total = int(ckpt["extra"]["version"]), int(ckpt["extra"]["frames_total"])
+        log.info("resumed from %s: version %d, %d frames trained", ckpt_path, version, frames_total)
+
+    start_metrics(args.metrics_port)
+    g = {
+        name: metrics.gauge(f"iarl_learner_{name}", doc)
+        for name, doc in (
+            ("iteration", "iterations completed"),
+            ("version", "weights version broadcast"),
+            ("frames", "frames trained on"),
+            ("samples_per_second", "update throughput, samples per second"),
+            ("policy_loss", "policy surrogate loss of the last iteration"),
+            ("value_loss", "value loss of the last iteration"),
+            ("imitation_loss", "imitation loss of the last iteration"),
+            ("kl", "mean KL(pi_old || pi_new) on g = 0 steps"),
+            ("beta", "adaptive KL penalty coefficient"),
+            ("sigma", "policy standard deviation"),
+            ("queue_depth", "chunks waiting in the ingest queue"),
+            ("policy_lag", "version lag of the last accepted chunk"),
+            ("pending_frames", "frames collected toward the next iteration"),
+            ("update_seconds", "seconds the last update took"),
+        )
+    }
+    chunks_in = metrics.counter("iarl_learner_chunks_accepted_total", "chunks accepted", ["actor"])
+    duplicates = metrics.counter(
+        "iarl_learner_chunks_duplicate_total", "chunks already received (same actor and seq)"
+    )
+    queue_drops = metrics.counter("iarl_learner_queue_dropped_total", "chunks dropped: ingest queue full")
+    lag_hist = metrics.histogram(
+        "iarl_learner_policy_lag_versions", "version lag of accepted chunks", buckets=(0, 1, 2, 3, 5, 10)
+    )
+    rejects = metrics.Rejections("traj", log)
+
+    session = open_zenoh(args)
+    token = declare_alive(session, args.run, "learner", "learner")
+    current = {"bytes": codec.encode_weights(version, algo.export_weights())}
+    latest_q = serve_bytes(session, keys.weights_latest(args.run), lambda: current["bytes"])
+    weights_pub = session.declare_publisher(keys.weights(args.run))
+    status_key = f"{keys.run_prefix(args.run)}/status/learner"
+    q = BoundedQueue(args.queue, "drop_oldest", on_drop=queue_drops.inc)
+    sub = subscribe_to_queue(
+        session, keys.traj_all(args.run), q, max_bytes=codec.MAX_BYTES["traj"], on_reject=rejects.reject
+    )
+    weights_pub.put(current["bytes"])
+    g["version"].set(version)
+    g["frames"].set(frames_total)
+    g["beta"].set(float(getattr(algo, "beta", 0.0)))
+    g["sigma"].set(algo.sigma())
+
+    hidden = model_cfg.lstm_hidden
+    state_rows = 4 if algo_cfg.seq_mode == "chunk" else 0
+    seen: dict[str, set[int]] = {}
+    to_ack: dict[str, list[int]] = {}
+    pending: list = []
+    pending_frames = 0
+    last_ack = last_status = time.monotonic()
+    ingest_start, ingested = time.monotonic(), 0
+    done = frames_total >= total_frames
+    log.info(
+        "learning %s (%s mode): %d frames per iteration, %d epochs, until %d frames",
+        args.algo,
+        algo_cfg.seq_mode,
+        algo_cfg.iteration_frames,
+        algo_cfg.epochs,
+        total_frames,
+    )
+
+    def publish_status(state: str) -> None:
+        fps = ingested / max(time.monotonic() - ingest_start, 1e-9)
+        status = {
+            "state": state,
+            "version": version,
+            "frames": frames_total,
+            "pending": pending_frames,
+            "total": total_frames,
+            "fps": fps,
+            "iteration": algo.iterations,
+        }
+        session.put(status_key, json.dumps(status).encode())
+
+    try:
+        while not stop.is_set() and not done:
+            try:
+                msg = q.get(timeout=0.1)
+            except queue.Empty:
+                msg = None
+            if msg is not None:
+                try:
+                    chunk = codec.decode_chunk(msg.payload, hidden=hidden)
+                    if keys.actor_of_traj_key(args.run, msg.key) != chunk.actor:
+                        raise codec.WireError("bad_value", f"chunk of {chunk.actor} published on {msg.key}")
+                    if chunk.state.shape[0] != state_rows:
+                        raise codec.WireError(
+                            "bad_shape",
+                            f"LSTM state rows {chunk.state.shape[0]}: the actor runs another --seq-mode",
+                        )
+                    lag = version - chunk.version
+                    if lag > algo_cfg.max_policy_lag or lag < 0:
+                        raise codec.WireError(
+                            "stale", f"chunk from version {chunk.version}, learner at {version}"
+                        )
+                except (codec.WireError, ValueError) as e:
+                    if isinstance(e, codec.WireError):
+                        rejects.reject(e.reason, e.detail)
+                    else:
+                        rejects.reject("bad_value", str(e))
+                else:
+                    seqs = seen.setdefault(chunk.actor, set())
+                    if chunk.seq in seqs:
+                        duplicates.inc()
+                    else:
+                        seqs.add(chunk.seq)
+                        to_ack.setdefault(chunk.actor, []).append(chunk.seq)
+                        pending.append(chunk)
+                        pending_frames += len(chunk)
+                        ingested += len(chunk)
+                        chunks_in.labels(chunk.actor).inc()
+                        g["policy_lag"].set(lag)
+                        lag_hist.observe(lag)
+            now = time.monotonic()
+            if now - last_ack >= ACK_EVERY_S and to_ack:
+                for actor, seqs in to_ack.items():
+                    session.put(keys.ack(args.run, actor), codec.encode_ack(actor, seqs))
+                to_ack.clear()
+                last_ack = now
+            if now - last_status >= STATUS_EVERY_S:
+                g["queue_depth"].set(q.qsize())
+                g["pending_frames"].set(pending_frames)
+                publish_status("collecting")
+                last_status = now
+            if pending_frames < algo_cfg.iteration_frames:
+                continue
+            # --- one iteration -----------------------------------------------------------------------------
+            publish_status("updating")
+            t0 = time.perf_counter()
+            batch = Batch.from_chunks(pending, algo_cfg, run_cfg.sim.intervention_penalty)
+            stats = algo.update(batch)
+            elapsed = time.perf_counter() - t0
+            frames_total += pending_frames
+            pending, pending_frames = [], 0
+            trained = bool(stats.get("trained", True))
+            if trained:
+                version += 1
+            save_checkpoint(
+                ckpt_path,
+                algo,
+                extra={"version": version, "frames_total": frames_total, "algo": args.algo, "run": args.run},
+            )
+            if trained:
+                current["bytes"] = codec.encode_weights(version, algo.export_weights())
+                weights_pub.put(current["bytes"])
+            g["iteration"].set(algo.iterations)
+            g["version"].set(version)
+            g["frames"].set(frames_total)
+            g["update_seconds"].set(elapsed)
+            for name in (
+                "samples_per_second",
+                "policy_loss",
+                "value_loss",
+                "imitation_loss",
+                "kl",
+                "beta",
+                "sigma",
+            ):
+                key = "samples_per_s" if name == "samples_per_second" else name
+                if key in stats:
+                    g[name].set(float(stats[key]))
+            log.info(
+                "version %d: %d frames, update %.1fs, %s",
+                version,
+                frames_total,
+                elapsed,
+                ", ".join(f"{k} {float(v):.4g}" for k, v in stats.items() if isinstance(v, int | float)),
+            )
+            done = frames_total >= total_frames
+        publish_status("done" if done else "stopped")
+    finally:
+        sub.undeclare()
+        latest_q.undeclare()
+        weights_pub.undeclare()
+        token.undeclare()
+        session.close()
+    log.info(
+        "finished at version %d, %d frames" if done else "stopped at version %d, %d frames",
+        version,
+        frames_total,
+    )
+    return 0

@@ -1,0 +1,426 @@
+"""`iarl up`: the whole training cluster on this machine, as local processes over loopback.
+
+Router + learner + N actors, each with its own expert, + evaluator: the same verbs the compose file runs.
+A run folder holds the config, checkpoints, the evaluator's JSON lines and every process's log. One status
+line shows frames, frames/s, version, the latest IR and collision rate, and the ETA. The run ends at its
+frame budget (after the evaluator has scored the final version) or on Ctrl-C; either way every child is
+stopped and none is left behind. A child that dies ends the run with its name and the tail of its log.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from services.common import ServiceError, run_service
+
+FINAL_EVAL_GRACE_S = 180.0
+STOP_GRACE_S = 15.0
+
+
+def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    p = p or argparse.ArgumentParser(prog="iarl up", description=__doc__)
+    p.add_argument(
+        "--preset",
+        choices=("smoke", "quick", "paper"),
+        default="quick",
+        help="smoke: ~2 min; quick: the README's job (default); paper: 1M frames",
+    )
+    p.add_argument(
+        "--actors", type=int, default=2, help="simulated actors, each with its own expert (default: 2)"
+    )
+    p.add_argument(
+        "--algo",
+        choices=("iarl", "iarl-noim", "ppo", "sl", "dagger"),
+        default="iarl",
+        help="algorithm (default: iarl)",
+    )
+    p.add_argument(
+        "--seq-mode", choices=("chunk", "window"), default="chunk", help="LSTM sequence mode (default: chunk)"
+    )
+    p.add_argument("--total-frames", type=int, help="override the preset's frame budget")
+    p.add_argument("--iteration-frames", type=int, help="override the preset's frames per iteration")
+    p.add_argument("--epochs", type=int, help="override the preset's epochs per iteration")
+    p.add_argument("--run", help="run name (default: <algo>-<preset>-<time>)")
+    p.add_argument("--runs-dir", default="runs", help="parent of the run folder (default: runs)")
+    p.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1 (default: 7447)")
+    p.add_argument(
+        "--metrics-port",
+        type=int,
+        default=0,
+        help="first Prometheus port; services get consecutive ones (0 = off)",
+    )
+    p.add_argument("--device", default="cpu", help="learner torch device (default: cpu)")
+    p.add_argument("--seed", type=int, default=0, help="base seed")
+    p.add_argument("--quiet", action="store_true", help="no live status line")
+    return p
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen
+    log: Path
+    essential: bool = True  # its death ends the run
+
+
+def port_free(port: int, host: str = "127.0.0.1") -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def wait_listening(port: int, deadline_s: float, proc: subprocess.Popen) -> bool:
+    end = time.monotonic() + deadline_s
+    while time.monotonic() < end:
+        if proc.poll() is not None:
+            return False
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.settimeout(0.2)
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return True
+        time.sleep(0.1)
+    return False
+
+
+def tail(path: Path, lines: int = 8) -> str:
+    try:
+        return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
+    except OSError:
+        return "(no log)"
+
+
+def service_commands(
+    args: argparse.Namespace, run: str, run_dir: Path, endpoint: str
+) -> list[tuple[str, list[str], bool]]:
+    """(name, iarl arguments, essential) for every service of the cluster."""
+    common = ["--run", run, "--connect", endpoint]
+    mport = args.metrics_port
+
+    def metrics(offset: int) -> list[str]:
+        return ["--metrics-port", str(mport + offset)] if mport else []
+
+    learner = [
+        "learner",
+        "--algo",
+        args.algo,
+        "--preset",
+        args.preset,
+        "--seq-mode",
+        args.seq_mode,
+        "--run-dir",
+        str(run_dir),
+        "--device",
+        args.device,
+        "--seed",
+        str(args.seed),
+    ]
+    for flag, value in (
+        ("--total-frames", args.total_frames),
+        ("--iteration-frames", args.iteration_frames),
+        ("--epochs", args.epochs),
+    ):
+        if value is not None:
+            learner += [flag, str(value)]
+    cmds = [("learner", learner + common + metrics(0), True)]
+    expert_mode = {"iarl": "gated", "iarl-noim": "gated", "sl": "always", "dagger": "never"}.get(args.algo)
+    for i in range(args.actors):
+        actor = f"actor{i}"
+        if expert_mode:
+            cmds.append(
+                (
+                    f"expert{i}",
+                    [
+                        "expert",
+                        "serve",
+                        "--actor",
+                        actor,
+                        "--expert-mode",
+                        expert_mode,
+                        "--seed",
+                        str(args.seed + i),
+                    ]
+                    + common
+                    + metrics(20 + i),
+                    True,
+                )
+            )
+        cmds.append(
+            (
+                actor,
+                [
+                    "actor",
+                    "--actor",
+                    actor,
+                    "--algo",
+                    args.algo,
+                    "--seq-mode",
+                    args.seq_mode,
+                    "--seed",
+                    str(args.seed + i),
+                ]
+                + common
+                + metrics(10 + i),
+                True,
+            )
+        )
+    cmds.append(
+        (
+            "evaluator",
+            [
+                "evaluator",
+                "--out",
+                str(run_dir / "eval.jsonl"),
+                "--seq-mode",
+                args.seq_mode,
+                "--seed",
+                str(args.seed),
+            ]
+            + common
+            + metrics(1),
+            True,
+        )
+    )
+    return cmds
+
+
+class Status:
+    """The live one-line status, fed by the learner's status key and the evaluator's results."""
+
+    def __init__(self, total: int, quiet: bool) -> None:
+        self.total, self.quiet = total, quiet
+        self.tty = sys.stderr.isatty()
+        self.learner: dict = {}
+        self.evals: list[dict] = []
+        self.lock = threading.Lock()
+        self.start = time.monotonic()
+        self._last_print = 0.0
+
+    def line(self) -> str:
+        with self.lock:
+            s, ev = dict(self.learner), (self.evals[-1] if self.evals else None)
+        frames = int(s.get("frames", 0)) + int(s.get("pending", 0))
+        elapsed = time.monotonic() - self.start
+        rate = frames / elapsed if elapsed > 0 else 0.0
+        eta = (self.total - frames) / rate if rate > 0 else float("nan")
+        ev_text = (
+            f"v{ev['version']} IR {ev['ir']:.3f} collisions {ev['collision_rate_nt']:.0%}"
+            if ev
+            else "no eval yet"
+        )
+        eta_text = f"ETA {eta:.0f}s" if eta == eta else "ETA ?"
+        return f"frames {frames}/{self.total} ({rate:.0f}/s) | version {s.get('version', 0)} | {s.get('state', 'starting')} | eval {ev_text} | {eta_text}"
+
+    def show(self, force: bool = False) -> None:
+        if self.quiet:
+            return
+        now = time.monotonic()
+        every = 1.0 if self.tty else 15.0
+        if force or now - self._last_print >= every:
+            self._last_print = now
+            if self.tty:
+                print("\r\x1b[2K" + self.line(), end="", file=sys.stderr, flush=True)
+            else:
+                print(self.line(), file=sys.stderr, flush=True)
+
+
+def main(args: argparse.Namespace) -> int:
+    return run_service("up", lambda stop: _up(args, stop))
+
+
+def _up(args: argparse.Namespace, stop: threading.Event) -> int:
+    from iarl.config import preset, to_dict
+
+    if args.actors < 1:
+        raise ServiceError("--actors must be at least 1")
+    if not port_free(args.port):
+        raise ServiceError(
+            f"port {args.port} on 127.0.0.1 is in use (another router or `iarl up`?): stop it or pass --port N"
+        )
+    cfg = preset(args.preset)
+    total = args.total_frames or cfg.total_frames
+    run = args.run or f"{args.algo}-{args.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
+    run_dir = Path(args.runs_dir) / run
+    (run_dir / "logs").mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.json").write_text(
+        json.dumps(
+            {"argv": sys.argv[1:], "args": vars(args) | {"run": run}, "config": to_dict(cfg)},
+            indent=2,
+            default=str,
+        )
+    )
+
+    # Fit and cache the gate and the scenes once here, so the children do not race to build them.
+    from iarl.expert.gate import ensure_default_gate
+    from iarl.sim import scenarios
+
+    scenarios.generate()
+    if args.algo in ("iarl", "iarl-noim"):
+        ensure_default_gate(log=lambda m: print(m, file=sys.stderr))
+    else:
+        ensure_default_gate(log=lambda m: print(m, file=sys.stderr))  # the evaluator's IAT needs G too
+
+    endpoint = f"tcp/127.0.0.1:{args.port}"
+    children: list[Child] = []
+    status = Status(total, args.quiet)
+    env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
+
+    def spawn(name: str, argv: list[str], essential: bool) -> Child:
+        log = run_dir / "logs" / f"{name}.log"
+        with log.open("ab") as f:
+            # own session: Ctrl-C reaches `iarl up` only, which then stops the children in order
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "iarl.cli", *argv],
+                stdout=f,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                env=env,
+                start_new_session=True,
+            )
+        child = Child(name, proc, log, essential)
+        children.append(child)
+        return child
+
+    session = None
+    exit_code = 0
+    try:
+        router = spawn(
+            "router",
+            ["router", "--listen", endpoint]
+            + (["--metrics-port", str(args.metrics_port + 30)] if args.metrics_port else []),
+            True,
+        )
+        if not wait_listening(args.port, 15.0, router.proc):
+            raise ServiceError(f"the router did not start on {endpoint}:\n{tail(router.log)}")
+        for name, argv, essential in service_commands(args, run, run_dir, endpoint):
+            spawn(name, argv, essential)
+        session = _watch(endpoint, run, status)
+        if not args.quiet:
+            print(
+                f"iarl up: {args.algo}, preset {args.preset}, {args.actors} actors, run folder {run_dir}",
+                file=sys.stderr,
+            )
+        learner = next(c for c in children if c.name == "learner")
+        final_deadline = None
+        while not stop.is_set():
+            time.sleep(0.2)
+            status.show()
+            dead = [c for c in children if c.proc.poll() is not None and c is not learner]
+            if dead:
+                c = dead[0]
+                raise ServiceError(
+                    f"the {c.name} process exited with code {c.proc.returncode}; last lines of {c.log}:\n{tail(c.log)}"
+                )
+            rc = learner.proc.poll()
+            if rc is not None and rc != 0:
+                raise ServiceError(
+                    f"the learner exited with code {rc}; last lines of {learner.log}:\n{tail(learner.log)}"
+                )
+            if rc == 0:
+                if final_deadline is None:
+                    final_deadline = time.monotonic() + FINAL_EVAL_GRACE_S
+                    final_version = int(status.learner.get("version", -1))
+                with status.lock:
+                    evaluated = {e["version"] for e in status.evals}
+                if final_version in evaluated or time.monotonic() > final_deadline:
+                    break
+        if stop.is_set():
+            exit_code = 130
+    finally:
+        if session is not None:
+            session.close()
+        _stop_all(children)
+        if not args.quiet and sys.stderr.isatty():
+            print(file=sys.stderr)
+    _summary(run_dir, status, children)
+    return exit_code
+
+
+def _watch(endpoint: str, run: str, status: Status):
+    """A client session feeding the status line; its callbacks only copy small validated values."""
+    from iarl.wire import codec, keys
+    from iarl.wire.session import open_session
+
+    session = open_session("client", [endpoint], connect_timeout_s=10.0)
+
+    def on_status(sample) -> None:
+        try:
+            data = json.loads(sample.payload.to_bytes()[:4096])
+            clean = {k: data[k] for k in ("state", "version", "frames", "pending", "fps") if k in data}
+            with status.lock:
+                status.learner = clean
+        except (ValueError, TypeError, AttributeError):
+            pass
+
+    def on_eval(sample) -> None:
+        try:
+            e = codec.decode_eval(sample.payload.to_bytes())
+        except codec.WireError:
+            return
+        with status.lock:
+            status.evals.append(
+                {
+                    "version": e.version,
+                    "ir": e.ir,
+                    "collision_rate_nt": e.collision_rate_nt,
+                    "r_nt": e.r_nt,
+                    "r_iat": e.r_iat,
+                }
+            )
+
+    session.declare_subscriber(f"{keys.run_prefix(run)}/status/learner", on_status)
+    session.declare_subscriber(keys.eval_results(run), on_eval)
+    return session
+
+
+def _stop_all(children: list[Child]) -> None:
+    """SIGTERM everyone (router last), wait, SIGKILL stragglers; no process is left behind."""
+    order = [c for c in children if c.name != "router"] + [c for c in children if c.name == "router"]
+    for group in (order[:-1], order[-1:]):
+        for c in group:
+            if c.proc.poll() is None:
+                c.proc.send_signal(signal.SIGTERM)
+        end = time.monotonic() + STOP_GRACE_S
+        for c in group:
+            try:
+                c.proc.wait(timeout=max(0.1, end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                c.proc.kill()
+                c.proc.wait(timeout=5)
+
+
+def _summary(run_dir: Path, status: Status, children: list[Child]) -> None:
+    rows = []
+    path = run_dir / "eval.jsonl"
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            try:
+                rows.append(json.loads(line))
+            except ValueError:
+                continue
+    print(f"run folder: {run_dir}")
+    print(
+        f"trained to version {status.learner.get('version', 0)} on {status.learner.get('frames', 0)} frames"
+    )
+    if rows:
+        print("version  R_NT     R_IAT    IR      collisions(NT)  success(NT)")
+        for r in rows:
+            print(
+                f"{r['version']:>7}  {r['r_nt']:7.1f}  {r['r_iat']:7.1f}  {r['ir']:.3f}   {r['collision_rate_nt']:>13.0%}  {r['success_rate_nt']:>10.0%}"
+            )
+    left = [c.name for c in children if c.proc.poll() is None]
+    if left:
+        print(f"warning: still running: {', '.join(left)}", file=sys.stderr)
