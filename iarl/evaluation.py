@@ -2,7 +2,9 @@
 
 Normal Test: pi_theta alone, R_NT = sum r, collisions counted. Intervention Aided Test: the expert may take
 over, R_IAT = sum r_mix and IR = sum g / sum 1. Every figure is averaged over the test scenes, as the paper
-does. Both tests fly the policy's mean action, so a version's score does not depend on exploration noise.
+does. Both tests fly pi_theta as trained, sampling its Gaussian (the paper: in the Intervention Aided Test "the
+reward and the behavior policy of the training and the testing are coherent"), from a seed per scene so a
+version's score is reproducible; `deterministic=True` flies the mean action instead.
 """
 
 from __future__ import annotations
@@ -56,6 +58,7 @@ def evaluate(
     scenes: Sequence[scen.Scenario],
     seed: int = 0,
     should_stop: Callable[[], bool] | None = None,
+    deterministic: bool = False,
 ) -> EvalReport | None:
     """Run both tests on `scenes`; None if `should_stop` interrupted it."""
     nt: list[EpisodeStats] = []
@@ -67,7 +70,7 @@ def evaluate(
             rng = np.random.default_rng([seed, scene.index])
             if fn is not None:
                 expert.reset(scene.index)
-            rows.append(run_episode(env, runner, fn, rng, scene=scene, deterministic=True))
+            rows.append(run_episode(env, runner, fn, rng, scene=scene, deterministic=deterministic))
     return EvalReport(
         version=version,
         r_nt=float(np.mean([s.reward for s in nt])),

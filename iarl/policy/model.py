@@ -115,7 +115,8 @@ class FrameEncoder(nn.Module):
         layers: list[nn.Module] = []
         c_in = 1
         for c_out in cfg.conv_channels:
-            layers += [nn.Conv2d(c_in, c_out, 3, padding=1), nn.ReLU(), nn.MaxPool2d(2, ceil_mode=True)]
+            # pool before ReLU: identical (ReLU is monotone, so max(relu(x)) = relu(max(x))) on 4x fewer values
+            layers += [nn.Conv2d(c_in, c_out, 3, padding=1), nn.MaxPool2d(2, ceil_mode=True), nn.ReLU()]
             c_in = c_out
         self.conv = nn.Sequential(*layers)
         h, w = conv_out_hw(layers=len(cfg.conv_channels))

@@ -117,6 +117,7 @@ class World:
 
     def depth(self, state: DroneState) -> np.ndarray:
         """Planar depth in metres, (H, W) float32, clipped at `depth_max`."""
+        self.place_drone(state.x, state.y, state.z)  # its sphere is rendered: unseen only from inside
         fwd, _, up = body_axes(state)
         off = self.CAMERA_FORWARD_OFFSET
         eye = [state.x + fwd[0] * off, state.y + fwd[1] * off, state.z + fwd[2] * off]
@@ -137,6 +138,7 @@ class World:
 
     def ultrasonic(self, state: DroneState) -> np.ndarray:
         """Ranges (m) left, front, right from the frame's edge, horizontal in the heading frame."""
+        self.place_drone(state.x, state.y, state.z)  # else its own sphere, left at an old pose, blocks rays
         cy, sy = math.cos(state.yaw), math.sin(state.yaw)
         dirs = ((-sy, cy), (cy, sy), (sy, -cy))  # left, forward, right of the heading
         rad, rng = self.cfg.drone_radius, self.cfg.ultrasonic_max

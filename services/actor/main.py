@@ -132,7 +132,7 @@ class RemoteExpert:
                     self.m["expert_latency"].observe(time.perf_counter() - t0)
                     return Decision(rep.g, rep.a_ref, rep.p)
                 except codec.WireError as e:
-                    self.m["rejects"].reject(e.reason, e.detail)
+                    self.m["expert_rejects"].reject(e.reason, e.detail)
             self.m["expert_timeouts"].inc()
             waited = time.monotonic() - started
             if waited > self.wait_s:
@@ -141,6 +141,41 @@ class RemoteExpert:
                 )
             log.warning("expert not answering on %s: holding (%.0fs of %.0fs)", self.key, waited, self.wait_s)
         raise InterruptedError
+
+
+class WeightsWatcher:
+    """Validates every weights broadcast as it arrives (off Zenoh's thread) and keeps the newest valid one,
+    so bad messages are counted at once while the flight loop only swaps weights between episodes."""
+
+    def __init__(self, q, shapes: dict, rejects, stop: threading.Event) -> None:
+        self.q, self.shapes, self.rejects, self.stop = q, shapes, rejects, stop
+        self._lock = threading.Lock()
+        self._newest = None
+        threading.Thread(target=self._loop, name="weights-watcher", daemon=True).start()
+
+    def _loop(self) -> None:
+        import queue
+
+        from iarl.wire import codec
+
+        while not self.stop.is_set():
+            try:
+                msg = self.q.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            try:
+                w = codec.decode_weights(msg.payload, expected_shapes=self.shapes)
+            except codec.WireError as e:
+                self.rejects.reject(e.reason, e.detail)
+                continue
+            with self._lock:
+                if self._newest is None or w.version > self._newest.version:
+                    self._newest = w
+
+    def take_newer(self, version: int):
+        with self._lock:
+            w, self._newest = self._newest, None
+        return w if w is not None and w.version > version else None
 
 
 def _fetch_weights(session, run: str, runner, wait_s: float, stop: threading.Event, rejects):
@@ -210,6 +245,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             "iarl_actor_expert_latency_seconds", "expert query round trip", ["actor"]
         ).labels(**label),
         "rejects": metrics.Rejections("weights", log),
+        "expert_rejects": metrics.Rejections("expert_reply", log),
     }
     algo_cfg = AlgoConfig(seq_mode=args.seq_mode)
     runner = PolicyRunner(ModelConfig(), args.seq_mode)
@@ -220,7 +256,8 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
 
     session = open_zenoh(args)
     token = declare_alive(session, args.run, "actor", args.actor)
-    weights_q = BoundedQueue(1, "drop_oldest")  # only the newest broadcast matters
+    weights_q = BoundedQueue(8, "drop_oldest")
+    watcher = WeightsWatcher(weights_q, shapes, m["rejects"], stop)
     weights_sub = subscribe_to_queue(
         session,
         keys.weights(args.run),
@@ -240,27 +277,22 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     # Sequence numbers and episode ids start from the wall clock (ms) so a restarted actor never reuses one.
     seq = episode_id = int(time.time() * 1000) * 1000
     try:
+        fetch_start = time.monotonic()
         w = _fetch_weights(session, args.run, runner, args.weights_wait, stop, m["rejects"])
         if w is None:
             return 0
         runner.load_weights(w.tensors)
         version = w.version
         m["version"].set(version)
-        log.info("flying with weights version %d", version)
+        log.info("flying with weights version %d (fetched in %.2fs)", version, time.monotonic() - fetch_start)
         episodes = 0
         while not stop.is_set() and (args.max_episodes == 0 or episodes < args.max_episodes):
-            # pick up the newest broadcast between episodes
-            while not weights_q.empty():
-                msg = weights_q.get_nowait()
-                try:
-                    nw = codec.decode_weights(msg.payload, expected_shapes=shapes)
-                except codec.WireError as e:
-                    m["rejects"].reject(e.reason, e.detail)
-                    continue
-                if nw.version > version:
-                    runner.load_weights(nw.tensors)
-                    version = nw.version
-                    m["version"].set(version)
+            # pick up the newest valid broadcast between episodes
+            nw = watcher.take_newer(version)
+            if nw is not None:
+                runner.load_weights(nw.tensors)
+                version = nw.version
+                m["version"].set(version)
             held: list = []
             recorder = ChunkRecorder(args.actor, episode_id, version, -1, held.append, seq_start=seq)
             scene = scenes[int(rng.integers(len(scenes)))]

@@ -56,7 +56,15 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         default=120.0,
         help="seconds to wait for the learner's first weights (default: 120)",
     )
-    p.add_argument("--seed", type=int, default=0, help="seed of the Bernoulli draws of G")
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of the Bernoulli draws of G and of the policy's samples"
+    )
+    p.add_argument(
+        "--eval-policy",
+        choices=("sample", "mean"),
+        default="sample",
+        help="sample: fly pi_theta's Gaussian as in training (default, as the paper's tests); mean: its mean action",
+    )
     add_standard_args(p)
     return p
 
@@ -140,7 +148,14 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             runner.load_weights(w.tensors)
             t0 = time.perf_counter()
             report = evaluate(
-                runner, w.version, env, expert, test_scenes, seed=args.seed, should_stop=stop.is_set
+                runner,
+                w.version,
+                env,
+                expert,
+                test_scenes,
+                seed=args.seed,
+                should_stop=stop.is_set,
+                deterministic=args.eval_policy == "mean",
             )
             if report is None:
                 break

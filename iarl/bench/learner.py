@@ -1,0 +1,119 @@
+"""Learner throughput: a full IARL update against a bare torch loop on the same model and shapes.
+
+Samples are training steps through forward + backward + Adam, counted `epochs` times per step (one
+sample = one step of one sequence in one epoch). The IARL figure is the whole `IARL.update` call: the
+no-grad passes for values / old policy / post-update KL, GAE, and the epochs. The bound is a bare loop
+over the same minibatch shapes with the same nets: inputs prebuilt, losses reduced to plain MSEs, no
+bookkeeping. ratio = iarl / bound (1.0 means the algorithm adds nothing).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import statistics
+import time
+
+import torch
+
+from iarl.algos.base import tune_malloc
+from iarl.algos.batch import Batch, rows_in_minibatches, synthetic_chunks
+from iarl.algos.iarl import IARL
+from iarl.config import SEQ_LEN, AlgoConfig, ModelConfig
+from iarl.policy.model import ActorCritic, check_seq_mode
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _bound(model_cfg: ModelConfig, algo_cfg: AlgoConfig, batch: Batch, epochs: int, seed: int) -> tuple[int, float]:
+    """A bare forward + backward + Adam loop over prebuilt minibatches; returns (samples, seconds)."""
+    device = torch.device(algo_cfg.device)
+    torch.manual_seed(seed)
+    model = ActorCritic(model_cfg, algo_cfg.sigma2_init).to(device)
+    opt_pi = torch.optim.Adam(model.policy.parameters(), lr=algo_cfg.lr_policy)
+    opt_v = torch.optim.Adam(model.value.parameters(), lr=algo_cfg.lr_value)
+    gen = torch.Generator().manual_seed(seed)
+    mbs = [batch.inputs(rows.to(device)) for rows in rows_in_minibatches(batch.n_rows, algo_cfg.minibatch, gen)]
+    a_ref, target = batch.a_ref, batch.r_mix
+    _sync(device)
+    t0 = time.perf_counter()
+    samples = 0
+    for _ in range(epochs):
+        for inp, step in mbs:
+            mu, log_std = model.policy(inp)
+            loss = (mu - a_ref[step]).pow(2).sum(-1).mean() + log_std.sum() * 0.0
+            loss = loss + (model.value(inp) - target[step]).pow(2).mean()
+            opt_pi.zero_grad(set_to_none=True)
+            opt_v.zero_grad(set_to_none=True)
+            loss.backward()
+            opt_pi.step()
+            opt_v.step()
+            samples += int(step.shape[0])
+    _sync(device)
+    return samples, time.perf_counter() - t0
+
+
+def run_mode(
+    mode: str, seconds_budget: float = 60.0, device: str = "cpu", sequences: int = 64, seed: int = 0
+) -> dict[str, float]:
+    """Throughput of one seq mode within about `seconds_budget` seconds.
+
+    The host may be shared, so the two loops alternate in rounds (bound, IARL, IARL, bound, ...) and the
+    medians over rounds are reported, with the ratio taken within each round.
+    """
+    check_seq_mode(mode)
+    model_cfg = ModelConfig()
+    base = AlgoConfig(seq_mode=mode, device=device)
+    dev = torch.device(device)
+    batch = Batch.from_chunks(synthetic_chunks(sequences, base, model_cfg.lstm_hidden, seed=seed), base)
+    dev_batch = batch.to(dev)
+
+    # warm up (oneDNN / cuDNN pick kernels on first use) and time one epoch of the bound
+    _bound(model_cfg, base, dev_batch, 1, seed)
+    n, secs = _bound(model_cfg, base, dev_batch, 1, seed)
+    epoch_s = secs * batch.n_steps / max(1, n)
+    # the paper's 20 epochs per update where the budget allows two rounds, fewer (>= 2) otherwise;
+    # a round is one bound run and one update, ~ (2 + 3 / (6 x epochs)) x epochs x epoch_s
+    epochs = int(max(2, min(base.epochs, seconds_budget / (2 * 2.1 * epoch_s))))
+    rounds = int(max(1, min(5, seconds_budget / (2.1 * epochs * epoch_s))))
+    cfg = dataclasses.replace(base, epochs=epochs)
+    algo = IARL(model_cfg, cfg, seed=seed)
+    iarl_sps, bound_sps, ratios, update_s = [], [], [], []
+    for r in range(rounds):
+        if r % 2 == 0:
+            n, secs = _bound(model_cfg, cfg, dev_batch, epochs, seed)
+            stats = algo.update(batch)
+        else:
+            stats = algo.update(batch)
+            n, secs = _bound(model_cfg, cfg, dev_batch, epochs, seed)
+        iarl_sps.append(stats["samples_per_s"])
+        bound_sps.append(n / secs)
+        ratios.append(iarl_sps[-1] / bound_sps[-1])
+        update_s.append(stats["update_s"])
+    return {
+        "iarl_samples_per_s": statistics.median(iarl_sps),
+        "bound_samples_per_s": statistics.median(bound_sps),
+        "ratio": statistics.median(ratios),
+        "iarl_best_samples_per_s": max(iarl_sps),
+        "bound_best_samples_per_s": max(bound_sps),
+        "rounds": float(rounds),
+        "epochs": float(epochs),
+        "sequences": float(batch.n_rows),
+        "frames": float(batch.n_steps),
+        "minibatch_sequences": float(cfg.minibatch),
+        "update_s": statistics.median(update_s),
+    }
+
+
+def run(mode: str = "both", seconds_budget: float = 120.0, device: str = "cpu") -> dict:
+    """Measure `mode` ("chunk", "window" or "both", splitting the budget). Prints nothing.
+
+    Returns {"device", "threads", "malloc_tuned", "results": {mode: {iarl_samples_per_s,
+    bound_samples_per_s, ratio (medians over rounds), iarl_best_samples_per_s, bound_best_samples_per_s,
+    rounds, epochs, sequences, frames, minibatch_sequences, update_s}}}.
+    """
+    tune_malloc()
+    modes = ("chunk", "window") if mode == "both" else (check_seq_mode(mode),)
+    results = {m: run_mode(m, seconds_budget / len(modes), device) for m in modes}
+    return {"device": device, "threads": torch.get_num_threads(), "malloc_tuned": tune_malloc(), "results": results}

@@ -1,0 +1,267 @@
+"""Transport benchmark: what the codec and its validation cost on top of bare Zenoh, measured in the same run.
+
+A router and two client sessions in this process talk over loopback TCP on a free port (explicit endpoints,
+no scouting), the way the services do. Two phases push the same chunk for the same time:
+
+- raw: `put` of pre-encoded bytes -> subscriber -> bounded queue -> consumer thread (no decoding);
+- codec: `encode_chunk` + `put` -> subscriber -> bounded queue -> `decode_chunk` with every check.
+
+The publisher keeps at most `WINDOW` chunks in flight (a credit the consumer returns), so nothing is dropped and
+both phases measure delivered, fully-processed chunks. `ratio` = codec chunks/s over raw chunks/s.
+Then a ~2 MB weights message (about 0.5 M float32 parameters, shaped like the policy and value nets) is
+broadcast several times, one at a time, timing encode -> put -> subscriber -> decode (hash verified); and the
+late-joiner path (`weights/latest` queryable + `query`) is timed too.
+"""
+
+from __future__ import annotations
+
+import queue
+import statistics
+import threading
+import time
+from collections.abc import Callable
+from importlib import metadata
+
+import numpy as np
+import zenoh
+
+from iarl.config import DEPTH_H, DEPTH_W, N_FEATURES, SEQ_LEN, ModelConfig
+from iarl.trajectory import Chunk
+from iarl.wire import codec, keys
+from iarl.wire import session as wire
+
+RUN = "bench"
+ACTOR = "a0"
+WINDOW = 32  # chunks in flight: enough to keep the pipe full, far below the queue size, so nothing drops
+
+
+def make_chunk(t: int = SEQ_LEN, hidden: int | None = None, seed: int = 0) -> Chunk:
+    """A full-length chunk-mode chunk with random contents (the size the actors send)."""
+    hidden = hidden or ModelConfig().lstm_hidden
+    rng = np.random.default_rng(seed)
+    f32 = np.float32
+    return Chunk(
+        actor=ACTOR,
+        episode=1,
+        seq=0,
+        version=1,
+        scenario=3,
+        t0=0,
+        depth=rng.random((t, DEPTH_H, DEPTH_W), dtype=f32),
+        features=rng.random((t, N_FEATURES), dtype=f32),
+        action=rng.standard_normal((t, 2)).astype(f32),
+        a_ref=rng.uniform(-1, 1, (t, 2)).astype(f32),
+        g=(rng.random(t) < 0.2).astype(np.uint8),
+        reward=rng.standard_normal(t).astype(f32),
+        terminated=np.zeros(t, np.uint8),
+        truncated=np.zeros(t, np.uint8),
+        logp=rng.standard_normal(t).astype(f32),
+        next_depth=rng.random((DEPTH_H, DEPTH_W), dtype=f32),
+        next_features=rng.random(N_FEATURES, dtype=f32),
+        state=rng.standard_normal((4, hidden)).astype(f32),
+    )
+
+
+def make_weights(seed: int = 0) -> dict[str, np.ndarray]:
+    """Tensors shaped like two (policy, value) nets of conv x4 + projection + LSTM + head: ~0.5 M float32."""
+    m = ModelConfig()
+    rng = np.random.default_rng(seed)
+    shapes: dict[str, tuple[int, ...]] = {}
+    for net in ("policy", "value"):
+        c_in = 1
+        for i, c in enumerate(m.conv_channels):
+            shapes[f"{net}.conv{i}.weight"] = (c, c_in, 5, 5)
+            shapes[f"{net}.conv{i}.bias"] = (c,)
+            c_in = c
+        flat = m.conv_channels[-1] * 2 + N_FEATURES  # 30 x 45 after four 2x2 pools is 1 x 2
+        shapes[f"{net}.embed.weight"] = (m.frame_embed, flat)
+        shapes[f"{net}.embed.bias"] = (m.frame_embed,)
+        h = m.lstm_hidden
+        shapes[f"{net}.lstm.weight_ih_l0"] = (4 * h, m.frame_embed)
+        shapes[f"{net}.lstm.weight_hh_l0"] = (4 * h, h)
+        shapes[f"{net}.lstm.bias_ih_l0"] = (4 * h,)
+        shapes[f"{net}.lstm.bias_hh_l0"] = (4 * h,)
+        out = 2 if net == "policy" else 1
+        shapes[f"{net}.head.weight"] = (out, h)
+        shapes[f"{net}.head.bias"] = (out,)
+    shapes["policy.log_sigma"] = (2,)
+    return {name: (rng.standard_normal(s) * 0.05).astype(np.float32) for name, s in shapes.items()}
+
+
+def _throughput(
+    pub: zenoh.Publisher,
+    sub_session: zenoh.Session,
+    key: str,
+    make: Callable[[], bytes],
+    consume: Callable[[bytes], object],
+    seconds: float,
+) -> dict:
+    """Push `make()` through `pub` for `seconds`; the consumer thread applies `consume` to each payload."""
+    q = wire.BoundedQueue(4 * WINDOW)
+    credit = threading.Semaphore(WINDOW)
+    done = threading.Event()
+    counts = {"n": 0, "bytes": 0, "errors": 0}
+
+    def consumer() -> None:
+        while not done.is_set():
+            try:
+                m = q.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            try:
+                consume(m.payload)
+            except codec.WireError:
+                counts["errors"] += 1
+            counts["n"] += 1
+            counts["bytes"] += len(m.payload)
+            credit.release()
+
+    sub = wire.subscribe_to_queue(sub_session, key, q)
+    worker = threading.Thread(target=consumer, name="bench-consumer", daemon=True)
+    worker.start()
+    lost = 0
+    try:
+        time.sleep(0.1)  # let the subscription reach the router
+        warmup_end = time.perf_counter() + min(0.3, seconds / 5)
+        stop = warmup_end + seconds
+        start_n = start_b = None
+        while True:
+            now = time.perf_counter()
+            if start_n is None and now >= warmup_end:
+                start_n, start_b, t0 = counts["n"], counts["bytes"], now
+            if now >= stop:
+                break
+            if not credit.acquire(timeout=1.0):
+                lost += 1  # a chunk never arrived; carry on with one credit fewer rather than hang
+                continue
+            pub.put(make())
+        n, b, elapsed = counts["n"] - start_n, counts["bytes"] - start_b, time.perf_counter() - t0
+    finally:
+        done.set()
+        worker.join(timeout=2.0)
+        sub.undeclare()
+    return {
+        "chunks": n,
+        "chunks_per_s": n / elapsed,
+        "mb_per_s": b / elapsed / 1e6,
+        "dropped": q.dropped,
+        "lost": lost,
+        "errors": counts["errors"],
+    }
+
+
+def _percentile(xs: list[float], p: float) -> float:
+    return float(np.percentile(np.asarray(xs), p))
+
+
+def _weights_latency(pub_session: zenoh.Session, sub_session: zenoh.Session, n: int, seconds: float) -> dict:
+    tensors = make_weights()
+    shapes = {k: v.shape for k, v in tensors.items()}
+    key = keys.weights(RUN)
+    q = wire.BoundedQueue(1)
+    sub = wire.subscribe_to_queue(sub_session, key, q)
+    pub = pub_session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+    lat, enc, dec = [], [], []
+    size = 0
+    try:
+        time.sleep(0.1)
+        deadline = time.perf_counter() + seconds
+        for version in range(1, n + 1):
+            if time.perf_counter() > deadline and len(lat) >= 5:
+                break
+            t0 = time.perf_counter()
+            data = codec.encode_weights(version, tensors)
+            t1 = time.perf_counter()
+            pub.put(data)
+            try:
+                m = q.get(timeout=2.0)
+            except queue.Empty:
+                continue
+            t2 = time.perf_counter()
+            w = codec.decode_weights(m.payload, shapes, min_version=version)
+            t3 = time.perf_counter()
+            assert w.version == version
+            size = len(data)
+            lat.append(t3 - t0)
+            enc.append(t1 - t0)
+            dec.append(t3 - t2)
+        # late joiner: ask the learner's queryable for the current weights
+        latest = codec.encode_weights(n + 1, tensors)
+        qable = wire.serve_bytes(pub_session, keys.weights_latest(RUN), lambda: latest)
+        time.sleep(0.1)
+        qlat = []
+        for _ in range(max(3, min(10, len(lat)))):
+            t0 = time.perf_counter()
+            got = wire.query(sub_session, keys.weights_latest(RUN), timeout_s=2.0)
+            if got is not None:
+                codec.decode_weights(got, shapes)
+                qlat.append(time.perf_counter() - t0)
+        qable.undeclare()
+    finally:
+        pub.undeclare()
+        sub.undeclare()
+    ms = 1e3
+    return {
+        "bytes": size,
+        "params": int(sum(t.size for t in tensors.values())),
+        "n": len(lat),
+        "latency_ms_median": statistics.median(lat) * ms,
+        "latency_ms_p95": _percentile(lat, 95) * ms,
+        "encode_ms_median": statistics.median(enc) * ms,
+        "decode_ms_median": statistics.median(dec) * ms,
+        "latest_query_ms_median": statistics.median(qlat) * ms if qlat else None,
+    }
+
+
+def run(seconds: float = 5.0) -> dict:
+    """Measure chunk throughput (codec vs raw Zenoh) and weights-broadcast latency; return the figures."""
+    port = wire.free_tcp_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    phase = max(0.5, seconds * 0.4)
+    router = wire.open_session("router", listen=[endpoint])
+    sessions: list[zenoh.Session] = []
+    try:
+        pub_s = wire.open_session("client", [endpoint])
+        sessions.append(pub_s)
+        sub_s = wire.open_session("client", [endpoint])
+        sessions.append(sub_s)
+        chunk = make_chunk()
+        data = codec.encode_chunk(chunk)
+        key = keys.traj(RUN, ACTOR)
+        pub = pub_s.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        hidden = chunk.state.shape[1]
+
+        def decode(b: bytes) -> Chunk:
+            return codec.decode_chunk(b, hidden=hidden, known_actors={ACTOR}, expect_actor=ACTOR)
+
+        raw = _throughput(pub, sub_s, key, lambda: data, lambda b: None, phase)
+        full = _throughput(pub, sub_s, key, lambda: codec.encode_chunk(chunk), decode, phase)
+        pub.undeclare()
+
+        reps = 50
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            codec.encode_chunk(chunk)
+        enc_us = (time.perf_counter() - t0) / reps * 1e6
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            decode(data)
+        dec_us = (time.perf_counter() - t0) / reps * 1e6
+
+        weights = _weights_latency(pub_s, sub_s, n=30, seconds=max(0.5, seconds * 0.2))
+    finally:
+        for s in sessions:
+            s.close()
+        router.close()
+    return {
+        "seconds_per_phase": phase,
+        "endpoint": endpoint,
+        "zenoh_version": metadata.version("eclipse-zenoh"),
+        "chunk_bytes": len(data),
+        "chunk_steps": len(chunk),
+        "window": WINDOW,
+        "raw": raw,
+        "codec": {**full, "encode_us": enc_us, "decode_us": dec_us},
+        "ratio": full["chunks_per_s"] / raw["chunks_per_s"] if raw["chunks_per_s"] else None,
+        "weights": weights,
+    }

@@ -1,0 +1,158 @@
+"""`iarl router`: the Zenoh router every service of a run connects to, run from Python.
+
+    python -m services.router.main --listen tcp/127.0.0.1:7447
+
+It prints one line once it listens, serves until SIGINT or SIGTERM, then closes and exits 0. A bad flag, a port
+in use or an unreadable user/password file prints one line and exits 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+
+from iarl import metrics
+from iarl.wire import session as wire
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+EXIT_USAGE = 2
+
+
+def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    """The router's flags, added to `parser` (e.g. the `iarl router` subparser) or to a new parser."""
+    if parser is None:
+        parser = argparse.ArgumentParser(
+            prog="iarl router",
+            description="Run the Zenoh router that the learner, actors, experts and evaluator of a run connect to.",
+        )
+    parser.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"endpoint to accept sessions on, e.g. {DEFAULT_LISTEN} (the default) or tcp/0.0.0.0:7447 to accept "
+        "other machines; repeat for several",
+    )
+    parser.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="another router to join (retried in the background until it answers); repeatable",
+    )
+    parser.add_argument(
+        "--usrpwd-file",
+        metavar="PATH",
+        help="require user/password authentication: a file of user:password lines; sessions then need "
+        "--user and --password",
+    )
+    parser.add_argument(
+        "--learner-user",
+        action="append",
+        default=[],
+        metavar="USER",
+        help="with --usrpwd-file: only this user may publish weights (iarl/*/weights and weights/latest); "
+        "repeatable",
+    )
+    parser.add_argument(
+        "--acl-file",
+        metavar="PATH",
+        help="a JSON5 file holding a zenoh access_control section, for rules beyond --learner-user",
+    )
+    parser.add_argument("--tls-cert", metavar="PATH", help="certificate (PEM) for tls/ listen endpoints")
+    parser.add_argument("--tls-key", metavar="PATH", help="private key (PEM) of --tls-cert")
+    parser.add_argument(
+        "--metrics-port",
+        type=int,
+        default=0,
+        metavar="PORT",
+        help="serve Prometheus metrics on this port (0, the default: off)",
+    )
+    parser.add_argument(
+        "--log-level",
+        default="warning",
+        choices=("debug", "info", "warning", "error"),
+        help="Python log level",
+    )
+    return parser
+
+
+def _config(args: argparse.Namespace) -> dict:
+    """Keyword arguments of wire.open_session from the flags; ValueError with one line when they are wrong."""
+    listen = args.listen or [DEFAULT_LISTEN]
+    for ep in listen:
+        wire.check_endpoint(ep)
+        if ep.rsplit(":", 1)[-1] == "0":
+            raise ValueError(f"{ep}: give the router an explicit port, the other services need to know it")
+    kw: dict = {"listen": listen, "connect": list(args.connect)}
+    if args.usrpwd_file:
+        kw["usrpwd_file"] = args.usrpwd_file
+    if args.learner_user:
+        if not args.usrpwd_file:
+            raise ValueError("--learner-user needs --usrpwd-file: users are told apart by their login")
+        if args.acl_file:
+            raise ValueError("use --learner-user or --acl-file, not both")
+        kw["access_control"] = wire.learner_only_weights_acl(
+            args.learner_user, wire.usrpwd_users(args.usrpwd_file)
+        )
+    elif args.acl_file:
+        try:
+            with open(args.acl_file, encoding="utf-8") as f:
+                kw["access_control"] = f.read()
+        except OSError as e:
+            raise ValueError(f"cannot read --acl-file {args.acl_file}: {e.strerror}") from None
+    if bool(args.tls_cert) != bool(args.tls_key):
+        raise ValueError("give --tls-cert and --tls-key together")
+    if args.tls_cert:
+        kw["tls"] = {"listen_certificate": args.tls_cert, "listen_private_key": args.tls_key}
+    elif any(ep.startswith(("tls/", "quic/")) for ep in listen):
+        raise ValueError("a tls/ or quic/ listen endpoint needs --tls-cert and --tls-key")
+    return kw
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the router with parsed flags; return the exit code."""
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    try:
+        kw = _config(args)
+        session = wire.open_session("router", **kw)
+    except (ValueError, wire.SessionError) as e:
+        print(e, file=sys.stderr, flush=True)
+        return EXIT_USAGE
+    try:
+        try:
+            metrics.start_metrics_server(args.metrics_port)
+        except (ValueError, metrics.MetricsPortInUse) as e:
+            print(e, file=sys.stderr, flush=True)
+            return EXIT_USAGE
+        sessions = metrics.gauge("iarl_router_sessions", "Sessions connected to this router", ("whatami",))
+        metrics.gauge("iarl_router_up", "1 while the router runs").set(1)
+
+        stop = threading.Event()
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: stop.set())
+        print(f"iarl router listening on {', '.join(kw['listen'])} (zenoh id {session.zid()})", flush=True)
+        while not stop.wait(1.0):
+            counts = {"client": 0, "peer": 0, "router": 0}
+            for t in session.info.transports():
+                w = str(t.whatami).lower()
+                counts[w] = counts.get(w, 0) + 1
+            for w, n in counts.items():
+                sessions.labels(whatami=w).set(n)
+        return 0
+    finally:
+        session.close()
+        metrics.stop_metrics_server()
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run(build_parser().parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,343 @@
+"""Integration: the real services as processes over real Zenoh on 127.0.0.1.
+
+One small cluster (router, learner, two actors with their experts, evaluator) serves the tests in order:
+metrics, hostile input, a late joiner, an actor killed mid-episode, a learner killed and restarted.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import msgpack
+import numpy as np
+import pytest
+from cluster_util import Proc, free_port, sample_value, scrape, try_scrape, wait_for, wait_port
+
+pytestmark = pytest.mark.slow
+
+ITERATION = 150  # frames per learner iteration: small, so versions advance every few seconds
+
+
+@pytest.fixture(scope="module")
+def gate_path(tmp_path_factory):
+    from iarl.expert import gate
+
+    path = tmp_path_factory.mktemp("gate") / "gate.json"
+    gate.fit(gate.collect(2500), path, rounds=60)
+    return path
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory, gate_path):
+    root = tmp_path_factory.mktemp("cluster")
+    logs = root / "logs"
+    logs.mkdir()
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    run = "itest"
+    common = ["--run", run, "--connect", endpoint]
+    ports = {name: free_port() for name in ("learner", "actor0", "actor1", "expert0", "expert1", "evaluator")}
+    learner_argv = [
+        "learner", "--algo", "iarl", "--preset", "smoke", "--iteration-frames", str(ITERATION), "--epochs", "1",
+        "--total-frames", "10000000", "--run-dir", str(root), "--threads", "1", "--metrics-port", str(ports["learner"]), *common,
+    ]  # fmt: skip
+    procs: dict[str, Proc] = {}
+    try:
+        procs["router"] = Proc("router", ["router", "--listen", endpoint], logs)
+        wait_port(port, 20, procs["router"])
+        procs["learner"] = Proc("learner", learner_argv, logs)
+        for i in range(2):
+            procs[f"expert{i}"] = Proc(
+                f"expert{i}",
+                [
+                    "expert",
+                    "serve",
+                    "--actor",
+                    f"actor{i}",
+                    "--gate",
+                    str(gate_path),
+                    "--metrics-port",
+                    str(ports[f"expert{i}"]),
+                    *common,
+                ],
+                logs,
+            )
+            procs[f"actor{i}"] = Proc(
+                f"actor{i}",
+                [
+                    "actor",
+                    "--actor",
+                    f"actor{i}",
+                    "--seed",
+                    str(i),
+                    "--metrics-port",
+                    str(ports[f"actor{i}"]),
+                    *common,
+                ],
+                logs,
+            )
+        procs["evaluator"] = Proc(
+            "evaluator",
+            [
+                "evaluator",
+                "--gate",
+                str(gate_path),
+                "--scenes",
+                "1",
+                "--out",
+                str(root / "eval.jsonl"),
+                "--metrics-port",
+                str(ports["evaluator"]),
+                *common,
+            ],
+            logs,
+        )
+        yield {
+            "root": root,
+            "endpoint": endpoint,
+            "run": run,
+            "ports": ports,
+            "procs": procs,
+            "learner_argv": learner_argv,
+            "logs": logs,
+        }
+    finally:
+        for p in procs.values():
+            p.stop()
+
+
+def learner_version(cluster) -> float | None:
+    m = try_scrape(cluster["ports"]["learner"])
+    return None if m is None else sample_value(m, "iarl_learner_version")
+
+
+def wait_version(cluster, at_least: float, timeout: float = 180.0) -> float:
+    procs = list(cluster["procs"].values())
+    return wait_for(
+        lambda: (v := learner_version(cluster)) is not None and v >= at_least and v,
+        timeout,
+        f"learner version >= {at_least}",
+        procs,
+    )
+
+
+@pytest.fixture
+def client(cluster):
+    from iarl.wire.session import open_session
+
+    s = open_session("client", [cluster["endpoint"]], connect_timeout_s=5.0)
+    yield s
+    s.close()
+
+
+def test_cluster_trains_and_every_service_exports_its_metrics(cluster):
+    wait_version(cluster, 2)
+    expected = {
+        "learner": ["iarl_learner_iteration", "iarl_learner_frames", "iarl_learner_samples_per_second", "iarl_learner_policy_loss", "iarl_learner_value_loss",
+                    "iarl_learner_imitation_loss", "iarl_learner_kl", "iarl_learner_beta", "iarl_learner_sigma", "iarl_learner_queue_depth",
+                    "iarl_learner_policy_lag", "iarl_learner_queue_dropped"],
+        "actor0": ["iarl_actor_frames", "iarl_actor_episodes", "iarl_actor_interventions", "iarl_actor_collisions", "iarl_actor_frames_per_second", "iarl_actor_weights_version"],
+        "expert0": ["iarl_expert_queries", "iarl_expert_latency_seconds"],
+        "evaluator": ["iarl_eval_r_nt", "iarl_eval_r_iat", "iarl_eval_ir", "iarl_eval_collision_rate", "iarl_eval_version"],
+    }  # fmt: skip
+    for service, names in expected.items():
+        families = scrape(cluster["ports"][service])  # parsed by prometheus_client's text parser
+        missing = [n for n in names if n not in families]
+        assert not missing, f"{service} lacks {missing}"
+    learner = scrape(cluster["ports"]["learner"])
+    assert sample_value(learner, "iarl_learner_frames") >= 2 * ITERATION
+    assert sample_value(scrape(cluster["ports"]["expert0"]), "iarl_expert_queries", actor="actor0") > 0
+
+
+def test_evaluator_gauges_match_its_json_lines(cluster):
+    path = cluster["root"] / "eval.jsonl"
+    procs = list(cluster["procs"].values())
+    wait_for(lambda: path.is_file() and path.read_text().strip(), 240, "a first evaluation", procs)
+
+    def consistent():
+        rows = [json.loads(line) for line in path.read_text().splitlines()]
+        m = scrape(cluster["ports"]["evaluator"])
+        last = rows[-1]
+        if sample_value(m, "iarl_eval_version") != last["version"]:
+            return None  # a newer evaluation is being written; look again
+        return last, m
+
+    last, m = wait_for(consistent, 30, "evaluator gauges to settle", procs)
+    assert sample_value(m, "iarl_eval_r_nt") == pytest.approx(last["r_nt"])
+    assert sample_value(m, "iarl_eval_r_iat") == pytest.approx(last["r_iat"])
+    assert sample_value(m, "iarl_eval_ir") == pytest.approx(last["ir"])
+    assert sample_value(m, "iarl_eval_collision_rate") == pytest.approx(last["collision_rate_nt"])
+    assert 0.0 <= last["ir"] <= 1.0 and last["n_scenes"] == 1
+
+
+def _chunk_bytes(actor: str) -> bytes:
+    from iarl.algos.batch import synthetic_chunks
+    from iarl.config import AlgoConfig
+    from iarl.wire import codec
+
+    chunk = synthetic_chunks(1, AlgoConfig(seq_mode="chunk"))[0]
+    chunk.actor = actor
+    return codec.encode_chunk(chunk)
+
+
+def test_hostile_messages_are_rejected_counted_and_survived(cluster, client):
+    from iarl.wire import codec, keys
+
+    run = cluster["run"]
+    wait_version(cluster, 1)
+    good = msgpack.unpackb(_chunk_bytes("actor0"), raw=False)
+    wrong_version = msgpack.packb({**good, "v": 99})
+    wrong_schema = msgpack.packb({**good, "schema": "weights"})
+    nan_reward = dict(good)
+    nan_reward["reward"] = codec.encode_array(
+        np.full(len(np.frombuffer(good["reward"]["data"], np.float32)), np.nan, np.float32)
+    )
+    wrong_shape = dict(good)
+    wrong_shape["depth"] = codec.encode_array(np.zeros((3, 7, 7), np.float32))
+    oversized = os.urandom(codec.MAX_BYTES["traj"] + 1024)
+    traj_key = keys.traj(run, "actor0")
+    for payload in (
+        os.urandom(300),
+        wrong_version,
+        wrong_schema,
+        msgpack.packb(nan_reward),
+        msgpack.packb(wrong_shape),
+        oversized,
+    ):
+        client.put(traj_key, payload)
+    # weights: garbage, the model's names and shapes under a wrong hash, and a consistent message of wrong shapes
+    from iarl.policy.model import ActorCritic
+
+    real = msgpack.unpackb(codec.encode_weights(10_000, ActorCritic().export_weights()), raw=False)
+    for payload in (
+        os.urandom(500),
+        msgpack.packb({**real, "hash": "0" * 64}),
+        codec.encode_weights(10_000, {"policy.log_std": np.zeros(2, np.float32)}),
+    ):
+        client.put(keys.weights(run), payload)
+        time.sleep(0.3)  # the actor keeps only the newest broadcast between episodes
+
+    def learner_counts():
+        m = try_scrape(cluster["ports"]["learner"])
+        if m is None:
+            return None
+        got = {
+            r: sample_value(m, "iarl_rejected", kind="traj", reason=r)
+            for r in ("not_msgpack", "bad_version", "bad_schema", "non_finite", "bad_shape", "oversized")
+        }
+        return got if all(v and v >= 1 for v in got.values()) else None
+
+    procs = list(cluster["procs"].values())
+    wait_for(learner_counts, 30, "the learner to count every rejection reason", procs)
+
+    def actor_counts():
+        m = try_scrape(cluster["ports"]["actor0"])
+        if m is None:
+            return None
+        got = {
+            r: sample_value(m, "iarl_rejected", kind="weights", reason=r)
+            for r in ("not_msgpack", "bad_hash", "bad_shape")
+        }
+        return got if all(v and v >= 1 for v in got.values()) else None
+
+    wait_for(actor_counts, 120, "actor0 to reject the bad weights (it reads them between episodes)", procs)
+    for name, p in cluster["procs"].items():
+        assert p.alive(), f"{name} died:\n{p.text()[-2000:]}"
+    before = learner_version(cluster)
+    wait_version(cluster, before + 1)  # and it still trains
+    actor = scrape(cluster["ports"]["actor0"])
+    assert (
+        sample_value(actor, "iarl_actor_weights_version", actor="actor0") < 10_000
+    )  # the forged version never loaded
+
+
+def test_late_joiner_gets_current_weights_within_two_seconds(cluster, client):
+    from iarl.wire import codec, keys
+    from iarl.wire.session import query
+
+    wait_version(cluster, 1)
+    t0 = time.monotonic()
+    data = query(client, keys.weights_latest(cluster["run"]), timeout_s=2.0)
+    elapsed = time.monotonic() - t0
+    assert data is not None and elapsed < 2.0
+    w = codec.decode_weights(data)
+    assert w.version >= learner_version(cluster) - 1
+    # and a real actor started late reports the same fetch in its log
+    late = Proc(
+        "late-actor",
+        [
+            "actor",
+            "--actor",
+            "late",
+            "--algo",
+            "ppo",
+            "--max-episodes",
+            "1",
+            "--run",
+            cluster["run"],
+            "--connect",
+            cluster["endpoint"],
+        ],
+        cluster["logs"],
+    )
+    try:
+        line = wait_for(
+            lambda: next((ln for ln in late.text().splitlines() if "fetched in" in ln), None),
+            60,
+            "the late actor's weights",
+            [late],
+        )
+        assert float(line.rsplit("fetched in ", 1)[1].rstrip("s)")) < 2.0
+    finally:
+        late.stop()
+
+
+def test_sigkill_of_an_actor_mid_episode_leaves_the_learner_training(cluster):
+    procs = cluster["procs"]
+    actor1 = procs["actor1"]
+    wait_for(
+        lambda: (
+            (m := try_scrape(cluster["ports"]["actor1"]))
+            and sample_value(m, "iarl_actor_frames", actor="actor1")
+        ),
+        60,
+        "actor1 flying",
+        [actor1],
+    )
+    actor1.kill()
+    assert not actor1.alive()
+    version = learner_version(cluster)
+    wait_version(cluster, version + 2)
+    assert procs["learner"].alive() and procs["actor0"].alive()
+
+
+def test_learner_killed_and_restarted_resumes_at_the_next_version_with_its_optimizer(cluster):
+    import torch
+
+    procs = cluster["procs"]
+    wait_version(cluster, 2)
+    procs["learner"].kill()
+    ckpt = torch.load(cluster["root"] / "checkpoints" / "latest.pt", weights_only=True)
+    saved_version = ckpt["extra"]["version"]
+    adam = ckpt["state"]["optimizers"]
+    steps_before = max(float(s["step"]) for opt in adam.values() for s in opt["state"].values())
+    assert steps_before > 0
+    procs["learner"] = Proc("learner", cluster["learner_argv"], cluster["logs"])
+    wait_for(
+        lambda: (
+            f"version {saved_version}," in procs["learner"].text() and "resumed" in procs["learner"].text()
+        ),
+        60,
+        "the resume line",
+        [procs["learner"]],
+    )
+    wait_version(cluster, saved_version + 1)
+    assert learner_version(cluster) == pytest.approx(saved_version + 1, abs=1)
+    ckpt2 = torch.load(cluster["root"] / "checkpoints" / "latest.pt", weights_only=True)
+    assert ckpt2["extra"]["version"] > saved_version
+    steps_after = max(
+        float(s["step"]) for opt in ckpt2["state"]["optimizers"].values() for s in opt["state"].values()
+    )
+    assert steps_after > steps_before  # Adam's step count continued rather than restarting
