@@ -357,11 +357,6 @@ def test_safety_pilot_hysteresis(wall_ahead):
     assert not any(pilot.decide(CLEAR, wall_ahead) for _ in range(10))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="SafetyPilot.decide keeps the danger it saw before handing back in its reaction memory and "
-    "takes over again one step after handing back (iarl/expert/gate.py, SafetyPilot.decide)",
-)
 def test_safety_pilot_does_not_take_back_control_right_after_handing_back(wall_ahead):
     pilot = gate.SafetyPilot(SIM, ECFG)
     for _ in range(ECFG.pilot_min_hold_steps + 3):  # a danger that lasts beyond the minimum hold
@@ -453,7 +448,7 @@ class FixedGate:
 
 
 @pytest.fixture
-def test_env(scenes):
+def nav_env(scenes):
     env = NavigationEnv(SIM, scen.split(scenes, SCFG)[1], SCFG, render=False)
     yield env
     env.close()
@@ -471,10 +466,10 @@ def drive(env: NavigationEnv, expert: Expert, steps: int, scene: scen.Scenario):
             env.reset(seed=0, options={"scene": scene})
 
 
-def test_expert_modes_always_and_never(test_env, scenes):
+def test_expert_modes_always_and_never(nav_env, scenes):
     scene = scen.split(scenes, SCFG)[1][0]
     always, never = Expert(SIM, ECFG, SCFG, mode="always"), Expert(SIM, ECFG, SCFG, mode="never")
-    for priv, d in drive(test_env, always, 40, scene):
+    for priv, d in drive(nav_env, always, 40, scene):
         assert d.g == 1 and d.p == 1.0
         assert d.a_ref.shape == (2,) and d.a_ref.dtype == np.float32 and np.all(np.abs(d.a_ref) <= 1.0)
         n = never.act(priv)
@@ -489,7 +484,7 @@ def test_expert_rejects_bad_modes():
         Expert(SIM, ECFG, SCFG, gate=None, mode="gated")
 
 
-def test_gated_expert_draws_g_from_bernoulli_p(test_env, scenes):
+def test_gated_expert_draws_g_from_bernoulli_p(nav_env, scenes):
     scene = scen.split(scenes, SCFG)[1][1]
     p = 0.3
     stub = FixedGate(p)
@@ -497,7 +492,7 @@ def test_gated_expert_draws_g_from_bernoulli_p(test_env, scenes):
     n = 2500
     gs = []
     last = None
-    for priv, d in drive(test_env, expert, n, scene):
+    for priv, d in drive(nav_env, expert, n, scene):
         assert d.p == p and d.g in (0, 1)
         gs.append(d.g)
         last = priv
@@ -509,20 +504,20 @@ def test_gated_expert_draws_g_from_bernoulli_p(test_env, scenes):
     np.testing.assert_array_equal(stub.seen[-1], gate.gate_features(last.state, expert.geometry))
     for fixed, want in ((0.0, 0), (1.0, 1)):
         e = Expert(SIM, ECFG, SCFG, gate=FixedGate(fixed), mode="gated", seed=1)
-        assert all(d.g == want for _, d in drive(test_env, e, 30, scene))
+        assert all(d.g == want for _, d in drive(nav_env, e, 30, scene))
 
 
-def test_reference_policy_flies_test_scenes_to_the_goal(test_env, scenes):
+def test_reference_policy_flies_test_scenes_to_the_goal(nav_env, scenes):
     expert = Expert(SIM, ECFG, SCFG, mode="never")
     for scene in scen.split(scenes, SCFG)[1][:3]:
-        test_env.reset(seed=0, options={"scene": scene})
+        nav_env.reset(seed=0, options={"scene": scene})
         expert.reset(scene.index)
         min_clear = math.inf
         while True:
-            d = expert.act(test_env.privileged())
-            _, _, terminated, truncated, info = test_env.step(d.a_ref)
-            s = test_env.privileged().state
-            min_clear = min(min_clear, float(test_env.geometry.clearance(s.x, s.y)))
+            d = expert.act(nav_env.privileged())
+            _, _, terminated, truncated, info = nav_env.step(d.a_ref)
+            s = nav_env.privileged().state
+            min_clear = min(min_clear, float(nav_env.geometry.clearance(s.x, s.y)))
             if terminated or truncated:
                 break
         assert info["success"] and not info["collision"], (scene.index, info)

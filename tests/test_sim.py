@@ -196,7 +196,9 @@ def test_depth_scaling_clips_to_unit_interval(world):
 def test_empty_world_shows_only_the_floor_and_never_the_drone(world):
     world.load(obstacles())
     s = level(5.0, 1.0)
-    world.place_drone(s.x, s.y, s.z)  # the drone's own collision sphere sits around the camera
+    # PyBullet renders the drone's sphere; a depth query must put it around the camera (where it is unseen),
+    # not leave it wherever it was last (here 2 m straight ahead)
+    world.place_drone(5.0, 3.0, CFG.height)
     depth = world.depth(s)
     # nothing above the horizon: the upper half is at the clip range
     np.testing.assert_allclose(depth[: DEPTH_H // 2], CFG.depth_max, atol=1e-3)
@@ -211,6 +213,9 @@ def test_empty_world_shows_only_the_floor_and_never_the_drone(world):
         assert np.all(row >= near - 0.02) and np.all(row <= far + 0.02), (i, row[0], near, far)
         assert np.ptp(row) < 0.02  # a flat floor is the same planar depth across the row
     assert depth[-1].max() < 2.0  # the floor really is there at the bottom
+    # tilted at full pitch and roll the camera is still inside its own sphere: nothing nearer than the floor
+    tilted = level(5.0, 1.0, pitch=CFG.max_tilt, roll=CFG.max_tilt)
+    assert world.depth(tilted).min() > 1.0
 
 
 def test_horizontal_field_of_view(world):

@@ -75,7 +75,7 @@ def put_until_seen(pub_session, key: str, q: BoundedQueue, payload: bytes) -> No
     """Subscriptions propagate asynchronously: put a probe until the subscriber sees one, then empty its queue."""
     deadline = time.monotonic() + SETTLE_S
     while time.monotonic() < deadline:
-        pub_session.put(key, payload)
+        wire.put(pub_session, key, payload)
         try:
             q.get(timeout=0.05)
             time.sleep(0.05)
@@ -142,14 +142,14 @@ def test_chunk_pub_sub_arrives_intact(pair) -> None:
         chunks = [make_chunk(hidden=HIDDEN, seed=i) for i in range(3)]
         for i, c in enumerate(chunks):
             c.seq = i
-            a.put(keys.traj(RUN, c.actor), codec.encode_chunk(c))
+            wire.put(a, keys.traj(RUN, c.actor), codec.encode_chunk(c))
         got = [q.get(timeout=SETTLE_S) for _ in chunks]
         for c, m in zip(chunks, got, strict=True):
             assert m.key == keys.traj(RUN, c.actor)
             actor = keys.actor_of_traj_key(RUN, m.key)
             assert_same_chunk(c, codec.decode_chunk(m.payload, hidden=HIDDEN, expect_actor=actor))
         # a payload over max_bytes is counted, not copied into the queue
-        a.put(keys.traj(RUN, "big"), b"\x00" * (codec.MAX_BYTES["traj"] + 1))
+        wire.put(a, keys.traj(RUN, "big"), b"\x00" * (codec.MAX_BYTES["traj"] + 1))
         assert wire.wait_until(lambda: rejected, SETTLE_S)
         assert rejected[0][0] == "oversized" and q.qsize() == 0
     finally:
@@ -165,7 +165,7 @@ def test_full_queue_drops_instead_of_blocking(pair) -> None:
         base = q.offered
         n = 200
         for i in range(n):
-            a.put(keys.eval_results(RUN), b"%d" % i)
+            wire.put(a, keys.eval_results(RUN), b"%d" % i)
         # nobody consumes: every sample still reaches the callback, which returns at once and counts the drop
         assert wire.wait_until(lambda: q.offered - base == n, SETTLE_S), q.offered - base
         assert q.qsize() == 2 and q.dropped >= n - 2
@@ -304,8 +304,8 @@ def test_usrpwd_and_learner_only_weights(tmp_path) -> None:
         # (a session's own puts reach its own subscribers without the router, so listen from another session)
         sub = wire.subscribe_to_queue(other, keys.weights(RUN), q)
         put_until_seen(learner, keys.weights(RUN), q, b"probe")
-        actor.put(keys.weights(RUN), b"forged")  # denied at the router
-        learner.put(keys.weights(RUN), b"real")
+        wire.put(actor, keys.weights(RUN), b"forged")  # denied at the router
+        wire.put(learner, keys.weights(RUN), b"real")
         assert q.get(timeout=SETTLE_S).payload == b"real"
         time.sleep(0.2)
         assert q.qsize() == 0
@@ -381,7 +381,7 @@ def test_router_service_relays_and_stops_cleanly() -> None:
         q = BoundedQueue(4)
         wire.subscribe_to_queue(b, keys.ack(RUN, "actor-0"), q)
         put_until_seen(a, keys.ack(RUN, "actor-0"), q, b"probe")
-        a.put(keys.ack(RUN, "actor-0"), codec.encode_ack("actor-0", [1, 2, 3]))
+        wire.put(a, keys.ack(RUN, "actor-0"), codec.encode_ack("actor-0", [1, 2, 3]))
         assert codec.decode_ack(q.get(timeout=SETTLE_S).payload).seqs() == [1, 2, 3]
 
         # a second router on the same port: one line, exit code 2, no traceback

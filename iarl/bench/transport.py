@@ -160,7 +160,7 @@ def _weights_latency(pub_session: zenoh.Session, sub_session: zenoh.Session, n: 
     key = keys.weights(RUN)
     q = wire.BoundedQueue(1)
     sub = wire.subscribe_to_queue(sub_session, key, q)
-    pub = pub_session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+    pub = wire.declare_publisher(pub_session, key)
     lat, enc, dec = [], [], []
     size = 0
     try:
@@ -228,7 +228,7 @@ def run(seconds: float = 5.0) -> dict:
         chunk = make_chunk()
         data = codec.encode_chunk(chunk)
         key = keys.traj(RUN, ACTOR)
-        pub = pub_s.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        pub = wire.declare_publisher(pub_s, key)
         hidden = chunk.state.shape[1]
 
         def decode(b: bytes) -> Chunk:

@@ -82,6 +82,8 @@ class SafetyPilot:
             self._held += 1
             if self._held >= self.ecfg.pilot_min_hold_steps and gap > self.ecfg.pilot_hand_back_clearance:
                 self.in_control = False
+                # the danger seen before handing back is dealt with: do not react to it again
+                self._seen.extend([False] * self._seen.maxlen)
         return self.in_control
 
 

@@ -1,7 +1,8 @@
 """The PyBullet world: arena, obstacles, contact queries, the depth camera and the ultrasonic rays.
 
-One PyBullet client in DIRECT mode per world. The drone is a collision-only sphere (no visual shape, so the
-depth camera never sees its own frame); its pose is set from `drone.py`'s integration before each query.
+One PyBullet client in DIRECT mode per world. The drone is a sphere of its radius for contact queries; its
+pose is set from `drone.py`'s integration before each query. PyBullet draws a visual sphere from the collision
+shape, but the camera sits inside it, so the depth image never shows the drone's own frame.
 """
 
 from __future__ import annotations
@@ -33,10 +34,10 @@ def body_axes(
     f, r = (cy, sy), (sy, -cy)
     up = (sp * cr * f[0] + sr * r[0], sp * cr * f[1] + sr * r[1], cp * cr)
     fwd = (cp * f[0], cp * f[1], -sp)
-    right = (
-        up[1] * fwd[2] - up[2] * fwd[1],
-        up[2] * fwd[0] - up[0] * fwd[2],
-        up[0] * fwd[1] - up[1] * fwd[0],
+    right = (  # fwd x up
+        fwd[1] * up[2] - fwd[2] * up[1],
+        fwd[2] * up[0] - fwd[0] * up[2],
+        fwd[0] * up[1] - fwd[1] * up[0],
     )
     return fwd, right, up
 

@@ -14,6 +14,9 @@ Behaviour of eclipse-zenoh 1.10 this module relies on (checked by experiment, se
   therefore run as clients of one router; peer mode listens on loopback unless told otherwise.
 - Multicast scouting is on by default in zenoh: two runs on one host (or one LAN) would find each other. We turn it
   off; every session names its endpoints.
+- `put` drops by default (CongestionControl.DROP): when the link's queue stays full for 1 ms the sample is gone,
+  silently. A burst of 300 chunks of 156 KB under CPU load lost 242 of them that way, and none with BLOCK. Data
+  that must arrive (chunks, weights, acks) goes through `declare_publisher(..., block=True)` / `put(...)` here.
 - A plain Python callable given as a handler runs on a zenoh-python thread (`pyo3-closure`) fed by zenoh's
   network threads; if it is slow the samples pile up behind it. Our callbacks only `put_nowait` into a
   `BoundedQueue`, so they never block and memory stays bounded; the work happens on the caller's threads.
@@ -307,6 +310,29 @@ def free_tcp_port(host: str = "127.0.0.1") -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, 0))
         return int(s.getsockname()[1])
+
+
+# --- publishing ---------------------------------------------------------------------------------------------------
+
+
+def _cc(block: bool) -> zenoh.CongestionControl:
+    return zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+
+
+def declare_publisher(
+    session: zenoh.Session, key_expr: str, *, block: bool = True, priority: zenoh.Priority | None = None
+) -> zenoh.Publisher:
+    """A reliable publisher. `block=True`: a put waits while the link's queue is full instead of dropping the
+    sample (zenoh closes a link blocked for `transport/link/tx/queue/congestion_control/block/wait_before_close`,
+    5 s by default). `block=False` for data where only the latest matters and loss is fine (progress, eval)."""
+    return session.declare_publisher(
+        key_expr, congestion_control=_cc(block), reliability=zenoh.Reliability.RELIABLE, priority=priority
+    )
+
+
+def put(session: zenoh.Session, key_expr: str, payload: bytes, *, block: bool = True) -> None:
+    """One `put` that, by default, waits rather than drops when the link is congested (see declare_publisher)."""
+    session.put(key_expr, payload, congestion_control=_cc(block))
 
 
 # --- bounded hand-off queues -------------------------------------------------------------------------------------

@@ -143,6 +143,10 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         )
     }
     chunks_in = metrics.counter("iarl_learner_chunks_accepted_total", "chunks accepted", ["actor"])
+    frames_in = metrics.counter("iarl_learner_frames_received_total", "frames in accepted chunks")
+    update_time = metrics.counter(
+        "iarl_learner_update_seconds_total", "seconds spent in updates (the learner's share of time)"
+    )
     duplicates = metrics.counter(
         "iarl_learner_chunks_duplicate_total", "chunks already received (same actor and seq)"
     )
@@ -235,6 +239,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
                         pending.append(chunk)
                         pending_frames += len(chunk)
                         ingested += len(chunk)
+                        frames_in.inc(len(chunk))
                         chunks_in.labels(chunk.actor).inc()
                         g["policy_lag"].set(lag)
                         lag_hist.observe(lag)
@@ -274,6 +279,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             g["version"].set(version)
             g["frames"].set(frames_total)
             g["update_seconds"].set(elapsed)
+            update_time.inc(elapsed)
             for name in (
                 "samples_per_second",
                 "policy_loss",
