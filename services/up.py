@@ -381,7 +381,7 @@ def _watch(endpoint: str, run: str, status: Status):
                 }
             )
 
-    session.declare_subscriber(f"{keys.run_prefix(run)}/status/learner", on_status)
+    session.declare_subscriber(keys.status(run, "learner"), on_status)
     session.declare_subscriber(keys.eval_results(run), on_eval)
     return session
 

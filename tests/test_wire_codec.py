@@ -492,3 +492,72 @@ def test_rejections_count_and_log_once(caplog: pytest.LogCaptureFixture) -> None
     from prometheus_client import REGISTRY
 
     assert REGISTRY.get_sample_value("iarl_rejected_total", {"kind": "traj-test", "reason": "bad_shape"}) == 3
+
+
+def _fuzz_values(rng: np.random.Generator) -> list:
+    return [
+        None,
+        True,
+        -1,
+        2**63,
+        -(2**63),
+        1.5,
+        float("nan"),
+        float("inf"),
+        "",
+        "x" * 200,
+        b"\x00" * int(rng.integers(0, 64)),
+        [],
+        [1, "a", None],
+        {},
+        {b"k": 1},
+        {"dtype": "float32", "shape": [2**31, 2**31], "data": b""},
+        {"dtype": "float32", "shape": [-1], "data": b""},
+        {"dtype": "float32", "shape": "3", "data": b"\x00" * 12},
+        {"dtype": "float32", "shape": [3], "data": "abc"},
+    ]
+
+
+def _mutate(obj, rng: np.random.Generator, values: list):
+    """A copy of `obj` with one random leaf (or container) replaced by a hostile value."""
+    if isinstance(obj, dict) and obj and rng.random() < 0.8:
+        out = dict(obj)
+        k = list(out)[int(rng.integers(len(out)))]
+        if rng.random() < 0.1:
+            del out[k]
+        else:
+            out[k] = _mutate(out[k], rng, values)
+        return out
+    if isinstance(obj, list) and obj and rng.random() < 0.8:
+        out = list(obj)
+        i = int(rng.integers(len(out)))
+        out[i] = _mutate(out[i], rng, values)
+        return out
+    return values[int(rng.integers(len(values)))]
+
+
+def test_fuzzed_messages_raise_only_wire_errors() -> None:
+    """Hostile field values never escape as anything but WireError (the receiver's loop keeps going)."""
+    rng = np.random.default_rng(11)
+    values = _fuzz_values(rng)
+    cases = [
+        (encode_chunk(make_chunk(t=3)), lambda b: decode_chunk(b, hidden=HIDDEN, known_actors={"actor-0"})),
+        (
+            encode_weights(1, tensors()),
+            lambda b: decode_weights(b, {k: v.shape for k, v in tensors().items()}),
+        ),
+        (
+            encode_expert_query(ExpertQuery("a", 1, 0, 0, np.zeros(3), np.zeros(3), np.zeros(3))),
+            decode_expert_query,
+        ),
+        (encode_expert_reply(ExpertReply(1, 0, np.zeros(2, np.float32), 0.5)), decode_expert_reply),
+        (encode_eval(EvalResult(1, 0.0, 0.0, 0.0, 0.0, 0.0, 2, {"r": [1.0, 2.0]})), decode_eval),
+        (encode_ack("a", [1, 2, 5]), decode_ack),
+    ]
+    for data, decode in cases:
+        base = unpack(data)
+        for _ in range(300):
+            try:
+                decode(repack(_mutate(base, rng, values)))
+            except WireError as e:
+                assert e.reason in codec.REASONS

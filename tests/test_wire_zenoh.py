@@ -8,6 +8,7 @@ from __future__ import annotations
 import os
 import queue
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -324,8 +325,6 @@ def test_usrpwd_and_learner_only_weights(tmp_path) -> None:
 
 def test_metrics_port_in_use() -> None:
     port = wire.free_tcp_port()
-    import socket
-
     with socket.socket() as s:
         s.bind(("0.0.0.0", port))
         s.listen()

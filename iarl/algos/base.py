@@ -35,7 +35,9 @@ def tune_malloc() -> bool:
             try:
                 libc = ctypes.CDLL("libc.so.6")
                 m_trim_threshold, m_mmap_max = -1, -4  # <malloc.h>
-                _MALLOC_TUNED = libc.mallopt(m_mmap_max, 0) == 1 and libc.mallopt(m_trim_threshold, 2**31 - 1) == 1
+                _MALLOC_TUNED = (
+                    libc.mallopt(m_mmap_max, 0) == 1 and libc.mallopt(m_trim_threshold, 2**31 - 1) == 1
+                )
             except (OSError, AttributeError):
                 pass
     return _MALLOC_TUNED
@@ -125,7 +127,12 @@ def save_checkpoint(path: str | os.PathLike, algo: Algorithm, extra: dict[str, A
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    payload = {"format": CHECKPOINT_FORMAT, "algo": algo.name, "state": algo.state_dict(), "extra": extra or {}}
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "algo": algo.name,
+        "state": algo.state_dict(),
+        "extra": extra or {},
+    }
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:

@@ -128,7 +128,10 @@ class Batch:
             if i + 1 < n_rows:
                 nxt = rows[i + 1]
                 link[i] = (
-                    nxt.actor == c.actor and nxt.episode == c.episode and nxt.t0 == c.t0 + t and not c.ends_episode
+                    nxt.actor == c.actor
+                    and nxt.episode == c.episode
+                    and nxt.t0 == c.t0 + t
+                    and not c.ends_episode
                 )
         cat = {k: np.concatenate(v) for k, v in flat.items()}
         g = cat["g"].astype(bool)
@@ -193,7 +196,9 @@ class Batch:
         one after each row's next observation, right after its steps). Returns (inputs, step_of_output)
         where step_of_output[m] is the flat step index of output m, or -1 for a next-observation output.
         """
-        n_pos = self.n_pos if with_next else self.n_pos - 1  # no frame or output lives in the last slot otherwise
+        n_pos = (
+            self.n_pos if with_next else self.n_pos - 1
+        )  # no frame or output lives in the last slot otherwise
         n_seq = int(rows.shape[0])
         step = self.slot_step[rows, :n_pos]
         frames = self.slot_frame[rows, :n_pos]
@@ -219,10 +224,14 @@ class Batch:
     # --- moving, selecting, storing -------------------------------------------------------------------
 
     def _tensors(self) -> dict[str, Tensor]:
-        return {f.name: getattr(self, f.name) for f in fields(self) if isinstance(getattr(self, f.name), Tensor)}
+        return {
+            f.name: getattr(self, f.name) for f in fields(self) if isinstance(getattr(self, f.name), Tensor)
+        }
 
     def to(self, device: torch.device | str, non_blocking: bool = False) -> Batch:
-        return replace(self, **{k: v.to(device, non_blocking=non_blocking) for k, v in self._tensors().items()})
+        return replace(
+            self, **{k: v.to(device, non_blocking=non_blocking) for k, v in self._tensors().items()}
+        )
 
     def with_depth_dtype(self, dtype: torch.dtype) -> Batch:
         """e.g. float16 storage for a replay set; the encoder converts per minibatch."""
@@ -282,7 +291,9 @@ class Batch:
     @classmethod
     def from_state_dict(cls, state: dict) -> Batch:
         m = state["meta"]
-        return cls(mode=m["mode"], window=m["window"], ctx=m["ctx"], intervention_penalty=m["b"], **state["tensors"])
+        return cls(
+            mode=m["mode"], window=m["window"], ctx=m["ctx"], intervention_penalty=m["b"], **state["tensors"]
+        )
 
 
 def synthetic_chunks(

@@ -22,8 +22,8 @@ IARL-Reward); V_hat_t is the n-step target of eq. ValueEstimate. Choices the pap
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
-import numpy as np
 import torch
 
 from iarl.algos.base import Algorithm
@@ -44,11 +44,42 @@ def adapt_beta(beta: float, kl: float, d_targ: float) -> float:
     return beta
 
 
+@dataclass
+class IterationData:
+    """What an iteration computes once, before its epochs (flat over the batch's valid steps)."""
+
+    on: torch.Tensor  # bool: flown by pi_theta (g = 0); the surrogate and KL run over these
+    values: torch.Tensor  # V(s_t) before the update
+    adv: torch.Tensor  # GAE advantages, normalised over `on`
+    target: torch.Tensor  # n-step value targets
+    old_mu: torch.Tensor  # pi_theta' mean
+    old_log_std: torch.Tensor  # pi_theta' log sigma
+    adv_raw_mean: float
+
+
+def compute_targets(
+    b: Batch, values: torch.Tensor, boot: torch.Tensor, gamma: float, lam: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """GAE advantages and n-step targets with r_mix over the batch's segments (see iarl.algos.returns).
+
+    values: V(s_t) per flat step; boot: V(next obs) per row, used where a segment stops.
+    """
+    ends = b.segment_ends()
+    next_values = torch.cat([values[1:], values.new_zeros(1)])  # V(s_{t+1}) inside a segment
+    next_values[ends] = boot[b.row[ends]]  # V(next obs) where the segment stops
+    r, v, nv, term, e = (x.cpu().numpy() for x in (b.r_mix, values, next_values, b.terminated, ends))
+    adv = gae(r, v, nv, term, e, gamma=gamma, lam=lam)
+    target = nstep_returns(r, nv, term, e, gamma=gamma)
+    return torch.from_numpy(adv).to(values.device), torch.from_numpy(target).to(values.device)
+
+
 class IARL(Algorithm):
     name = "iarl"
     uses_expert = True  # False: every valid step is on-policy (plain PPO)
 
-    def __init__(self, model_cfg: ModelConfig, algo_cfg: AlgoConfig, alpha: float | None = None, seed: int = 0):
+    def __init__(
+        self, model_cfg: ModelConfig, algo_cfg: AlgoConfig, alpha: float | None = None, seed: int = 0
+    ):
         super().__init__(model_cfg, algo_cfg, seed)
         self.alpha = float(algo_cfg.alpha if alpha is None else alpha)
         self.beta = float(algo_cfg.beta_init)
@@ -93,66 +124,73 @@ class IARL(Algorithm):
 
     # --- the update -----------------------------------------------------------------------------------
 
+    def losses(self, b: Batch, rows: torch.Tensor, t: IterationData) -> dict[str, torch.Tensor]:
+        """eq. IARL-PPO and eq. ValueLoss on one minibatch of rows (means over the minibatch's steps)."""
+        inp, step = b.inputs(rows)
+        on, intervened = t.on[step], ~t.on[step] & b.g[step]
+        n0, n1 = on.sum().clamp(min=1), intervened.sum().clamp(min=1)
+
+        mu, log_std = self.policy(inp)
+        # ratio pi_theta / pi_theta' against the stored behaviour log-prob; masking the log-ratio (not the
+        # product) keeps a g = 1 step's stored logp, which is not of pi_theta, from ever reaching exp()
+        logp = gaussian_logp(b.action[step], mu, log_std)
+        ratio = torch.exp(torch.where(on, logp - b.logp[step], torch.zeros_like(logp)))
+        surrogate = -(t.adv[step] * ratio * on).sum() / n0
+        kl = (gaussian_kl(t.old_mu[step], t.old_log_std, mu, log_std) * on).sum() / n0
+        imitation = ((mu - b.a_ref[step]).pow(2).sum(-1) * intervened).sum() / n1
+        policy_loss = surrogate + self.beta * kl + self.alpha * imitation
+
+        value_loss = (self.value(inp) - t.target[step]).pow(2).mean()  # every valid step
+        return {
+            "policy_loss": policy_loss,
+            "surrogate": surrogate,
+            "kl_mb": kl,
+            "imitation_loss": imitation,
+            "value_loss": value_loss,
+            "ratio_mean": (ratio * on).sum() / n0,
+            "ratio": ratio,
+            "step": step,
+        }
+
+    def prepare(self, b: Batch) -> IterationData:
+        """Steps 1-3 of an iteration: values, pi_theta', advantages and targets (no gradient)."""
+        cfg = self.algo_cfg
+        # steps flown by pi_theta (g = 0) carry the surrogate and the KL; g = 1 steps the imitation term
+        on = ~b.g if self.uses_expert else torch.ones_like(b.g)
+        # 1. values V(s_t), V(s_{T+1}) and pi_theta' = the weights before this update
+        values, old_mu, boot = self.evaluate(b)
+        # 2. GAE advantages and n-step targets over each contiguous segment, with r_mix
+        adv, target = compute_targets(b, values, boot, cfg.gamma, cfg.lam)
+        adv_raw_mean = float(adv.mean()) if b.n_steps else 0.0
+        # 3. normalise advantages over the g = 0 steps
+        if int(on.sum()) > 1:
+            adv = (adv - adv[on].mean()) / (adv[on].std() + 1e-8)
+        old_log_std = self.policy.log_std.detach().clone()
+        return IterationData(on, values, adv, target, old_mu, old_log_std, adv_raw_mean)
+
     def update(self, batch: Batch) -> dict[str, float]:
         cfg = self.algo_cfg
         t_start = time.perf_counter()
         b = batch.to(self.device)
-        # steps flown by pi_theta (g = 0) carry the surrogate and the KL; g = 1 steps the imitation term
-        intervened = b.g if self.uses_expert else torch.zeros_like(b.g)
-        on = ~intervened
-
-        # 1. values V(s_t), V(s_{T+1}) and pi_theta' = the weights before this update
-        values, old_mu, boot = self.evaluate(b)
-        old_log_std = self.policy.log_std.detach().clone()
-
-        # 2. GAE advantages and n-step targets over each contiguous segment, with r_mix
-        ends = b.segment_ends()
-        next_values = torch.cat([values[1:], values.new_zeros(1)])  # V(s_{t+1}) inside a segment
-        next_values[ends] = boot[b.row[ends]]  # V(next obs) where the segment stops
-        np_args = [x.cpu().numpy() for x in (b.r_mix, values, next_values, b.terminated, ends)]
-        adv_np = gae(*np_args, gamma=cfg.gamma, lam=cfg.lam)
-        target_np = nstep_returns(np_args[0], *np_args[2:], gamma=cfg.gamma)
-        adv = torch.from_numpy(adv_np).to(self.device)
-        target = torch.from_numpy(target_np).to(self.device)
-
-        # 3. normalise advantages over the g = 0 steps
-        if int(on.sum()) > 1:
-            adv = (adv - adv[on].mean()) / (adv[on].std() + 1e-8)
+        t = self.prepare(b)
 
         # 4. epochs of minibatches of `minibatch` sequences
-        n_on = on.sum()
-        sums = {k: [] for k in ("policy_loss", "surrogate", "kl_mb", "imitation_loss", "value_loss", "ratio")}
+        keys = ("policy_loss", "surrogate", "kl_mb", "imitation_loss", "value_loss", "ratio_mean")
+        sums: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
         for _ in range(cfg.epochs):
             for rows in rows_in_minibatches(b.n_rows, cfg.minibatch, self.generator):
-                inp, step = b.inputs(rows.to(self.device))
-                on_mb, int_mb = on[step], intervened[step]
-                n0, n1 = on_mb.sum().clamp(min=1), int_mb.sum().clamp(min=1)
-
-                mu, log_std = self.policy(inp)
-                # ratio pi_theta / pi_theta'(behaviour); masking the log-ratio (not the product) keeps a
-                # g = 1 step's stored logp, which is not of pi_theta, from ever reaching exp()
-                logp = gaussian_logp(b.action[step], mu, log_std)
-                ratio = torch.exp(torch.where(on_mb, logp - b.logp[step], torch.zeros_like(logp)))
-                surrogate = -(adv[step] * ratio * on_mb).sum() / n0
-                kl = (gaussian_kl(old_mu[step], old_log_std, mu, log_std) * on_mb).sum() / n0
-                imitation = ((mu - b.a_ref[step]).pow(2).sum(-1) * int_mb).sum() / n1
-                policy_loss = surrogate + self.beta * kl + self.alpha * imitation
-
-                value_loss = (self.value(inp) - target[step]).pow(2).mean()  # every valid step
-
+                out = self.losses(b, rows.to(self.device), t)
                 # the two nets share no parameters: one backward fills both sets of gradients
                 self.opt_pi.zero_grad(set_to_none=True)
                 self.opt_v.zero_grad(set_to_none=True)
-                (policy_loss + value_loss).backward()
+                (out["policy_loss"] + out["value_loss"]).backward()
                 self.opt_pi.step()
                 self.opt_v.step()
-
-                parts = (policy_loss, surrogate, kl, imitation, value_loss, (ratio * on_mb).sum() / n0)
-                for k, v in zip(sums, parts, strict=True):
-                    sums[k].append(v.detach())
+                for k in keys:
+                    sums[k].append(out[k].detach())
 
         # 5. adaptive KL penalty from the mean KL of the whole batch after the epochs
-        d = self.mean_kl(b, old_mu, old_log_std, on)
+        d = self.mean_kl(b, t.old_mu, t.old_log_std, t.on)
         beta_used = self.beta
         self.beta = adapt_beta(self.beta, d, cfg.d_targ)
 
@@ -160,19 +198,19 @@ class IARL(Algorithm):
         self.frames += b.n_steps
         elapsed = time.perf_counter() - t_start
         stats = {k: float(torch.stack(v).mean()) if v else 0.0 for k, v in sums.items()}
-        var_t = float(target.var()) if b.n_steps > 1 else 0.0
+        var_t = float(t.target.var()) if b.n_steps > 1 else 0.0
         stats |= {
             "kl": d,
             "beta": self.beta,
             "beta_used": beta_used,
             "alpha": self.alpha,
             "sigma": self.sigma(),
-            "explained_variance": 1.0 - float((target - values).var()) / var_t if var_t > 0 else 0.0,
-            "adv_raw_mean": float(np.mean(adv_np)) if b.n_steps else 0.0,
-            "target_mean": float(target.mean()),
+            "explained_variance": 1.0 - float((t.target - t.values).var()) / var_t if var_t > 0 else 0.0,
+            "adv_raw_mean": t.adv_raw_mean,
+            "target_mean": float(t.target.mean()),
             "frames": float(b.n_steps),
-            "on_policy_frames": float(n_on),
-            "intervened_frac": float(intervened.float().mean()),
+            "on_policy_frames": float(t.on.sum()),
+            "intervened_frac": float((~t.on).float().mean()),
             "sequences": float(b.n_rows),
             "epochs": float(cfg.epochs),
             "update_s": elapsed,

@@ -121,7 +121,11 @@ class DAgger(Supervised):
         self._evict()
         stats = {"frames": float(batch.n_steps), "new_frames": float(self.new_frames)}
         if self.new_frames < self.algo_cfg.dagger_aggregate_frames:
-            return stats | {"trained": 0.0, "dataset_frames": float(self.dataset_frames), "sigma": self.sigma()}
+            return stats | {
+                "trained": 0.0,
+                "dataset_frames": float(self.dataset_frames),
+                "sigma": self.sigma(),
+            }
         data = Batch.concat(self.parts)
         self.parts = [data]  # one block from now on: the next concat copies each frame once more only
         self.new_frames = 0

@@ -18,15 +18,18 @@ import torch
 from iarl.algos.base import tune_malloc
 from iarl.algos.batch import Batch, rows_in_minibatches, synthetic_chunks
 from iarl.algos.iarl import IARL
-from iarl.config import SEQ_LEN, AlgoConfig, ModelConfig
+from iarl.config import AlgoConfig, ModelConfig
 from iarl.policy.model import ActorCritic, check_seq_mode
+
 
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
 
 
-def _bound(model_cfg: ModelConfig, algo_cfg: AlgoConfig, batch: Batch, epochs: int, seed: int) -> tuple[int, float]:
+def _bound(
+    model_cfg: ModelConfig, algo_cfg: AlgoConfig, batch: Batch, epochs: int, seed: int
+) -> tuple[int, float]:
     """A bare forward + backward + Adam loop over prebuilt minibatches; returns (samples, seconds)."""
     device = torch.device(algo_cfg.device)
     torch.manual_seed(seed)
@@ -34,7 +37,9 @@ def _bound(model_cfg: ModelConfig, algo_cfg: AlgoConfig, batch: Batch, epochs: i
     opt_pi = torch.optim.Adam(model.policy.parameters(), lr=algo_cfg.lr_policy)
     opt_v = torch.optim.Adam(model.value.parameters(), lr=algo_cfg.lr_value)
     gen = torch.Generator().manual_seed(seed)
-    mbs = [batch.inputs(rows.to(device)) for rows in rows_in_minibatches(batch.n_rows, algo_cfg.minibatch, gen)]
+    mbs = [
+        batch.inputs(rows.to(device)) for rows in rows_in_minibatches(batch.n_rows, algo_cfg.minibatch, gen)
+    ]
     a_ref, target = batch.a_ref, batch.r_mix
     _sync(device)
     t0 = time.perf_counter()
@@ -116,4 +121,9 @@ def run(mode: str = "both", seconds_budget: float = 120.0, device: str = "cpu") 
     tune_malloc()
     modes = ("chunk", "window") if mode == "both" else (check_seq_mode(mode),)
     results = {m: run_mode(m, seconds_budget / len(modes), device) for m in modes}
-    return {"device": device, "threads": torch.get_num_threads(), "malloc_tuned": tune_malloc(), "results": results}
+    return {
+        "device": device,
+        "threads": torch.get_num_threads(),
+        "malloc_tuned": tune_malloc(),
+        "results": results,
+    }

@@ -88,7 +88,9 @@ class SeqInputs:
     win_last: Tensor | None = None  # window mode: (M,) position of each window's last real frame
 
 
-def window_index(out_pos: Tensor, first_pos: Tensor, n_seq: int, n_pos: int, window: int) -> tuple[Tensor, Tensor]:
+def window_index(
+    out_pos: Tensor, first_pos: Tensor, n_seq: int, n_pos: int, window: int
+) -> tuple[Tensor, Tensor]:
     """Left-aligned windows ending at each requested slot.
 
     The window for slot p of sequence b starts at max(first_pos[b], p - window + 1) (its episode's first

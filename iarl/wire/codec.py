@@ -423,7 +423,7 @@ def decode_weights(
         raise WireError("bad_value", "tensors must be a non-empty map")
     tensors = {}
     for name, obj in raw.items():
-        if _TENSOR_NAME_RE.fullmatch(name) is None:
+        if not isinstance(name, str) or _TENSOR_NAME_RE.fullmatch(name) is None:
             raise WireError("bad_value", f"tensor name {name[:80]!r} is not valid")
         tensors[name] = decode_array(obj, f"tensor {name}", dtype="float32", finite=True)
     if expected_shapes is not None:
@@ -569,7 +569,7 @@ def decode_eval(data: Any) -> EvalResult:
         raise WireError("bad_value", "per_scene must be a map of name -> list of numbers")
     per_scene = {}
     for key, series in raw.items():
-        if NAME_RE.fullmatch(key) is None:
+        if not isinstance(key, str) or NAME_RE.fullmatch(key) is None:
             raise WireError("bad_value", f"per-scene series name {key[:80]!r} is not valid")
         if not isinstance(series, list) or len(series) != n:
             got = len(series) if isinstance(series, list) else type(series).__name__

@@ -8,6 +8,7 @@ Everything of a run lives under `iarl/<run>/`, so two runs sharing a router neve
     iarl/<run>/expert/<actor>          queryable served by the expert of one actor
     iarl/<run>/eval                    evaluation results, put by the evaluator
     iarl/<run>/ack/<actor>             which chunk sequence numbers the learner took, put by the learner
+    iarl/<run>/status/<role>           small progress messages of a service
     iarl/<run>/alive/<role>/<name>     liveliness tokens: a dead peer is seen, not waited on
 
 Names are validated here, once, because a name with `/`, `*`, `$` or `?` would silently widen a key expression
@@ -68,6 +69,11 @@ def eval_results(run: str) -> str:
 
 def ack(run: str, actor: str) -> str:
     return f"{run_prefix(run)}/ack/{check_name(actor, 'actor name')}"
+
+
+def status(run: str, role: str) -> str:
+    """Small progress messages of one service (e.g. the learner's, shown by `iarl up`)."""
+    return f"{run_prefix(run)}/status/{check_role(role)}"
 
 
 def alive(run: str, role: str, name: str) -> str:

@@ -68,7 +68,7 @@ _HOSTPORT_RE = re.compile(r"(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(\d{1,5})")
 class SessionError(RuntimeError):
     """A session could not be opened. `str(e)` is one line saying what is wrong and what to do.
 
-    kind: "unreachable" | "port_in_use" | "bad_endpoint" | "bad_auth" | "config" | "other"
+    kind: "unreachable" | "port_in_use" | "bad_endpoint" | "bad_auth" | "other"
     """
 
     def __init__(self, kind: str, message: str) -> None:
@@ -470,9 +470,8 @@ def query(
     """
     if timeout_s <= 0:
         raise ValueError("timeout_s must be positive")
-    replies: queue.Queue = queue.Queue(
-        maxsize=64
-    )  # holds only a few replies: the first good one ends the wait
+    # a few replies at most are held: the first good one ends the wait
+    replies: queue.Queue = queue.Queue(maxsize=64)
     token = zenoh.CancellationToken()
 
     def on_reply(reply: zenoh.Reply) -> None:

@@ -210,7 +210,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     from iarl.sim import scenarios as scen
     from iarl.sim.env import NavigationEnv
     from iarl.wire import codec, keys
-    from iarl.wire.session import BoundedQueue, declare_alive, subscribe_to_queue
+    from iarl.wire.session import BoundedQueue, declare_alive, declare_publisher, subscribe_to_queue
 
     keys.check_name(args.actor, "actor")
     start_metrics(args.metrics_port)
@@ -265,7 +265,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         max_bytes=codec.MAX_BYTES["weights"],
         on_reject=m["rejects"].reject,
     )
-    publisher = session.declare_publisher(keys.traj(args.run, args.actor))
+    publisher = declare_publisher(session, keys.traj(args.run, args.actor))  # blocks rather than drops
     expert = (
         RemoteExpert(session, args.run, args.actor, args.expert_timeout, args.expert_wait, stop, m)
         if NEEDS_EXPERT[args.algo]

@@ -85,7 +85,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     from iarl.sim import scenarios as scen
     from iarl.sim.env import NavigationEnv
     from iarl.wire import codec, keys
-    from iarl.wire.session import BoundedQueue, declare_alive, query, subscribe_to_queue
+    from iarl.wire.session import BoundedQueue, declare_alive, declare_publisher, query, subscribe_to_queue
 
     start_metrics(args.metrics_port)
     gauges = {
@@ -121,7 +121,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     sub = subscribe_to_queue(
         session, keys.weights(args.run), q, max_bytes=codec.MAX_BYTES["weights"], on_reject=rejects.reject
     )
-    pub = session.declare_publisher(keys.eval_results(args.run))
+    pub = declare_publisher(session, keys.eval_results(args.run))
     last_version, n_evals = -1, 0
     deadline = time.monotonic() + args.weights_wait
     initial = None

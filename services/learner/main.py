@@ -104,7 +104,13 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     from iarl.algos import Batch, load_checkpoint, make_algorithm, save_checkpoint
     from iarl.config import ModelConfig
     from iarl.wire import codec, keys
-    from iarl.wire.session import BoundedQueue, declare_alive, serve_bytes, subscribe_to_queue
+    from iarl.wire.session import (
+        BoundedQueue,
+        declare_alive,
+        declare_publisher,
+        serve_bytes,
+        subscribe_to_queue,
+    )
 
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         raise ServiceError("--device cuda asked for, but torch sees no CUDA device: use --device cpu")
@@ -160,8 +166,8 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     token = declare_alive(session, args.run, "learner", "learner")
     current = {"bytes": codec.encode_weights(version, algo.export_weights())}
     latest_q = serve_bytes(session, keys.weights_latest(args.run), lambda: current["bytes"])
-    weights_pub = session.declare_publisher(keys.weights(args.run))
-    status_key = f"{keys.run_prefix(args.run)}/status/learner"
+    weights_pub = declare_publisher(session, keys.weights(args.run))
+    status_key = keys.status(args.run, "learner")
     q = BoundedQueue(args.queue, "drop_oldest", on_drop=queue_drops.inc)
     sub = subscribe_to_queue(
         session, keys.traj_all(args.run), q, max_bytes=codec.MAX_BYTES["traj"], on_reject=rejects.reject
