@@ -159,8 +159,12 @@ class SeqNet(nn.Module):
             return out.reshape(bp, -1).index_select(0, inp.out_pos)
         if inp.win_idx is None or inp.win_last is None:
             raise ValueError("window mode needs the window index")
-        out, _ = self.lstm(table[inp.win_idx])  # (M, W, E) from a zero state
-        return out[torch.arange(out.shape[0], device=out.device), inp.win_last]
+        m, w = inp.win_idx.shape
+        # index_select, not table[win_idx]: its backward (index_add) is deterministic on CPU
+        windows = table.index_select(0, inp.win_idx.reshape(-1)).view(m, w, -1)
+        out, _ = self.lstm(windows)  # (M, W, H) from a zero state
+        last = torch.arange(m, device=out.device) * w + inp.win_last
+        return out.reshape(m * w, -1).index_select(0, last)
 
 
 class PolicyNet(SeqNet):

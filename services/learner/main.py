@@ -145,7 +145,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             ("queue_depth", "chunks waiting in the ingest queue"),
             ("policy_lag", "version lag of the last accepted chunk"),
             ("pending_frames", "frames collected toward the next iteration"),
-            ("update_seconds", "seconds the last update took"),
+            ("last_update_seconds", "seconds the last update took"),
         )
     }
     chunks_in = metrics.counter("iarl_learner_chunks_accepted_total", "chunks accepted", ["actor"])
@@ -284,7 +284,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             g["iteration"].set(algo.iterations)
             g["version"].set(version)
             g["frames"].set(frames_total)
-            g["update_seconds"].set(elapsed)
+            g["last_update_seconds"].set(elapsed)
             update_time.inc(elapsed)
             for name in (
                 "samples_per_second",
