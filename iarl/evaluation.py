@@ -70,7 +70,12 @@ def evaluate(
             rng = np.random.default_rng([seed, scene.index])
             if fn is not None:
                 expert.reset(scene.index)
-            rows.append(run_episode(env, runner, fn, rng, scene=scene, deterministic=deterministic))
+            episode = run_episode(
+                env, runner, fn, rng, scene=scene, deterministic=deterministic, should_stop=should_stop
+            )
+            if should_stop is not None and should_stop():
+                return None  # interrupted mid-episode: no partial report
+            rows.append(episode)
     return EvalReport(
         version=version,
         r_nt=float(np.mean([s.reward for s in nt])),

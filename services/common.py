@@ -66,6 +66,16 @@ def add_standard_args(p: argparse.ArgumentParser, metrics_default: int = 0) -> N
     )
 
 
+def check_name(name: str, what: str) -> str:
+    """A run/actor name from the command line: a bad one is the user's error, said in one line."""
+    from iarl.wire import keys
+
+    try:
+        return keys.check_name(name, what)
+    except ValueError as e:
+        raise ServiceError(str(e)) from None
+
+
 def setup_logging(level: str, name: str) -> logging.Logger:
     logging.basicConfig(
         level=getattr(logging, str(level).upper(), logging.INFO),

@@ -11,9 +11,24 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 # main modes (px4_custom_mode.h)
-MAIN_MANUAL, MAIN_ALTCTL, MAIN_POSCTL, MAIN_AUTO, MAIN_ACRO, MAIN_OFFBOARD, MAIN_STABILIZED = 1, 2, 3, 4, 5, 6, 7
+MAIN_MANUAL, MAIN_ALTCTL, MAIN_POSCTL, MAIN_AUTO, MAIN_ACRO, MAIN_OFFBOARD, MAIN_STABILIZED = (
+    1,
+    2,
+    3,
+    4,
+    5,
+    6,
+    7,
+)
 # AUTO sub modes
-SUB_AUTO_READY, SUB_AUTO_TAKEOFF, SUB_AUTO_LOITER, SUB_AUTO_MISSION, SUB_AUTO_RTL, SUB_AUTO_LAND = 1, 2, 3, 4, 5, 6
+SUB_AUTO_READY, SUB_AUTO_TAKEOFF, SUB_AUTO_LOITER, SUB_AUTO_MISSION, SUB_AUTO_RTL, SUB_AUTO_LAND = (
+    1,
+    2,
+    3,
+    4,
+    5,
+    6,
+)
 
 # the modes used here, by the names MAVSDK's telemetry FlightMode gives them
 MODES: dict[str, tuple[int, int]] = {

@@ -1,28 +1,32 @@
-"""PyBullet, imported quietly.
+"""PyBullet, quietly.
 
-PyBullet's C core prints its build time to stdout on import, which would corrupt `--json` output; the file
-descriptor is pointed at /dev/null for the import only.
+PyBullet's C core prints its build time to stdout (on import or on the first `connect`), which would corrupt
+`--json` output; the file descriptor is pointed at /dev/null around those calls only.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
+from collections.abc import Iterator
 
 
-def _import_quietly():
+@contextlib.contextmanager
+def quiet_stdout() -> Iterator[None]:
     sys.stdout.flush()
     saved = os.dup(1)
     devnull = os.open(os.devnull, os.O_WRONLY)
     try:
         os.dup2(devnull, 1)
-        import pybullet
-
-        return pybullet
+        yield
     finally:
         os.dup2(saved, 1)
         os.close(saved)
         os.close(devnull)
 
 
-pb = _import_quietly()
+with quiet_stdout():
+    import pybullet as pb  # noqa: E402
+
+__all__ = ["pb", "quiet_stdout"]

@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 from iarl.config import DEPTH_H, DEPTH_W, SimConfig
-from iarl.sim.bullet import pb
+from iarl.sim.bullet import pb, quiet_stdout
 from iarl.sim.drone import DroneState
 from iarl.sim.scenarios import Obstacles
 
@@ -47,7 +47,8 @@ class World:
 
     def __init__(self, cfg: SimConfig | None = None) -> None:
         self.cfg = cfg or SimConfig()
-        self.client = pb.connect(pb.DIRECT)
+        with quiet_stdout():
+            self.client = pb.connect(pb.DIRECT)
         pb.setGravity(0, 0, 0, physicsClientId=self.client)
         self._obstacle_ids: list[int] = []
         c = self.client

@@ -19,6 +19,7 @@ import zlib
 from services.common import (
     ServiceError,
     add_standard_args,
+    check_name,
     limit_threads,
     open_zenoh,
     run_service,
@@ -212,7 +213,8 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     from iarl.wire import codec, keys
     from iarl.wire.session import BoundedQueue, declare_alive, declare_publisher, subscribe_to_queue
 
-    keys.check_name(args.actor, "actor")
+    check_name(args.actor, "actor")
+    check_name(args.run, "run")
     start_metrics(args.metrics_port)
     label = {"actor": args.actor}
     m = {

@@ -12,7 +12,14 @@ import queue
 import threading
 import time
 
-from services.common import add_standard_args, open_zenoh, run_service, setup_logging, start_metrics
+from services.common import (
+    add_standard_args,
+    check_name,
+    open_zenoh,
+    run_service,
+    setup_logging,
+    start_metrics,
+)
 
 log = logging.getLogger("expert")
 
@@ -49,7 +56,8 @@ def _serve(args: argparse.Namespace, stop: threading.Event) -> int:
     from iarl.wire import codec, keys
     from iarl.wire.session import BoundedQueue, queryable_to_queue
 
-    keys.check_name(args.actor, "actor")
+    check_name(args.actor, "actor")
+    check_name(args.run, "run")
     gate = None
     if args.expert_mode == "gated":
         gate = GateModel(args.gate) if args.gate else GateModel(ensure_default_gate(log=log.info))

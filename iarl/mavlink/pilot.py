@@ -1,0 +1,118 @@
+"""The emulator's safety pilot: takes the vehicle out of OFFBOARD, flies it with the sticks, hands it back.
+
+When to take over: scripted windows (seconds after the vehicle first entered OFFBOARD) or the project's
+simulated pilot rule (`iarl.expert.gate.SafetyPilot`: predicted clearance below a margin, with reaction delay,
+minimum hold and hysteresis). What the sticks do meanwhile: the reference policy's a_ref (planner + MPC of
+`iarl.expert.expert.Expert`) or a fixed deflection, written as PWMs with the vehicle's RC calibration, so an
+actor that reads RC_CHANNELS and normalises them with RCx_MIN/TRIM/MAX recovers a_ref.
+
+How to hand back: "mode" flips the mode switch back to OFFBOARD (the emulator accepts it; a real PX4 refuses
+Offboard without a live setpoint stream), "channel" raises a hand-back switch channel for a second, on which
+the actor itself restarts offboard (what a real PX4 needs; see the actor's --handback-channel).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from iarl.mavlink.vehicle import EmulatedVehicle
+from iarl.sim.drone import DroneState
+
+SWITCH_LOW, SWITCH_HIGH = 1100, 1900
+HANDBACK_PULSE_S = 1.0
+
+
+@dataclass(frozen=True)
+class Window:
+    at: float  # seconds after the first OFFBOARD
+    duration: float
+
+
+def parse_window(text: str) -> Window:
+    """`AT:DURATION` in seconds, e.g. `4:2.5`."""
+    try:
+        at, dur = (float(x) for x in text.split(":"))
+    except ValueError:
+        raise ValueError(
+            f"invalid take-over window {text!r}: write AT:DURATION in seconds, e.g. 4:2.5"
+        ) from None
+    if at < 0 or dur <= 0:
+        raise ValueError(f"invalid take-over window {text!r}: AT >= 0 and DURATION > 0")
+    return Window(at, dur)
+
+
+class EmulatedPilot:
+    def __init__(
+        self,
+        vehicle: EmulatedVehicle,
+        sticks: Callable[[DroneState], tuple[float, float]],
+        *,
+        windows: tuple[Window, ...] = (),
+        rule: Any = None,
+        geometry: Any = None,
+        pilot_mode: str = "ALTCTL",
+        handback: str = "mode",
+        handback_channel: int = 0,
+        on_event: Callable[[dict], None] | None = None,
+    ) -> None:
+        """`rule`: a SafetyPilot deciding from the true state and `geometry` (instead of `windows`)."""
+        if handback not in ("mode", "channel"):
+            raise ValueError("handback must be 'mode' or 'channel'")
+        if handback == "channel" and handback_channel < 1:
+            raise ValueError("a hand-back by channel needs the channel number")
+        self.v, self.sticks, self.windows, self.rule, self.geometry = vehicle, sticks, windows, rule, geometry
+        self.pilot_mode, self.handback, self.handback_channel = pilot_mode, handback, handback_channel
+        self.on_event = on_event or (lambda _e: None)
+        self.in_control = False
+        self._pulse_until: float | None = None
+        if handback_channel:
+            vehicle.set_channel(handback_channel, SWITCH_LOW)
+
+    def wants_control(self, now: float) -> bool:
+        v = self.v
+        if self.rule is not None:
+            return bool(self.rule.decide(v.state, self.geometry))
+        t = now - v.first_offboard
+        return any(w.at <= t < w.at + w.duration for w in self.windows)
+
+    def update(self, now: float) -> None:
+        """Call at the decision rate (10 Hz)."""
+        v = self.v
+        if self._pulse_until is not None and now >= self._pulse_until:
+            v.set_channel(self.handback_channel, SWITCH_LOW)
+            self._pulse_until = None
+        if v.first_offboard is None or not v.armed:
+            return
+        want = self.wants_control(now)
+        if want and not self.in_control and v.mode == "OFFBOARD":
+            self.in_control = True
+            v.set_mode(self.pilot_mode, now, "pilot")
+        if not self.in_control:
+            return
+        if v.mode != self.pilot_mode:  # someone else changed the mode meanwhile: let go, hand nothing back
+            self.in_control = False
+            v.set_sticks(None)
+            return
+        if want:
+            a_ref = tuple(float(x) for x in self.sticks(v.state))
+            v.set_sticks(a_ref)
+            self.on_event(
+                {
+                    "type": "stick",
+                    "t": now,
+                    "a_ref": list(a_ref),
+                    "a_ref_rc": list(v.stick.a_ref(v.rc) or (0.0, 0.0)),
+                }
+            )
+            return
+        # hand back: sticks centred first, then the switch
+        self.in_control = False
+        v.set_sticks(None)
+        if self.handback == "mode":
+            v.set_mode("OFFBOARD", now, "pilot")
+        else:
+            v.set_channel(self.handback_channel, SWITCH_HIGH)
+            self._pulse_until = now + HANDBACK_PULSE_S
+            self.on_event({"type": "handback_switch", "t": now, "channel": self.handback_channel})

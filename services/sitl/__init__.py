@@ -1,0 +1,1 @@
+"""`iarl sitl`: the MAVLink vehicle emulator (see services/sitl/main.py)."""

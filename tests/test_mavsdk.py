@@ -1,0 +1,573 @@
+"""The real-drone path: the MAVSDK actor against `iarl sitl`, the PX4-like MAVLink vehicle emulator.
+
+Unit tests first (RC calibration, frames, the depth message, the spool, the emulator's PX4 rules), then real
+processes on 127.0.0.1: a router, a learner, emulators and MAVSDK actors. One flight serves the end-to-end,
+clamp and spool tests in order; two more flights show the stale-depth hold and the geofence.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import math
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from cluster_util import Proc, free_port, sample_value, try_scrape, wait_for, wait_port
+
+from iarl.mavlink import frames, px4
+from iarl.mavlink.depth import decode_depth, encode_depth
+from iarl.wire.codec import WireError
+from services.actor.spool import Spool
+
+EPS = 1e-6
+CLAMP = 0.1
+
+
+# --- unit tests --------------------------------------------------------------------------------------------------
+
+
+def test_rc_calibration_normalises_each_side_of_trim_and_inverts_for_the_emulated_pilot():
+    ch = px4.RcChannel(min=1100, trim=1510, max=1900, rev=-1.0, dz=10)
+    assert ch.normalise(1510) == 0.0 and ch.normalise(1519) == 0.0  # inside the dead zone
+    assert ch.normalise(1900) == -1.0 and ch.normalise(1100) == 1.0  # reversed
+    assert ch.normalise(2100) == -1.0  # beyond the calibration: clipped
+    for v in np.linspace(-1, 1, 41):
+        assert abs(ch.normalise(ch.pwm(v)) - v) <= 1.0 / 380 + 1e-9  # one microsecond of the shorter side
+    stick = px4.StickMap(roll_channel=1, pitch_channel=2, roll=px4.RcChannel(), pitch=ch)
+    assert stick.a_ref({1: 2000, 2: ch.pwm(0.5)}) == pytest.approx((0.5, 1.0), abs=3e-3)
+    assert stick.a_ref({1: 1500}) is None and stick.a_ref({1: 0, 2: 1500}) is None  # missing / unused
+
+
+def test_px4_custom_modes_round_trip_and_match_do_set_mode():
+    for name in px4.MODES:
+        assert px4.mode_name(px4.custom_mode(name)) == name
+    assert px4.mode_of_set_mode(6, 0) == "OFFBOARD" and px4.mode_of_set_mode(4, 3) == "HOLD"
+    assert px4.mode_name(0) == "UNKNOWN"
+
+
+def test_frames_quaternions_and_the_entry_frame():
+    for r, p, y in ((0.1, -0.05, 1.0), (-0.3, 0.2, -2.5), (0.0, 0.0, 3.0)):
+        assert frames.quaternion_to_euler(frames.euler_to_quaternion(r, p, y)) == pytest.approx(
+            (r, p, y), abs=1e-9
+        )
+    yaw = math.radians(30)
+    f = frames.EntryFrame(3.0, 4.0, -1.0, yaw)
+    n, e = frames.heading_offset_to_ned(2.0, 0.5, yaw)
+    s = f.state(3 + n, 4 + e, -1.2, n, e, 0.1, 0.05, 0.02, yaw + 0.1)
+    # 2 m ahead and 0.5 m right of the entry point is 2 m along the simulation's heading (+y), 0.5 m to +x
+    assert (s.x, s.y, s.z) == pytest.approx((5.5, 1.0, 1.2))
+    assert (s.vx, s.vy, s.vz) == pytest.approx((0.5, 2.0, -0.1))
+    assert s.pitch == pytest.approx(-0.02) and s.roll == pytest.approx(
+        0.05
+    )  # FRD nose-up is the sim's -pitch
+    assert s.yaw == pytest.approx(math.pi / 2 - 0.1)  # turning right (clockwise) lowers the sim's yaw
+
+
+def test_depth_message_round_trips_and_rejects_bad_frames():
+    d = np.random.default_rng(0).uniform(0.1, 10, (30, 45)).astype(np.float32)
+    f = decode_depth(encode_depth(123.5, 7, d))
+    assert f.stamp == 123.5 and f.frame == 7 and np.array_equal(f.depth, d)
+    with pytest.raises(ValueError):
+        encode_depth(0.0, 0, np.full((30, 45), np.nan))
+    import msgpack
+
+    good = msgpack.unpackb(encode_depth(1.0, 1, d), raw=False)
+    for bad, reason in (
+        (b"\x00" * 10, "not_msgpack"),
+        (b"\x00" * 70_000, "oversized"),
+        (msgpack.packb({**good, "schema": "traj"}), "bad_schema"),
+        (msgpack.packb({**good, "v": 2}), "bad_version"),
+        (msgpack.packb({k: v for k, v in good.items() if k != "stamp"}), "missing_field"),
+        (msgpack.packb({**good, "depth": {**good["depth"], "shape": [45, 30]}}), "bad_shape"),
+        (encode_depth(1.0, 1, d).replace(d[0, :1].tobytes(), np.float32(np.nan).tobytes()), "non_finite"),
+    ):
+        with pytest.raises(WireError) as e:
+            decode_depth(bad)
+        assert e.value.reason == reason
+
+
+def test_spool_writes_atomically_resends_with_backoff_deletes_on_ack_and_survives_a_restart(tmp_path):
+    clock = [100.0]
+    sp = Spool(tmp_path, resend_after_s=2.0, max_backoff_s=8.0, clock=lambda: clock[0])
+    for seq in (5, 6, 7):
+        sp.put(seq, 3, b"chunk%d" % seq)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [f"{s:020d}-v3.chunk" for s in (5, 6, 7)]
+    assert sp.take_due(10) == []  # just sent by the caller
+    clock[0] += 2.0
+    assert [s for s, _ in sp.take_due(2)] == [5, 6]  # oldest first, rate-limited
+    assert [s for s, _ in sp.take_due(10)] == [7]
+    clock[0] += 2.0
+    assert sp.take_due(10) == []  # backed off to 4 s
+    clock[0] += 2.0
+    assert [d for _, d in sp.take_due(10)] == [b"chunk5", b"chunk6", b"chunk7"]
+    assert sp.ack_ranges([(4, 5), (7, 9)]) == 2 and len(sp) == 1
+    (tmp_path / ".8.tmp").write_bytes(b"half a chunk")  # a crash mid-write
+    again = Spool(tmp_path, clock=lambda: clock[0])
+    assert [s for s, _ in again.take_due(10)] == [6]  # due at once after a restart
+    assert not (tmp_path / ".8.tmp").exists()
+    small = Spool(tmp_path / "small", max_bytes=10)
+    for seq in range(4):
+        small.put(seq, 1, b"12345")
+    assert sorted(small.entries) == [2, 3] and small.evicted == 2
+    clock[0] += 30.0
+    assert [s for s, _ in again.take_due(10)] == [6]
+    assert again.take_due(10) == []  # backed off
+    again.reset_backoff()  # a learner came up: the backlog is due at once
+    assert [s for s, _ in again.take_due(10)] == [6]
+    again.put(9, 4, b"newer")
+    assert again.retire(4) == [6] and sorted(again.entries) == [9]  # too old for the learner: kept aside
+    assert (tmp_path / "stale" / f"{6:020d}-v3.chunk").read_bytes() == b"chunk6"
+
+
+def _vehicle(events):
+    pytest.importorskip("pymavlink")
+    from pymavlink.dialects.v20 import common as mav
+
+    from iarl.mavlink.vehicle import EmulatedVehicle
+
+    out: list[bytes] = []
+    v = EmulatedVehicle(out.append, on_event=events.append, now=0.0)
+    gcs = mav.MAVLink(None, srcSystem=245, srcComponent=190)
+    return v, gcs, out, mav
+
+
+def _acks(v, out, mav):
+    parser = mav.MAVLink(None)
+    acks = []
+    for data in out:
+        for m in parser.parse_buffer(data) or []:
+            if m.get_type() == "COMMAND_ACK":
+                acks.append((m.command, m.result))
+    out.clear()
+    return acks
+
+
+def test_emulator_refuses_offboard_without_a_setpoint_stream_and_falls_back_to_hold_when_it_stops():
+    events: list[dict] = []
+    v, gcs, out, mav = _vehicle(events)
+    arm = gcs.command_long_encode(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+    offboard = gcs.command_long_encode(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0)
+    v.receive(arm.pack(gcs), 0.1)
+    v.receive(offboard.pack(gcs), 0.2)
+    assert v.armed and v.mode == "POSCTL"
+    assert _acks(v, out, mav) == [(400, 0), (176, mav.MAV_RESULT_TEMPORARILY_REJECTED)]
+    q = frames.euler_to_quaternion(0.05, -0.08, 0.0)
+    sp = gcs.set_attitude_target_encode(0, 1, 1, 7, q, 0, 0, 0, 0.5)
+    v.receive(sp.pack(gcs), 0.3)
+    v.receive(offboard.pack(gcs), 0.4)
+    assert v.mode == "OFFBOARD" and _acks(v, out, mav) == [(176, 0)]
+    setpoint = next(e for e in events if e["type"] == "setpoint")
+    assert (setpoint["roll"], setpoint["pitch"]) == pytest.approx((0.05, -0.08), abs=1e-6)
+    v.tick(1.2)
+    assert v.mode == "OFFBOARD" and v.state.roll > 0.02 and v.state.pitch > 0.02  # FRD nose-down = sim +pitch
+    v.tick(1.5)  # 1.1 s without a setpoint: COM_OF_LOSS_T
+    assert v.mode == "HOLD"
+    assert [e["by"] for e in events if e["type"] == "mode"] == ["command", "failsafe"]
+
+
+# --- processes ------------------------------------------------------------------------------------------------
+
+RUN = "mavtest"
+ITERATION = 100  # learner frames per iteration: a version every ~10 s of one actor's flight
+
+
+class ModProc(Proc):
+    """A `python -m <module> ...` child (Proc starts `python -m iarl.cli`)."""
+
+    def __init__(self, name: str, module: str, argv: list[str], log_dir: Path) -> None:
+        self.name, self.argv = name, argv
+        self.log = log_dir / f"{name}.log"
+        self._f = self.log.open("ab")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", module, *argv],
+            stdout=self._f,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=env,
+            start_new_session=True,
+        )
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def read_record(path: Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    lines = path.read_text().splitlines()
+    return [json.loads(ln) for ln in lines if ln.endswith("}")]  # the last line may be half written
+
+
+class Tap:
+    """The test's own Zenoh client: every chunk and ack of the run, decoded, with arrival times."""
+
+    def __init__(self, endpoint: str) -> None:
+        from iarl.wire import codec, keys
+        from iarl.wire.session import open_session
+
+        self.codec, self.keys = codec, keys
+        self.session = open_session("client", [endpoint], connect_timeout_s=10.0)
+        self.lock = threading.Lock()
+        self.chunks: dict[str, dict[int, object]] = collections.defaultdict(dict)
+        self.first_seen: dict[int, float] = {}
+        self.acks: dict[str, list[tuple[float, int]]] = collections.defaultdict(list)
+        self._subs = [
+            self.session.declare_subscriber(keys.traj_all(RUN), self._on_traj),
+            self.session.declare_subscriber(f"{keys.run_prefix(RUN)}/ack/*", self._on_ack),
+        ]
+
+    def _on_traj(self, sample) -> None:
+        chunk = self.codec.decode_chunk(sample.payload.to_bytes())
+        with self.lock:
+            self.chunks[chunk.actor][chunk.seq] = chunk
+            self.first_seen.setdefault(chunk.seq, time.monotonic())
+
+    def _on_ack(self, sample) -> None:
+        ack = self.codec.decode_ack(sample.payload.to_bytes())
+        now = time.monotonic()
+        with self.lock:
+            self.acks[ack.actor].extend((now, s) for s in ack.seqs())
+
+    def of(self, actor: str) -> list:
+        with self.lock:
+            return [self.chunks[actor][s] for s in sorted(self.chunks[actor])]
+
+    def acked(self, actor: str) -> list[tuple[float, int]]:
+        with self.lock:
+            return list(self.acks[actor])
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self.session.close()
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    pytest.importorskip("mavsdk", minversion="4.1")
+    pytest.importorskip("pymavlink")
+    root = tmp_path_factory.mktemp("mavsdk")
+    logs = root / "logs"
+    logs.mkdir()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    ports = {"learner": free_port()}
+    learner_argv = [
+        "learner", "--algo", "iarl", "--preset", "smoke", "--iteration-frames", str(ITERATION), "--epochs", "1",
+        "--total-frames", "10000000", "--run-dir", str(root / "learner"), "--threads", "1",
+        "--metrics-port", str(ports["learner"]), "--run", RUN, "--connect", endpoint,
+    ]  # fmt: skip
+    procs: dict[str, Proc] = {}
+    tap = None
+    try:
+        procs["router"] = Proc("router", ["router", "--listen", endpoint], logs)
+        wait_port(int(endpoint.rsplit(":", 1)[1]), 20, procs["router"])
+        procs["learner"] = Proc("learner", learner_argv, logs)
+        tap = Tap(endpoint)
+        yield {
+            "root": root,
+            "logs": logs,
+            "endpoint": endpoint,
+            "ports": ports,
+            "procs": procs,
+            "tap": tap,
+            "learner_argv": learner_argv,
+        }
+    finally:
+        if tap is not None:
+            tap.close()
+        for p in reversed(list(procs.values())):
+            p.stop()
+
+
+def start_flight(cluster, name: str, sitl_args: list[str], actor_args: list[str]) -> dict:
+    """An emulator and its MAVSDK actor; the actor's processes are stopped first on teardown."""
+    udp = free_udp_port()
+    common = ["--run", RUN, "--connect", cluster["endpoint"]]
+    record = cluster["root"] / f"{name}.jsonl"
+    spool = cluster["root"] / f"spool-{name}"
+    mport = free_port()
+    procs = cluster["procs"]
+    procs[f"sitl-{name}"] = ModProc(
+        f"sitl-{name}", "services.sitl.main",
+        ["--actor", name, "--target", f"127.0.0.1:{udp}", "--bind", "127.0.0.1:0", "--record", str(record), *sitl_args, *common],
+        cluster["logs"],
+    )  # fmt: skip
+    procs[f"actor-{name}"] = ModProc(
+        f"actor-{name}", "services.actor.mavsdk_backend",
+        ["--actor", name, "--system-address", f"udpin://127.0.0.1:{udp}", "--connect-wait", "90", "--spool-dir", str(spool),
+         "--metrics-port", str(mport), *actor_args, *common],
+        cluster["logs"],
+    )  # fmt: skip
+    return {
+        "name": name,
+        "record": record,
+        "spool": spool,
+        "metrics": mport,
+        "sitl": procs[f"sitl-{name}"],
+        "actor": procs[f"actor-{name}"],
+    }
+
+
+def check_alive(*procs: Proc) -> None:
+    """Fail at once, with its log, when a child has died (rather than at the end of a wait)."""
+    for p in procs:
+        if not p.alive():
+            raise AssertionError(f"{p.name} exited with {p.proc.returncode}:\n{p.text()[-3000:]}")
+
+
+def mode_events(record: list[dict]) -> list[dict]:
+    return [e for e in record if e["type"] == "mode"]
+
+
+def setpoints(record: list[dict]) -> list[dict]:
+    return [e for e in record if e["type"] == "setpoint"]
+
+
+TAKEOVER_AT, TAKEOVER_FOR = 4.0, 3.0
+
+
+@pytest.fixture(scope="module")
+def flight(cluster):
+    """Scene 0, the pilot takes over 4 s after the first OFFBOARD for 3 s flying pi_ref's a_ref."""
+    f = start_flight(
+        cluster, "drone0",
+        ["--scene", "0", "--takeover", f"{TAKEOVER_AT}:{TAKEOVER_FOR}"],
+        ["--arm", "--max-learner-gap", "0"],
+    )  # fmt: skip
+    procs = [f["sitl"], f["actor"], cluster["procs"]["learner"]]
+
+    def handed_back_and_flying():
+        check_alive(f["sitl"], f["actor"])
+        rec = read_record(f["record"])
+        back = [e for e in mode_events(rec) if e["by"] == "pilot" and e["to"] == "OFFBOARD"]
+        return back and any(e["t"] > back[0]["t"] + 2.0 for e in setpoints(rec))
+
+    wait_for(handed_back_and_flying, 150, "the pilot's take-over and hand-back, then 2 s of flight", procs)
+    return f
+
+
+@pytest.mark.slow
+def test_end_to_end_arms_flies_offboard_and_records_the_pilots_takeover_as_g1_with_its_sticks(
+    cluster, flight
+):
+    rec = read_record(flight["record"])
+    modes = mode_events(rec)
+    arm = next(e for e in rec if e["type"] == "arm")
+    entry = next(e for e in modes if e["to"] == "OFFBOARD")
+    assert arm["by"] == "command" and entry["by"] == "command" and arm["t"] <= entry["t"]
+    assert setpoints(rec)[0]["t"] <= entry["t"]  # a setpoint before offboard starts
+    take = next(e for e in modes if e["by"] == "pilot" and e["to"] == "ALTCTL")
+    back = next(e for e in modes if e["by"] == "pilot" and e["to"] == "OFFBOARD")
+    assert take["t"] - entry["t"] == pytest.approx(TAKEOVER_AT, abs=0.3)
+    # the actor stops sending once it sees the pilot's mode, and resumes after the hand-back
+    assert not [e for e in setpoints(rec) if take["t"] + 0.5 < e["t"] < back["t"]]
+    assert [e for e in setpoints(rec) if back["t"] < e["t"] < back["t"] + 1.0]
+    assert not [e for e in modes if e["by"] == "failsafe"]
+
+    tap = cluster["tap"]
+    sticks = np.array([e["a_ref_rc"] for e in rec if e["type"] == "stick"])
+    assert len(sticks) > 10 and np.abs(sticks).max() > 0.05  # pi_ref really moved the sticks
+
+    def recorded_takeover():
+        chunks = tap.of("drone0")
+        g = np.concatenate([c.g for c in chunks]) if chunks else np.zeros(0)
+        return chunks if g.sum() >= 0.6 * TAKEOVER_FOR * 10 and g[-1] == 0 else None
+
+    chunks = wait_for(recorded_takeover, 60, "the take-over's chunks", [flight["actor"]])
+    g = np.concatenate([c.g for c in chunks])
+    a_ref = np.concatenate([c.a_ref for c in chunks])
+    action = np.concatenate([c.action for c in chunks])
+    assert 0.6 * TAKEOVER_FOR * 10 <= g.sum() <= 1.2 * TAKEOVER_FOR * 10 + 3
+    ones = np.flatnonzero(g)
+    assert (np.diff(ones) == 1).all() and g[: ones[0]].sum() == 0  # one contiguous intervention after g = 0
+    # every a_ref under the pilot is a stick position the emulated pilot set (read back through RC_CHANNELS)
+    # (the first step may still read the centred sticks the pilot had when flipping the switch)
+    moved = [a for a in a_ref[ones] if a.any()]
+    assert len(moved) >= len(ones) - 2
+    for a in moved:
+        assert np.abs(sticks - a).max(axis=1).min() < 1e-4
+    assert np.array_equal(action[ones], a_ref[ones])  # a_mix is the pilot's action where g = 1
+    assert not a_ref[g == 0].any()
+    assert all(c.scenario == 1000 and c.state.shape[0] == 4 for c in chunks)
+
+    def accepted():
+        m = try_scrape(cluster["ports"]["learner"])
+        return m is not None and (sample_value(m, "iarl_learner_chunks_accepted", actor="drone0") or 0) > 0
+
+    wait_for(accepted, 30, "the learner to accept drone0's chunks", [cluster["procs"]["learner"]])
+
+
+@pytest.mark.slow
+def test_commanded_tilt_never_exceeds_the_clamp(flight):
+    sp = setpoints(read_record(flight["record"]))
+    tilt = np.array([[abs(e["roll"]), abs(e["pitch"])] for e in sp])
+    assert len(tilt) > 50
+    assert tilt.max() <= CLAMP + EPS
+    assert (tilt >= CLAMP - 1e-4).any()  # the untrained policy's samples do hit the clamp
+
+
+@pytest.mark.slow
+def test_spool_delivers_every_chunk_exactly_once_across_a_learner_outage(cluster, flight):
+    procs, tap = cluster["procs"], cluster["tap"]
+    spool = flight["spool"]
+    files = lambda: sorted(p.name for p in spool.glob("*.chunk"))  # noqa: E731
+    procs["learner"].kill()  # a crash: no goodbye, no last ack
+    down = time.monotonic()
+    wait_for(lambda: len(files()) >= 2, 30, "chunks piling up in the spool", [flight["actor"]])
+    procs["learner"] = Proc("learner", cluster["learner_argv"], cluster["logs"])
+    up = time.monotonic()
+    wait_for(
+        lambda: any(t > up for t, _ in tap.acked("drone0")),
+        60,
+        "acks from the restarted learner",
+        [procs["learner"]],
+    )
+    wait_for(lambda: not files(), 30, "the spool to empty", [flight["actor"]])
+    assert (
+        flight["actor"].stop(timeout=20) == 0
+    )  # it ends offboard, records the last chunk, waits for its ack
+    assert not files(), "the last chunk was not acknowledged before the actor stopped"
+    published = {c.seq for c in tap.of("drone0")}
+    acks = tap.acked("drone0")
+    counts = collections.Counter(s for _, s in acks)
+    assert set(counts) == published  # every chunk recorded reached a learner
+    assert max(counts.values()) == 1  # and was taken exactly once
+    during = {s for s, t in tap.first_seen.items() if down < t < up and s in published}
+    assert during and all(s in counts for s in during)  # recorded during the outage, delivered after it
+
+    def second_learner_took_each_once():
+        m = try_scrape(cluster["ports"]["learner"])
+        second = m and sample_value(m, "iarl_learner_chunks_accepted", actor="drone0")
+        return second == sum(1 for t, _ in tap.acked("drone0") if t > up)
+
+    wait_for(
+        second_learner_took_each_once,
+        5,
+        "the restarted learner's count to match its acks",
+        [procs["learner"]],
+    )
+    log = flight["actor"].text()
+    assert "ending offboard, Hold" in log
+    flight["sitl"].stop()
+
+
+@pytest.fixture(scope="module")
+def safety_flights(cluster):
+    stale = start_flight(
+        cluster,
+        "stale",
+        ["--scene", "empty", "--pilot", "none", "--depth-pause", "3:5"],
+        ["--arm", "--hold-timeout", "1.5"],
+    )
+    fence = start_flight(
+        cluster,
+        "fence",
+        ["--scene", "empty", "--pilot", "none", "--wind", "0.5,0"],
+        ["--arm", "--geofence", "1.0"],
+    )
+    switch = start_flight(
+        cluster, "switch",
+        ["--armed", "--scene", "empty", "--pilot-stick", "0.4,-0.3", "--takeover", "2:2", "--handback", "channel", "--handback-channel", "7"],
+        ["--handback-channel", "7"],
+    )  # fmt: skip
+    yield stale, fence, switch
+    for f in (stale, fence, switch):
+        f["actor"].stop()
+        f["sitl"].stop()
+
+
+@pytest.mark.slow
+def test_stale_depth_makes_the_actor_hold_level_then_command_hold(cluster, safety_flights):
+    stale, _, _ = safety_flights
+    procs = [stale["sitl"], stale["actor"]]
+
+    def held():
+        check_alive(*procs)
+        rec = read_record(stale["record"])
+        return rec if any(e["to"] == "HOLD" for e in mode_events(rec)) else None
+
+    rec = wait_for(held, 150, "the stale-depth Hold", procs)
+    pause = next(e for e in rec if e["type"] == "depth_pause")["t"]
+    hold = next(e for e in mode_events(rec) if e["to"] == "HOLD")
+    assert hold["by"] == "command"  # the actor's, not the vehicle's offboard-loss failsafe
+    assert (
+        pause + 0.5 + 1.5 - 0.3 <= hold["t"] <= pause + 0.5 + 1.5 + 1.0
+    )  # --max-obs-age, then --hold-timeout
+    level = [e for e in setpoints(rec) if pause + 0.8 < e["t"] < hold["t"] - 0.1]
+    assert len(level) >= 5 and all(abs(e["roll"]) < EPS and abs(e["pitch"]) < EPS for e in level)
+    before = [e for e in setpoints(rec) if e["t"] < pause]
+    assert any(abs(e["roll"]) > 0.01 for e in before)  # it was flying the policy until then
+    assert "holding level: depth image" in stale["actor"].text()
+
+
+@pytest.mark.slow
+def test_leaving_the_geofence_ends_offboard(cluster, safety_flights):
+    _, fence, _ = safety_flights
+    procs = [fence["sitl"], fence["actor"]]
+
+    def fenced():
+        check_alive(*procs)
+        rec = read_record(fence["record"])
+        hold = [e for e in mode_events(rec) if e["to"] == "HOLD"]
+        return (rec, hold[0]) if hold and rec[-1]["t"] > hold[0]["t"] + 1.0 else None
+
+    rec, hold = wait_for(fenced, 150, "the geofence Hold", procs)
+    assert hold["by"] == "command" and hold["from"] == "OFFBOARD"
+    # heading north: forward is north, right is east; the wind pushes it east, out of the 1 m box
+    off = [
+        max(abs(e["ned"][0]), abs(e["ned"][1]))
+        for e in rec
+        if e["type"] == "state" and abs(e["t"] - hold["t"]) < 0.6
+    ]
+    assert off and max(off) >= 0.9
+    assert not [e for e in setpoints(rec) if e["t"] > hold["t"] + 0.5]  # offboard ended: no more setpoints
+    assert "geofence" in fence["actor"].text()
+    for f in safety_flights:
+        sp = setpoints(read_record(f["record"]))
+        assert max(max(abs(e["roll"]), abs(e["pitch"])) for e in sp) <= CLAMP + EPS
+
+
+@pytest.mark.slow
+def test_pilot_hands_back_with_the_switch_and_the_actor_never_arms_unasked(cluster, safety_flights):
+    switch = safety_flights[2]
+    procs = [switch["sitl"], switch["actor"]]
+
+    def handed_back():
+        check_alive(*procs)
+        rec = read_record(switch["record"])
+        entries = [e for e in mode_events(rec) if e["to"] == "OFFBOARD" and e["by"] == "command"]
+        return rec if len(entries) >= 2 and rec[-1]["t"] > entries[1]["t"] + 3.0 else None
+
+    rec = wait_for(handed_back, 150, "the hand-back by switch and 3 s of flight after it", procs)
+    assert not [e for e in rec if e["type"] == "arm" or (e["type"] == "command" and e["command"] == 400)]
+    pulse = next(e for e in rec if e["type"] == "handback_switch")
+    entry = [e for e in mode_events(rec) if e["to"] == "OFFBOARD" and e["by"] == "command"][1]
+    assert pulse["t"] < entry["t"] < pulse["t"] + 1.0  # the actor restarted offboard on the switch
+    assert next(e for e in setpoints(rec) if e["t"] > pulse["t"])["t"] <= entry["t"]  # a setpoint first
+
+    def chunks_after_handback():
+        chunks = cluster["tap"].of("switch")
+        g = np.concatenate([c.g for c in chunks]) if chunks else np.zeros(0)
+        return chunks if g.sum() >= 12 and g[-1] == 0 else None
+
+    chunks = wait_for(chunks_after_handback, 30, "switch's chunks", procs)
+    g = np.concatenate([c.g for c in chunks]).astype(bool)
+    a_ref = np.concatenate([c.a_ref for c in chunks])[g]
+    sticks = np.array([e["a_ref_rc"] for e in rec if e["type"] == "stick"])
+    assert np.allclose(sticks, sticks[0]) and sticks[0] == pytest.approx([0.4, -0.3], abs=3e-3)
+    moved = a_ref[a_ref.any(axis=1)]
+    assert len(moved) >= g.sum() - 2 and np.allclose(moved, sticks[0], atol=1e-4)
+    m = try_scrape(switch["metrics"])
+    assert m is not None and sample_value(m, "iarl_actor_interventions", actor="switch") == g.sum()
