@@ -12,6 +12,13 @@ import sys
 from collections.abc import Iterator
 
 
+def _libc_fflush() -> None:
+    with contextlib.suppress(Exception):
+        import ctypes
+
+        ctypes.CDLL(None).fflush(None)
+
+
 @contextlib.contextmanager
 def quiet_stdout() -> Iterator[None]:
     sys.stdout.flush()
@@ -21,6 +28,7 @@ def quiet_stdout() -> Iterator[None]:
         os.dup2(devnull, 1)
         yield
     finally:
+        _libc_fflush()  # C's stdio buffer still holds the text: flush it into /dev/null, not later
         os.dup2(saved, 1)
         os.close(saved)
         os.close(devnull)
