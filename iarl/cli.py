@@ -157,6 +157,10 @@ SERVICES = {
         "services.evaluator.main",
         "Normal Test and Intervention Aided Test of each weights version",
     ),
+    "sitl": (
+        "services.sitl.main",
+        "a PX4-like MAVLink vehicle emulator for the MAVSDK actor, flown by the project's own physics",
+    ),
     "up": ("services.up", "the whole cluster on this machine as local processes over loopback"),
     "eval": ("services.evaluator.offline", "evaluate a checkpoint offline on the test scenes"),
 }

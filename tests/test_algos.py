@@ -267,6 +267,8 @@ def test_variants_masks() -> None:
     assert torch.equal(iarl.prepare(b).on, ~b.g)
     with pytest.raises(ValueError):
         make_algorithm("a3c", SMALL, _cfg())
+    with pytest.raises(ValueError, match="batch is for"):
+        iarl.update(_batch("window"))  # a window-mode batch for a chunk-mode learner
 
 
 def test_sl_lowers_mse_on_a_fixed_target() -> None:
@@ -295,7 +297,9 @@ def test_dagger_aggregates_and_trains_on_schedule() -> None:
     assert weights_digest(algo.export_weights()) == w0
     algo.update(b2)
     s = algo.update(_batch(n=2, seed=3, mixed=False))
-    assert s["trained"] == 1.0 and s["dataset_frames"] == 120.0 and weights_digest(algo.export_weights()) != w0
+    assert (
+        s["trained"] == 1.0 and s["dataset_frames"] == 120.0 and weights_digest(algo.export_weights()) != w0
+    )
     assert algo.parts[0].depth.dtype == torch.float16
     for i in range(3):
         s = algo.update(_batch(n=2, seed=10 + i, mixed=False))

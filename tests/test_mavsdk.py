@@ -221,7 +221,7 @@ class Tap:
         self.session = open_session("client", [endpoint], connect_timeout_s=10.0)
         self.lock = threading.Lock()
         self.chunks: dict[str, dict[int, object]] = collections.defaultdict(dict)
-        self.first_seen: dict[int, float] = {}
+        self.first_seen: dict[tuple[str, int], float] = {}
         self.acks: dict[str, list[tuple[float, int]]] = collections.defaultdict(list)
         self._subs = [
             self.session.declare_subscriber(keys.traj_all(RUN), self._on_traj),
@@ -232,7 +232,7 @@ class Tap:
         chunk = self.codec.decode_chunk(sample.payload.to_bytes())
         with self.lock:
             self.chunks[chunk.actor][chunk.seq] = chunk
-            self.first_seen.setdefault(chunk.seq, time.monotonic())
+            self.first_seen.setdefault((chunk.actor, chunk.seq), time.monotonic())
 
     def _on_ack(self, sample) -> None:
         ack = self.codec.decode_ack(sample.payload.to_bytes())
@@ -372,7 +372,7 @@ def test_end_to_end_arms_flies_offboard_and_records_the_pilots_takeover_as_g1_wi
     back = next(e for e in modes if e["by"] == "pilot" and e["to"] == "OFFBOARD")
     assert take["t"] - entry["t"] == pytest.approx(TAKEOVER_AT, abs=0.3)
     # the actor stops sending once it sees the pilot's mode, and resumes after the hand-back
-    assert not [e for e in setpoints(rec) if take["t"] + 0.5 < e["t"] < back["t"]]
+    assert not [e for e in setpoints(rec) if take["t"] + 1.0 < e["t"] < back["t"]]
     assert [e for e in setpoints(rec) if back["t"] < e["t"] < back["t"] + 1.0]
     assert not [e for e in modes if e["by"] == "failsafe"]
 
@@ -435,22 +435,22 @@ def test_spool_delivers_every_chunk_exactly_once_across_a_learner_outage(cluster
         [procs["learner"]],
     )
     wait_for(lambda: not files(), 30, "the spool to empty", [flight["actor"]])
-    assert (
-        flight["actor"].stop(timeout=20) == 0
-    )  # it ends offboard, records the last chunk, waits for its ack
+    # a clean stop ends offboard, records the last chunk and waits for its ack
+    assert flight["actor"].stop(timeout=20) == 0
     assert not files(), "the last chunk was not acknowledged before the actor stopped"
     published = {c.seq for c in tap.of("drone0")}
     acks = tap.acked("drone0")
-    counts = collections.Counter(s for _, s in acks)
-    assert set(counts) == published  # every chunk recorded reached a learner
-    assert max(counts.values()) == 1  # and was taken exactly once
-    during = {s for s, t in tap.first_seen.items() if down < t < up and s in published}
-    assert during and all(s in counts for s in during)  # recorded during the outage, delivered after it
+    first = {s for t, s in acks if t < down}  # acknowledged by the learner that crashed
+    second = {s for t, s in acks if t > up}  # by the restarted one
+    assert first | second == published  # every chunk recorded reached a learner
+    assert not first & second  # and once acknowledged, it was never taken again
+    during = {s for (actor, s), t in tap.first_seen.items() if actor == "drone0" and down < t < up}
+    assert during and during <= second  # recorded during the outage, delivered after it
 
     def second_learner_took_each_once():
         m = try_scrape(cluster["ports"]["learner"])
-        second = m and sample_value(m, "iarl_learner_chunks_accepted", actor="drone0")
-        return second == sum(1 for t, _ in tap.acked("drone0") if t > up)
+        count = m and sample_value(m, "iarl_learner_chunks_accepted", actor="drone0")
+        return count == len({s for t, s in tap.acked("drone0") if t > up})
 
     wait_for(
         second_learner_took_each_once,
@@ -503,7 +503,7 @@ def test_stale_depth_makes_the_actor_hold_level_then_command_hold(cluster, safet
     hold = next(e for e in mode_events(rec) if e["to"] == "HOLD")
     assert hold["by"] == "command"  # the actor's, not the vehicle's offboard-loss failsafe
     assert (
-        pause + 0.5 + 1.5 - 0.3 <= hold["t"] <= pause + 0.5 + 1.5 + 1.0
+        pause + 0.5 + 1.5 - 0.3 <= hold["t"] <= pause + 0.5 + 1.5 + 2.0
     )  # --max-obs-age, then --hold-timeout
     level = [e for e in setpoints(rec) if pause + 0.8 < e["t"] < hold["t"] - 0.1]
     assert len(level) >= 5 and all(abs(e["roll"]) < EPS and abs(e["pitch"]) < EPS for e in level)

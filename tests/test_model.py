@@ -102,7 +102,9 @@ def test_gaussian_helpers_match_torch_distributions() -> None:
     d0 = torch.distributions.Normal(mu0, ls0.exp())
     d1 = torch.distributions.Normal(mu1, ls1.exp())
     assert torch.allclose(gaussian_logp(x, mu0, ls0), d0.log_prob(x).sum(-1), atol=1e-6)
-    assert torch.allclose(gaussian_kl(mu0, ls0, mu1, ls1), torch.distributions.kl_divergence(d0, d1).sum(-1), atol=1e-6)
+    assert torch.allclose(
+        gaussian_kl(mu0, ls0, mu1, ls1), torch.distributions.kl_divergence(d0, d1).sum(-1), atol=1e-6
+    )
 
 
 @torch.no_grad()
@@ -163,7 +165,9 @@ def test_runner_matches_learner(mode: str) -> None:
         if mode == "chunk":
             want = net.lstm(emb.unsqueeze(0))[0][0]
         else:
-            want = torch.stack([net.lstm(emb[max(0, t - SEQ_LEN + 1) : t + 1].unsqueeze(0))[0][0, -1] for t in range(n)])
+            want = torch.stack(
+                [net.lstm(emb[max(0, t - SEQ_LEN + 1) : t + 1].unsqueeze(0))[0][0, -1] for t in range(n)]
+            )
         torch.testing.assert_close(got, want, atol=ATOL, rtol=0)
     if mode == "chunk":
         # the stored states are the learner's LSTM states at the chunk boundaries, for both nets

@@ -85,6 +85,17 @@ class Algorithm:
 
     # --- shared ---------------------------------------------------------------------------------------
 
+    def check_batch(self, batch: Batch) -> None:
+        """A batch laid out for another seq mode or LSTM size would train silently wrong: refuse it."""
+        if batch.mode != self.algo_cfg.seq_mode or batch.window != self.algo_cfg.seq_len:
+            raise ValueError(
+                f"batch is for {batch.mode}/{batch.window}, algorithm trains {self.algo_cfg.seq_mode}"
+            )
+        if batch.mode == "chunk" and batch.state.shape[2] != self.model_cfg.lstm_hidden:
+            raise ValueError(
+                f"chunk states have hidden size {batch.state.shape[2]}, model {self.model_cfg.lstm_hidden}"
+            )
+
     def export_weights(self) -> dict[str, np.ndarray]:
         return self.model.export_weights()
 

@@ -137,7 +137,7 @@ class IARL(Algorithm):
         ratio = torch.exp(torch.where(on, logp - b.logp[step], torch.zeros_like(logp)))
         surrogate = -(t.adv[step] * ratio * on).sum() / n0
         kl = (gaussian_kl(t.old_mu[step], t.old_log_std, mu, log_std) * on).sum() / n0
-        imitation = ((mu - b.a_ref[step]).pow(2).sum(-1)).sum() / n1
+        imitation = ((mu - b.a_ref[step]).pow(2).sum(-1) * intervened).sum() / n1
         policy_loss = surrogate + self.beta * kl + self.alpha * imitation
 
         value_loss = (self.value(inp) - t.target[step]).pow(2).mean()  # every valid step
@@ -171,6 +171,7 @@ class IARL(Algorithm):
     def update(self, batch: Batch) -> dict[str, float]:
         cfg = self.algo_cfg
         t_start = time.perf_counter()
+        self.check_batch(batch)
         b = batch.to(self.device)
         t = self.prepare(b)
 

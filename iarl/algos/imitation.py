@@ -41,6 +41,7 @@ class Supervised(Algorithm):
 
     def fit(self, data: Batch, epochs: int) -> dict[str, float]:
         t_start = time.perf_counter()
+        self.check_batch(data)
         b = data.to(self.device)
         epoch_losses: list[torch.Tensor] = []
         for _ in range(epochs):
@@ -115,6 +116,7 @@ class DAgger(Supervised):
             break
 
     def update(self, batch: Batch) -> dict[str, float]:
+        self.check_batch(batch)
         self.frames += batch.n_steps
         self.parts.append(batch.to("cpu").with_depth_dtype(torch.float16))
         self.new_frames += batch.n_steps

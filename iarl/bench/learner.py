@@ -32,8 +32,9 @@ def _bound(
 ) -> tuple[int, float]:
     """A bare forward + backward + Adam loop over prebuilt minibatches; returns (samples, seconds)."""
     device = torch.device(algo_cfg.device)
-    torch.manual_seed(seed)
-    model = ActorCritic(model_cfg, algo_cfg.sigma2_init).to(device)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = ActorCritic(model_cfg, algo_cfg.sigma2_init).to(device)
     opt_pi = torch.optim.Adam(model.policy.parameters(), lr=algo_cfg.lr_policy)
     opt_v = torch.optim.Adam(model.value.parameters(), lr=algo_cfg.lr_value)
     gen = torch.Generator().manual_seed(seed)
@@ -74,13 +75,13 @@ def run_mode(
     batch = Batch.from_chunks(synthetic_chunks(sequences, base, model_cfg.lstm_hidden, seed=seed), base)
     dev_batch = batch.to(dev)
 
-    # warm up (oneDNN / cuDNN pick kernels on first use) and time one epoch of the bound
+    # warm up (oneDNN / cuDNN pick kernels on first use), then time one epoch of the bound
     _bound(model_cfg, base, dev_batch, 1, seed)
-    n, secs = _bound(model_cfg, base, dev_batch, 1, seed)
-    epoch_s = secs * batch.n_steps / max(1, n)
-    # the paper's 20 epochs per update where the budget allows two rounds, fewer (>= 2) otherwise;
-    # a round is one bound run and one update, ~ (2 + 3 / (6 x epochs)) x epochs x epoch_s
-    epochs = int(max(2, min(base.epochs, seconds_budget / (2 * 2.1 * epoch_s))))
+    epoch_s = min(_bound(model_cfg, base, dev_batch, 1, seed)[1] for _ in range(2))
+    # A round is one bound run and one update of `epochs` epochs each: ~ 2.1 x epochs x epoch_s (the
+    # update's no-grad passes add ~ 3 / (6 x epochs)). The paper's 20 epochs where three rounds fit the
+    # budget, fewer (>= 4) otherwise; medians need three rounds.
+    epochs = int(max(4, min(base.epochs, seconds_budget / (3 * 2.1 * epoch_s))))
     rounds = int(max(1, min(5, seconds_budget / (2.1 * epochs * epoch_s))))
     cfg = dataclasses.replace(base, epochs=epochs)
     algo = IARL(model_cfg, cfg, seed=seed)
@@ -102,6 +103,7 @@ def run_mode(
         "ratio": statistics.median(ratios),
         "iarl_best_samples_per_s": max(iarl_sps),
         "bound_best_samples_per_s": max(bound_sps),
+        "ratio_best": max(iarl_sps) / max(bound_sps),
         "rounds": float(rounds),
         "epochs": float(epochs),
         "sequences": float(batch.n_rows),
@@ -111,12 +113,12 @@ def run_mode(
     }
 
 
-def run(mode: str = "both", seconds_budget: float = 120.0, device: str = "cpu") -> dict:
+def run(mode: str = "both", seconds_budget: float = 180.0, device: str = "cpu") -> dict:
     """Measure `mode` ("chunk", "window" or "both", splitting the budget). Prints nothing.
 
     Returns {"device", "threads", "malloc_tuned", "results": {mode: {iarl_samples_per_s,
     bound_samples_per_s, ratio (medians over rounds), iarl_best_samples_per_s, bound_best_samples_per_s,
-    rounds, epochs, sequences, frames, minibatch_sequences, update_s}}}.
+    ratio_best, rounds, epochs, sequences, frames, minibatch_sequences, update_s}}}.
     """
     tune_malloc()
     modes = ("chunk", "window") if mode == "both" else (check_seq_mode(mode),)

@@ -306,7 +306,7 @@ class PolicyRunner:
             return np.zeros((0, DEPTH_H, DEPTH_W), np.float32), np.zeros((0, N_FEATURES), np.float32)
         return np.stack(self._ctx_depth), np.stack(self._ctx_feat)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def step(
         self,
         depth: np.ndarray,

@@ -49,7 +49,11 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         help="must match the learner's (default: chunk)",
     )
     p.add_argument(
-        "--backend", choices=("sim",), default="sim", help="drone backend (default: the PyBullet simulation)"
+        "--backend",
+        choices=("sim", "mavsdk"),
+        default="sim",
+        help="drone backend: the PyBullet simulation, or a PX4 drone (or `iarl sitl`) through MAVSDK, whose "
+        "safety pilot is the expert (default: sim)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed for scene choice and exploration noise")
     p.add_argument(
@@ -78,12 +82,19 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     p.add_argument(
         "--max-episodes", type=int, default=0, help="stop after this many episodes (0 = run until stopped)"
     )
+    from services.actor import mavsdk_backend  # its flags only; mavsdk itself is imported when it flies
+
+    mavsdk_backend.build_parser(p)
     add_standard_args(p)
     return p
 
 
 def main(args: argparse.Namespace) -> int:
     setup_logging(args.log_level, f"actor[{args.actor}]")
+    if args.backend == "mavsdk":
+        from services.actor import mavsdk_backend
+
+        return run_service("actor", lambda stop: mavsdk_backend.run_actor(args, stop))
     return run_service("actor", lambda stop: _run(args, stop))
 
 

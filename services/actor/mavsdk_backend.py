@@ -259,6 +259,19 @@ def main(args: argparse.Namespace) -> int:
     return run_service("actor", lambda stop: run_actor(args, stop))
 
 
+def _reason(problem: str) -> str:
+    """A short metric label for a hold's cause."""
+    for word, label in (
+        ("depth", "depth"),
+        ("position", "telemetry"),
+        ("ultrasonic", "ranges"),
+        ("learner", "learner"),
+    ):
+        if word in problem:
+            return label
+    return "other"
+
+
 # --- what MAVSDK tells us ----------------------------------------------------------------------------------------
 
 
@@ -321,7 +334,12 @@ class Vehicle:
     """The MAVSDK side: connection, parameters, telemetry subscriptions and the few commands the actor sends."""
 
     def __init__(self, args: argparse.Namespace) -> None:
-        import mavsdk
+        try:
+            import mavsdk
+        except ImportError:
+            raise ServiceError(
+                "the MAVSDK backend needs the mavsdk package (4.x): pip install -c constraints.txt -e '.[drone]'"
+            ) from None
         from mavsdk import ComponentType, Configuration, ConnectionResult, Mavsdk
         from mavsdk.plugins.action import Action
         from mavsdk.plugins.mavlink_direct import MavlinkDirect
@@ -1036,7 +1054,7 @@ class MavsdkActor:
 
             # FLYING
             if problem is not None:
-                self.m["holds"].labels(actor=a.actor, reason=problem.split(" ")[0]).inc()
+                self.m["holds"].labels(actor=a.actor, reason=_reason(problem)).inc()
                 log.warning("holding level: %s", problem)
                 self._end_episode(f"hold: {problem}")
                 self.state, self.hold_since = "HOLDING", now

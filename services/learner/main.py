@@ -239,6 +239,9 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
                     seqs = seen.setdefault(chunk.actor, set())
                     if chunk.seq in seqs:
                         duplicates.inc()
+                        # ack again: the first ack can be lost (the actor restarted meanwhile), and a spooling
+                        # actor resends until it hears one
+                        to_ack.setdefault(chunk.actor, []).append(chunk.seq)
                     else:
                         seqs.add(chunk.seq)
                         to_ack.setdefault(chunk.actor, []).append(chunk.seq)

@@ -228,6 +228,12 @@ def _stick_source(args: argparse.Namespace, scene, sim):
 
 
 def _run(args: argparse.Namespace, stop: threading.Event) -> int:
+    try:
+        import pymavlink  # noqa: F401
+    except ImportError:
+        raise ServiceError(
+            "iarl sitl needs pymavlink: pip install -c constraints.txt -e '.[drone]'"
+        ) from None
     from iarl.config import SimConfig
     from iarl.expert.gate import SafetyPilot
     from iarl.mavlink import depth as depth_msg
