@@ -107,6 +107,9 @@ class AlgoConfig:
     lam: float = 0.98
     lr_policy: float = 1e-4
     lr_value: float = 1e-3
+    # The paper's minibatch is 32 samples (25-frame windows). Ours are 32 *sequences* (chunks of up to 25
+    # steps): a recurrent step needs its sequence, and whole sequences keep the update fast on 2 cores. The
+    # price is fewer gradient steps per epoch than the paper's (about 25x); see docs/results.md.
     minibatch: int = 32
     epochs: int = 20
     iteration_frames: int = 10_000

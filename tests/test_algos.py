@@ -168,11 +168,30 @@ def _flown_chunks(algo: IARL, mode: str, n: int = 30) -> list[Chunk]:
             logps.append(0.0 if g[i] else lp)
         term = np.zeros(t, np.uint8)
         term[-1] = t0 + t == n
-        chunks.append(
-            Chunk("a", 0, t0 // SEQ_LEN, 0, 0, t0, depth[t0 : t0 + t], feats[t0 : t0 + t], np.stack(acts), a_ref, g,
-                  np.full(t, 0.1, np.float32), term, np.zeros(t, np.uint8), np.asarray(logps, np.float32),
-                  depth[t0 + t], feats[t0 + t], state, cd, cf)
-        )  # fmt: skip
+        chunk = Chunk(
+            actor="a",
+            episode=0,
+            seq=t0 // SEQ_LEN,
+            version=0,
+            scenario=0,
+            t0=t0,
+            depth=depth[t0 : t0 + t],
+            features=feats[t0 : t0 + t],
+            action=np.stack(acts),
+            a_ref=a_ref,
+            g=g,
+            reward=np.full(t, 0.1, np.float32),
+            terminated=term,
+            truncated=np.zeros(t, np.uint8),
+            logp=np.asarray(logps, np.float32),
+            next_depth=depth[t0 + t],
+            next_features=feats[t0 + t],
+            state=state,
+            context_depth=cd,
+            context_features=cf,
+        )
+        chunk.check(hidden=SMALL.lstm_hidden)
+        chunks.append(chunk)
     return chunks
 
 
@@ -316,6 +335,28 @@ def test_dagger_state_roundtrip(tmp_path) -> None:
     c.load_state_dict(load_checkpoint(tmp_path / "d.pt")["state"])
     assert c.dataset_frames == a.dataset_frames == 40 and c.new_frames == a.new_frames
     assert torch.equal(c.parts[0].depth, a.parts[0].depth)
+
+
+@pytest.mark.parametrize("mode", ["chunk", "window"])
+@torch.no_grad()
+def test_batch_select_and_concat_keep_rows_intact(mode: str) -> None:
+    algo = IARL(SMALL, _cfg(mode))
+    b = _batch(mode, n=6)
+    rows = torch.tensor([1, 2, 4])
+    inp, step = b.inputs(rows)
+    want = algo.policy(inp)[0]
+    sel = b.select(rows)
+    assert sel.n_rows == 3 and sel.n_steps == step.shape[0]
+    assert sel.link_next.tolist() == [bool(b.link_next[1]), False, False]  # 2 -> 4 is no longer adjacent
+    inp2, step2 = sel.inputs(torch.arange(3))
+    assert step2.tolist() == list(range(sel.n_steps))
+    torch.testing.assert_close(algo.policy(inp2)[0], want, atol=1e-6, rtol=0)
+    for name in ("action", "a_ref", "g", "r_mix", "logp", "terminated"):
+        assert torch.equal(getattr(sel, name), getattr(b, name)[step])
+    both = Batch.concat([sel, b.with_depth_dtype(torch.float16)])
+    assert both.n_rows == 9 and both.n_steps == sel.n_steps + b.n_steps and not bool(both.link_next[2])
+    inp3, _ = both.inputs(torch.arange(3))
+    torch.testing.assert_close(algo.policy(inp3)[0], want, atol=1e-6, rtol=0)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")

@@ -222,6 +222,25 @@ def test_weights_roundtrip_hash_and_rejects() -> None:
     assert weights_digest(b.export_weights()) == weights_digest(wa)
 
 
+@torch.no_grad()
+def test_window_runner_reembeds_history_on_new_weights() -> None:
+    depth, feats = _frames(12, seed=7)
+    old, new = ActorCritic(ModelConfig()), ActorCritic(ModelConfig())
+    _spread_heads(new, seed=3)
+    runner = PolicyRunner(ModelConfig(), "window", weights=old.export_weights())
+    for i in range(10):
+        runner.step(depth[i], feats[i], deterministic=True)
+    runner.load_weights(new.export_weights())
+    fresh = PolicyRunner(ModelConfig(), "window", weights=new.export_weights())
+    for i in range(10):
+        fresh.step(depth[i], feats[i], deterministic=True)
+    np.testing.assert_allclose(
+        runner.step(depth[10], feats[10], deterministic=True)[2],
+        fresh.step(depth[10], feats[10], deterministic=True)[2],
+        atol=ATOL,
+    )
+
+
 def test_context_and_state_shapes() -> None:
     depth, feats = _frames(30)
     w = PolicyRunner(ModelConfig(), "window")

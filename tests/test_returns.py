@@ -107,7 +107,8 @@ def _episode_chunks(lengths: list[int], end: str) -> list:
 def test_gae_runs_across_a_chunk_boundary(end: str) -> None:
     cfg = AlgoConfig(seq_mode="chunk")
     chunks = _episode_chunks([2, 2], end)
-    b = Batch.from_chunks(list(reversed(chunks)) + [chunks[0]], cfg)  # order and duplicates do not matter
+    dup = dataclasses.replace(chunks[0])  # a re-sent copy
+    b = Batch.from_chunks([chunks[1], dup, chunks[0]], cfg)  # order and duplicates do not matter
     assert b.n_rows == 2 and bool(b.link_next[0]) and b.segment_ends().tolist() == [False, False, False, True]
     values = torch.tensor([0.1, 0.2, 0.3, 0.4])
     boot = torch.tensor([7.0, 5.0])  # V(next obs) per row; only row 1's may be used (and not if terminated)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from iarl.algos.base import Algorithm, load_checkpoint, save_checkpoint
+from iarl.algos.base import Algorithm, load_checkpoint, save_checkpoint, tune_process
 from iarl.algos.batch import Batch
 from iarl.algos.iarl import IARL, adapt_beta
 from iarl.algos.imitation import SL, DAgger
@@ -47,4 +47,5 @@ __all__ = [
     "load_checkpoint",
     "make_algorithm",
     "save_checkpoint",
+    "tune_process",
 ]

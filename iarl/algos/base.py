@@ -43,6 +43,19 @@ def tune_malloc() -> bool:
     return _MALLOC_TUNED
 
 
+def tune_process() -> bool:
+    """Process-wide CPU settings a learner wants; called by every Algorithm (idempotent).
+
+    * `tune_malloc()`, see there.
+    * Flush denormals to zero: as training goes on, gradients through the LSTM shrink into the denormal
+      range and the CPU handles those in microcode; measured here the window-mode epochs ran ~2x slower
+      after 30 epochs without this. Values below 1.2e-38 become 0, which changes nothing that matters.
+    Returns whether the malloc tuning took effect.
+    """
+    torch.set_flush_denormal(True)
+    return tune_malloc()
+
+
 class Algorithm:
     """One learner algorithm: `update(batch)` trains on a batch and returns stats.
 
@@ -55,7 +68,7 @@ class Algorithm:
 
     def __init__(self, model_cfg: ModelConfig, algo_cfg: AlgoConfig, seed: int = 0) -> None:
         check_seq_mode(algo_cfg.seq_mode)
-        tune_malloc()  # a process that trains is a learner: see tune_malloc
+        tune_process()  # a process that trains is a learner: see tune_process
         self.model_cfg, self.algo_cfg = model_cfg, algo_cfg
         self.device = torch.device(algo_cfg.device)
         with torch.random.fork_rng(devices=[]):  # deterministic init without touching the global RNG

@@ -12,7 +12,12 @@ flat: only the valid steps, rows in order, steps in order; `flat_index` maps (ro
 
 Rows are sorted by (actor, episode, t0). Consecutive chunks of one episode (t0 of the next = t0 + T of the
 previous, and the previous did not end the episode) are *linked*: GAE and the value targets run across the
-boundary, and only the last row of a linked run bootstraps from its stored next observation.
+boundary, and only the last row of a linked run bootstraps from its stored next observation. Duplicates
+(same actor and seq) are dropped.
+
+Window mode: a step's window reaches back at most 24 frames and never past the earliest frame the chunk
+carries (its context, or the chunk itself when the context is empty); an actor that attaches the
+min(24, t0) frames before t0, as `PolicyRunner.context()` gives them, gets the paper's windows exactly.
 """
 
 from __future__ import annotations

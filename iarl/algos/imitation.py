@@ -134,10 +134,12 @@ class DAgger(Supervised):
         return self.fit(data, self.algo_cfg.epochs) | stats | {"dataset_frames": float(data.n_steps)}
 
     def extra_state(self) -> dict:
-        data = Batch.concat(self.parts).state_dict() if self.parts else None
-        return {"new_frames": self.new_frames, "max_frames": self.max_frames, "dataset": data}
+        # the aggregate is part of the state: a resumed DAgger must train on the same data (float16, so
+        # ~2.8 kB per frame in chunk mode, twice that in window mode)
+        parts = [p.state_dict() for p in self.parts]
+        return {"new_frames": self.new_frames, "max_frames": self.max_frames, "dataset": parts}
 
     def load_extra_state(self, state: dict) -> None:
         self.new_frames = int(state["new_frames"])
         self.max_frames = int(state["max_frames"])
-        self.parts = [Batch.from_state_dict(state["dataset"])] if state["dataset"] is not None else []
+        self.parts = [Batch.from_state_dict(p) for p in state["dataset"]]

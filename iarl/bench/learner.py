@@ -15,7 +15,7 @@ import time
 
 import torch
 
-from iarl.algos.base import tune_malloc
+from iarl.algos.base import tune_malloc, tune_process
 from iarl.algos.batch import Batch, rows_in_minibatches, synthetic_chunks
 from iarl.algos.iarl import IARL
 from iarl.config import AlgoConfig, ModelConfig
@@ -69,6 +69,7 @@ def run_mode(
     medians over rounds are reported, with the ratio taken within each round.
     """
     check_seq_mode(mode)
+    tune_process()  # as a learner process has it (an Algorithm sets it too)
     model_cfg = ModelConfig()
     base = AlgoConfig(seq_mode=mode, device=device)
     dev = torch.device(device)
@@ -120,7 +121,7 @@ def run(mode: str = "both", seconds_budget: float = 180.0, device: str = "cpu") 
     bound_samples_per_s, ratio (medians over rounds), iarl_best_samples_per_s, bound_best_samples_per_s,
     ratio_best, rounds, epochs, sequences, frames, minibatch_sequences, update_s}}}.
     """
-    tune_malloc()
+    tune_process()
     modes = ("chunk", "window") if mode == "both" else (check_seq_mode(mode),)
     results = {m: run_mode(m, seconds_budget / len(modes), device) for m in modes}
     return {

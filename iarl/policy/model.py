@@ -270,12 +270,22 @@ class PolicyRunner:
         self.window = window
         self.model = ActorCritic(model_cfg).to(self.device).eval()
         self.hidden_size = self.model.cfg.lstm_hidden
+        self.reset()
         if weights is not None:
             self.load_weights(weights)
-        self.reset()
 
     def load_weights(self, weights: dict[str, np.ndarray]) -> None:
+        """New weights; swap them at a chunk boundary so one chunk has one behaviour version.
+
+        Window mode re-embeds the cached frames, so the next windows are exactly the new policy's. Chunk
+        mode keeps the LSTM state (computed by the old weights), as stored-state recurrent PPO does.
+        """
         self.model.load_weights(weights)
+        if self.mode == "window" and self._ctx_depth:
+            with torch.inference_mode():
+                d = torch.from_numpy(np.stack(self._ctx_depth)).to(self.device)
+                f = torch.from_numpy(np.stack(self._ctx_feat)).to(self.device)
+                self._emb_ring = deque(self.model.policy.encoder(d, f).split(1), maxlen=self.window - 1)
 
     def export_weights(self) -> dict[str, np.ndarray]:
         return self.model.export_weights()
