@@ -20,6 +20,15 @@ from iarl.trajectory import Chunk
 SMALL = ModelConfig(conv_channels=(4, 4, 8, 8), lstm_hidden=16, frame_embed=16)
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """These nets are small: one thread is faster than two, and far faster when the host is busy."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def _cfg(mode: str = "chunk", **kw) -> AlgoConfig:
     return AlgoConfig(seq_mode=mode, epochs=1, minibatch=4, **kw)
 

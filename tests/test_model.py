@@ -21,6 +21,15 @@ from iarl.trajectory import Chunk
 ATOL = 1e-5
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """These nets are small: one thread is faster than two, and far faster when the host is busy."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def _frames(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     depth = rng.random((n, DEPTH_H, DEPTH_W), dtype=np.float32)

@@ -18,6 +18,15 @@ G, L = 0.96, 0.98
 GL = G * L  # 0.9408
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """These nets are small: one thread is faster than two, and far faster when the host is busy."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def test_terminated_episode_no_bootstrap() -> None:
     # 3 steps ending in a collision: r = (1, 2, -25), V = (0.5, 1.0, 2.0); V(s_3) must be ignored
     adv, target = segment_returns([1.0, 2.0, -25.0], [0.5, 1.0, 2.0], 99.0, [0, 0, 1], [0, 0, 0], G, L)
