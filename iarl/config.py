@@ -121,6 +121,7 @@ class AlgoConfig:
     seq_len: int = SEQ_LEN
     sl_epochs: int = 50
     dagger_aggregate_frames: int = 50_000
+    dagger_max_frames: int = 500_000  # aggregate cap (float16 frames, about 1.4 GB in chunk mode)
     max_policy_lag: int = 2  # chunks older than this many versions are dropped
     drop_collided_iarl_episodes: bool = True  # the paper dropped the ~5% collided IARL episodes
     device: str = "cpu"
@@ -148,7 +149,9 @@ def preset(name: str) -> RunConfig:
     if name == "paper":
         return base
     if name == "quick":
-        return _with(base, total_frames=60_000, algo=_with(base.algo, iteration_frames=4_000, epochs=4))
+        # 2 cores: iterations of 4,000 frames, and smaller minibatches (8 sequences) so the short run still
+        # takes a few thousand gradient steps
+        return _with(base, total_frames=60_000, algo=_with(base.algo, iteration_frames=4_000, epochs=10, minibatch=8))
     if name == "smoke":
         return _with(base, total_frames=3_000, algo=_with(base.algo, iteration_frames=1_000, epochs=1))
     raise ValueError(f"unknown preset {name!r}: choose smoke, quick or paper")

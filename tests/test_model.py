@@ -149,6 +149,7 @@ def test_window_mode_equals_windows_from_scratch() -> None:
 @pytest.mark.parametrize("mode", ["window", "chunk"])
 @torch.no_grad()
 def test_runner_matches_learner(mode: str) -> None:
+    torch.manual_seed(7)  # the init must not depend on which tests ran before
     model = ActorCritic(ModelConfig())
     _spread_heads(model, seed=2)
     n = 60  # three chunks: 25, 25, 10
