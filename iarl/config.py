@@ -151,7 +151,9 @@ def preset(name: str) -> RunConfig:
     if name == "quick":
         # 2 cores: iterations of 4,000 frames, and smaller minibatches (8 sequences) so the short run still
         # takes a few thousand gradient steps
-        return _with(base, total_frames=60_000, algo=_with(base.algo, iteration_frames=4_000, epochs=10, minibatch=8))
+        return _with(
+            base, total_frames=60_000, algo=_with(base.algo, iteration_frames=4_000, epochs=10, minibatch=8)
+        )
     if name == "smoke":
         return _with(base, total_frames=3_000, algo=_with(base.algo, iteration_frames=1_000, epochs=1))
     raise ValueError(f"unknown preset {name!r}: choose smoke, quick or paper")
