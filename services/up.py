@@ -21,7 +21,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from services.common import ServiceError, run_service
+from services.common import ServiceError, die_with_parent, run_service
 
 FINAL_EVAL_GRACE_S = 180.0
 STOP_GRACE_S = 15.0
@@ -289,6 +289,7 @@ def _up(args: argparse.Namespace, stop: threading.Event) -> int:
                 stdin=subprocess.DEVNULL,
                 env=env,
                 start_new_session=True,
+                preexec_fn=die_with_parent,
             )
         child = Child(name, proc, log, essential)
         children.append(child)

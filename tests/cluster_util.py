@@ -15,6 +15,8 @@ from pathlib import Path
 
 from prometheus_client.parser import text_string_to_metric_families
 
+from iarl.process import die_with_parent
+
 
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -37,6 +39,7 @@ class Proc:
             stdin=subprocess.DEVNULL,
             env=child_env,
             start_new_session=True,
+            preexec_fn=die_with_parent,
         )
 
     @property

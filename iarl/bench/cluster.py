@@ -17,6 +17,8 @@ import time
 import urllib.request
 from pathlib import Path
 
+from iarl.process import die_with_parent
+
 
 def _free_port() -> int:
     with socket.socket() as s:
@@ -54,6 +56,7 @@ def _measure(n_actors: int, seconds: float, iteration_frames: int, epochs: int, 
                 stdin=subprocess.DEVNULL,
                 env=env,
                 start_new_session=True,
+                preexec_fn=die_with_parent,
             )
         )
 
