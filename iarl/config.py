@@ -117,6 +117,7 @@ class AlgoConfig:
     beta_init: float = 1.0
     alpha: float = 2.0  # imitation weight; 0 for iarl-noim
     sigma2_init: float = 1.8
+    normalize_values: bool = True  # critic learns running-normalised targets (iarl.algos.value_norm)
     seq_mode: str = "chunk"  # chunk | window
     seq_len: int = SEQ_LEN
     sl_epochs: int = 50

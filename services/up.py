@@ -103,6 +103,16 @@ def tail(path: Path, lines: int = 8) -> str:
         return "(no log)"
 
 
+def learner_threads(actors: int, cores: int | None = None) -> int:
+    """Torch threads for the learner: the cores the actors and the evaluator leave free, at least 1.
+
+    On 2 cores a 2-thread learner next to busy actors is several times slower than a 1-thread one:
+    its threads meet at every op's barrier, and one of them is always waiting for a core.
+    """
+    cores = cores or os.cpu_count() or 1
+    return max(1, min(8, cores - actors - 1))
+
+
 def service_commands(
     args: argparse.Namespace, run: str, run_dir: Path, endpoint: str
 ) -> list[tuple[str, list[str], bool]]:
@@ -127,6 +137,8 @@ def service_commands(
         args.device,
         "--seed",
         str(args.seed),
+        "--threads",
+        str(learner_threads(args.actors)),
     ]
     for flag, value in (
         ("--total-frames", args.total_frames),

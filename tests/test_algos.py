@@ -13,6 +13,7 @@ import torch
 from iarl.algos import ALGORITHMS, IARL, adapt_beta, load_checkpoint, make_algorithm, save_checkpoint
 from iarl.algos.batch import Batch, synthetic_chunks
 from iarl.algos.imitation import DAgger
+from iarl.algos.value_norm import ValueNormalizer
 from iarl.config import SEQ_LEN, AlgoConfig, ModelConfig
 from iarl.policy.model import PolicyRunner, weights_digest
 from iarl.trajectory import Chunk
@@ -125,13 +126,16 @@ def test_value_loss_uses_every_valid_step() -> None:
         inp, step = b.inputs(torch.arange(b.n_rows))
         v = algo.value(inp)
     assert step.shape[0] == b.n_steps  # every valid step, g = 0 and g = 1
-    assert out["value_loss"].item() == pytest.approx((v - t.target[step]).pow(2).mean().item(), rel=1e-5)
+    # the critic fits the normalised targets
+    want_norm = algo.value_norm.normalize(t.target)
+    assert torch.allclose(t.target_norm, want_norm)
+    assert out["value_loss"].item() == pytest.approx((v - t.target_norm[step]).pow(2).mean().item(), rel=1e-5)
     k = _first(b.g)  # an intervened step still trains the value
-    target = t.target.clone()
+    target = t.target_norm.clone()
     target[k] += 10.0
-    out2 = algo.losses(b, torch.arange(b.n_rows), dataclasses.replace(t, target=target))
+    out2 = algo.losses(b, torch.arange(b.n_rows), dataclasses.replace(t, target_norm=target))
     pos = int((step == k).nonzero()[0, 0])
-    e = (v[pos] - t.target[k]).item()
+    e = (v[pos] - t.target_norm[k]).item()
     want = ((e - 10.0) ** 2 - e**2) / b.n_steps
     assert out2["value_loss"].item() - out["value_loss"].item() == pytest.approx(want, rel=1e-3)
     # the value loss has no path into the policy's parameters
@@ -374,3 +378,27 @@ def test_update_on_cuda(mode: str) -> None:
     algo = make_algorithm("iarl", SMALL, dataclasses.replace(_cfg(mode), device="cuda"))
     stats = algo.update(_batch(mode))
     assert all(math.isfinite(v) for v in stats.values())
+
+
+def test_value_normalizer_tracks_targets_and_preserves_the_critic_output() -> None:
+    torch.manual_seed(0)
+    norm = ValueNormalizer()
+    head = torch.nn.Linear(8, 1)
+    x = torch.randn(50, 8)
+    first = torch.randn(300) * 40.0 + 60.0
+    norm.update(first, head=head)  # the first batch sets the scale and leaves the untrained head alone
+    assert norm.mean == pytest.approx(float(first.mean()), rel=1e-5)
+    seen = [first]
+    for scale, shift in ((10.0, 150.0), (25.0, 90.0)):
+        before = norm.denormalize(head(x)).detach()
+        targets = torch.randn(300) * scale + shift
+        seen.append(targets)
+        norm.update(targets, head=head)
+        after = norm.denormalize(head(x)).detach()
+        assert torch.allclose(before, after, atol=1e-3), "V(s) in return units must not move"
+    everything = torch.cat(seen)
+    assert norm.mean == pytest.approx(float(everything.mean()), rel=1e-5)
+    assert norm.std == pytest.approx(float(everything.std(unbiased=False)), rel=1e-4)
+    restored = ValueNormalizer()
+    restored.load_state_dict(norm.state_dict())
+    assert (restored.mean, restored.std, restored.count) == (norm.mean, norm.std, norm.count)

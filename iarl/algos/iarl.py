@@ -15,6 +15,8 @@ IARL-Reward); V_hat_t is the n-step target of eq. ValueEstimate. Choices the pap
   window built from shared frame embeddings), not 32 steps: a recurrent step needs its sequence.
 * Advantages are normalised (zero mean, unit std) over the g = 0 steps, the only ones the surrogate sees.
 * The means are over the minibatch's g = 0 (resp. g = 1, resp. valid) steps; an empty set gives 0.
+* With AlgoConfig.normalize_values (default) the critic fits (V_hat - m) / s for running statistics m, s
+  of all targets seen, and V = s * V_phi + m; eq. ValueLoss is then in those units (iarl.algos.value_norm).
 * beta is adapted once per iteration from the mean KL over the batch's g = 0 steps, measured after the
   epochs, exactly as the PPO paper's adaptive-KL variant.
 """
@@ -29,6 +31,7 @@ import torch
 from iarl.algos.base import Algorithm
 from iarl.algos.batch import Batch, rows_in_minibatches
 from iarl.algos.returns import gae, nstep_returns
+from iarl.algos.value_norm import ValueNormalizer
 from iarl.config import AlgoConfig, ModelConfig
 from iarl.policy.model import gaussian_kl, gaussian_logp
 
@@ -52,6 +55,7 @@ class IterationData:
     values: torch.Tensor  # V(s_t) before the update
     adv: torch.Tensor  # GAE advantages, normalised over `on`
     target: torch.Tensor  # n-step value targets
+    target_norm: torch.Tensor  # the same, in the critic's normalised units
     old_mu: torch.Tensor  # pi_theta' mean
     old_log_std: torch.Tensor  # pi_theta' log sigma
     adv_raw_mean: float
@@ -85,15 +89,26 @@ class IARL(Algorithm):
         self.beta = float(algo_cfg.beta_init)
         self.opt_pi = torch.optim.Adam(self.policy.parameters(), lr=algo_cfg.lr_policy)
         self.opt_v = torch.optim.Adam(self.value.parameters(), lr=algo_cfg.lr_value)
+        # the critic learns normalised targets (see iarl.algos.value_norm); V in return units is
+        # denormalize(value(s)) everywhere below
+        self.value_norm = ValueNormalizer() if algo_cfg.normalize_values else None
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"policy": self.opt_pi, "value": self.opt_v}
 
     def extra_state(self) -> dict:
-        return {"beta": self.beta, "alpha": self.alpha}
+        norm = self.value_norm.state_dict() if self.value_norm is not None else None
+        return {"beta": self.beta, "alpha": self.alpha, "value_norm": norm}
 
     def load_extra_state(self, state: dict) -> None:
         self.beta, self.alpha = float(state["beta"]), float(state["alpha"])
+        if self.value_norm is not None and state.get("value_norm") is not None:
+            self.value_norm.load_state_dict(state["value_norm"])
+
+    def values_of(self, inp) -> torch.Tensor:
+        """V(s) in return units."""
+        v = self.value(inp)
+        return self.value_norm.denormalize(v) if self.value_norm is not None else v
 
     # --- passes without gradient ----------------------------------------------------------------------
 
@@ -106,7 +121,7 @@ class IARL(Algorithm):
         for rows in torch.arange(b.n_rows, device=b.device).split(EVAL_ROWS):
             inp, step = b.inputs(rows, with_next=True)
             is_step = step >= 0
-            v = self.value(inp)
+            v = self.values_of(inp)
             values[step[is_step]] = v[is_step]
             boot[rows] = v[~is_step]  # exactly one next-observation output per row, in row order
             mu[step[is_step]] = self.policy(inp)[0][is_step]
@@ -140,7 +155,7 @@ class IARL(Algorithm):
         imitation = ((mu - b.a_ref[step]).pow(2).sum(-1) * intervened).sum() / n1
         policy_loss = surrogate + self.beta * kl + self.alpha * imitation
 
-        value_loss = (self.value(inp) - t.target[step]).pow(2).mean()  # every valid step
+        value_loss = (self.value(inp) - t.target_norm[step]).pow(2).mean()  # every valid step
         return {
             "policy_loss": policy_loss,
             "surrogate": surrogate,
@@ -166,7 +181,13 @@ class IARL(Algorithm):
         if int(on.sum()) > 1:
             adv = (adv - adv[on].mean()) / (adv[on].std() + 1e-8)
         old_log_std = self.policy.log_std.detach().clone()
-        return IterationData(on, values, adv, target, old_mu, old_log_std, adv_raw_mean)
+        # 4. fold the targets into the critic's normalisation (keeping V(s) as it is) and scale them
+        if self.value_norm is not None:
+            self.value_norm.update(target, head=self.value.head)
+            target_norm = self.value_norm.normalize(target)
+        else:
+            target_norm = target
+        return IterationData(on, values, adv, target, target_norm, old_mu, old_log_std, adv_raw_mean)
 
     def update(self, batch: Batch) -> dict[str, float]:
         cfg = self.algo_cfg
@@ -175,7 +196,7 @@ class IARL(Algorithm):
         b = batch.to(self.device)
         t = self.prepare(b)
 
-        # 4. epochs of minibatches of `minibatch` sequences
+        # 5. epochs of minibatches of `minibatch` sequences
         keys = ("policy_loss", "surrogate", "kl_mb", "imitation_loss", "value_loss", "ratio_mean")
         sums: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
         for _ in range(cfg.epochs):
@@ -190,7 +211,7 @@ class IARL(Algorithm):
                 for k in keys:
                     sums[k].append(out[k].detach())
 
-        # 5. adaptive KL penalty from the mean KL of the whole batch after the epochs
+        # 6. adaptive KL penalty from the mean KL of the whole batch after the epochs
         d = self.mean_kl(b, t.old_mu, t.old_log_std, t.on)
         beta_used = self.beta
         self.beta = adapt_beta(self.beta, d, cfg.d_targ)
@@ -209,6 +230,7 @@ class IARL(Algorithm):
             "explained_variance": 1.0 - float((t.target - t.values).var()) / var_t if var_t > 0 else 0.0,
             "adv_raw_mean": t.adv_raw_mean,
             "target_mean": float(t.target.mean()),
+            "value_norm_std": self.value_norm.std if self.value_norm is not None else 1.0,
             "frames": float(b.n_steps),
             "on_policy_frames": float(t.on.sum()),
             "intervened_frac": float((~t.on).float().mean()),

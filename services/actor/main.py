@@ -211,6 +211,25 @@ def _fetch_weights(session, run: str, runner, wait_s: float, stop: threading.Eve
     return None
 
 
+def actor_metrics(actor: str) -> dict:
+    """The metrics every actor backend (simulated or MAVSDK) serves, labelled with the actor's name."""
+    from iarl import metrics
+
+    def counter(name: str, doc: str):
+        return metrics.counter(name, doc, ["actor"]).labels(actor=actor)
+
+    return {
+        "frames": counter("iarl_actor_frames_total", "frames flown"),
+        "episodes": counter("iarl_actor_episodes_total", "episodes flown"),
+        "interventions": counter("iarl_actor_interventions_total", "frames where the expert had control"),
+        "chunks": counter("iarl_actor_chunks_published_total", "trajectory chunks published"),
+        "version": metrics.gauge("iarl_actor_weights_version", "weights version in use", ["actor"]).labels(
+            actor=actor
+        ),
+        "rejects": metrics.Rejections("weights", log),
+    }
+
+
 def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     limit_threads(1)
     import numpy as np
@@ -227,37 +246,24 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     check_name(args.actor, "actor")
     check_name(args.run, "run")
     start_metrics(args.metrics_port)
-    label = {"actor": args.actor}
-    m = {
-        "frames": metrics.counter("iarl_actor_frames_total", "frames flown", ["actor"]).labels(**label),
-        "episodes": metrics.counter("iarl_actor_episodes_total", "episodes flown", ["actor"]).labels(**label),
-        "interventions": metrics.counter(
-            "iarl_actor_interventions_total", "frames where the expert had control", ["actor"]
-        ).labels(**label),
+    m = actor_metrics(args.actor) | {
         "collisions": metrics.counter(
             "iarl_actor_collisions_total", "episodes ended by a collision", ["actor"]
-        ).labels(**label),
-        "chunks": metrics.counter(
-            "iarl_actor_chunks_published_total", "trajectory chunks published", ["actor"]
-        ).labels(**label),
+        ).labels(actor=args.actor),
         "dropped_collided": metrics.counter(
             "iarl_actor_chunks_dropped_collided_total",
             "chunks of collided IARL episodes not published",
             ["actor"],
-        ).labels(**label),
+        ).labels(actor=args.actor),
         "fps": metrics.gauge(
             "iarl_actor_frames_per_second", "frames per second over the last episode", ["actor"]
-        ).labels(**label),
-        "version": metrics.gauge("iarl_actor_weights_version", "weights version in use", ["actor"]).labels(
-            **label
-        ),
+        ).labels(actor=args.actor),
         "expert_timeouts": metrics.counter(
             "iarl_actor_expert_timeouts_total", "expert queries unanswered by their deadline", ["actor"]
-        ).labels(**label),
+        ).labels(actor=args.actor),
         "expert_latency": metrics.histogram(
             "iarl_actor_expert_latency_seconds", "expert query round trip", ["actor"]
-        ).labels(**label),
-        "rejects": metrics.Rejections("weights", log),
+        ).labels(actor=args.actor),
         "expert_rejects": metrics.Rejections("expert_reply", log),
     }
     algo_cfg = AlgoConfig(seq_mode=args.seq_mode)

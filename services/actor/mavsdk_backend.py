@@ -495,7 +495,7 @@ class MavsdkActor:
         from iarl.sim.sensors import Sensors
         from iarl.wire import codec, keys
         from iarl.wire.session import BoundedQueue, declare_alive, subscribe_to_queue, watch_alive
-        from services.actor.main import WeightsWatcher, _fetch_weights
+        from services.actor.main import WeightsWatcher, _fetch_weights, actor_metrics
         from services.actor.spool import Spool
 
         args = self.args
@@ -516,15 +516,7 @@ class MavsdkActor:
         def counter(name: str, doc: str, labels: tuple = ()):
             return metrics.counter(name, doc, ["actor", *labels])
 
-        self.m = {
-            "frames": counter("iarl_actor_frames_total", "frames flown").labels(**lab),
-            "episodes": counter("iarl_actor_episodes_total", "episodes flown").labels(**lab),
-            "interventions": counter(
-                "iarl_actor_interventions_total", "frames where the expert had control"
-            ).labels(**lab),
-            "chunks": counter("iarl_actor_chunks_published_total", "trajectory chunks published").labels(
-                **lab
-            ),
+        self.m = actor_metrics(args.actor) | {
             "resent": counter("iarl_actor_chunks_resent_total", "spooled chunks sent again").labels(**lab),
             "acked": counter(
                 "iarl_actor_chunks_acked_total", "spooled chunks acknowledged and deleted"
@@ -539,10 +531,6 @@ class MavsdkActor:
             "obs_age": metrics.gauge(
                 "iarl_actor_depth_age_seconds", "age of the newest depth image", ["actor"]
             ).labels(**lab),
-            "version": metrics.gauge(
-                "iarl_actor_weights_version", "weights version in use", ["actor"]
-            ).labels(**lab),
-            "rejects": metrics.Rejections("weights", log),
             "depth_rejects": metrics.Rejections("depth", log),
             "ack_rejects": metrics.Rejections("ack", log),
         }
