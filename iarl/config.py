@@ -74,6 +74,10 @@ class ExpertConfig:
     grid: int = 300  # 300 x 300 cells (supplement)
     grid_y: tuple[float, float] = (-1.5, 11.5)  # the grid covers the arena plus the start and the goal line
     inflate_margin: float = 0.15  # obstacles are inflated by drone radius + this margin
+    # soft clearance cost of the planner (see iarl.expert.planner): a move costs up to 1 + clearance_weight
+    # times its length at zero gap, falling to 1x at preferred_gap (beyond the pilot's 0.30 m take-over)
+    preferred_gap: float = 0.9
+    clearance_weight: float = 8.0
     # The supplement plans at 0.20 m/s. The start-to-goal line alone is 12 m, which at 0.20 m/s takes the
     # whole 600-step limit, so an expert at that speed could never reach the goal. We plan at 0.30 m/s.
     ref_speed: float = 0.30

@@ -50,6 +50,12 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     p.add_argument("--total-frames", type=int, help="override the preset's frame budget")
     p.add_argument("--iteration-frames", type=int, help="override the preset's frames per iteration")
     p.add_argument("--epochs", type=int, help="override the preset's epochs per iteration")
+    p.add_argument(
+        "--eval-scenes",
+        type=int,
+        default=10,
+        help="test scenes the evaluator flies per version (default: all 10, as the paper averages)",
+    )
     p.add_argument("--run", help="run name (default: <algo>-<preset>-<time>)")
     p.add_argument("--runs-dir", default="runs", help="parent of the run folder (default: runs)")
     p.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1 (default: 7447)")
@@ -196,6 +202,8 @@ def service_commands(
                 "evaluator",
                 "--out",
                 str(run_dir / "eval.jsonl"),
+                "--scenes",
+                str(args.eval_scenes),
                 "--seq-mode",
                 args.seq_mode,
                 "--seed",
@@ -258,6 +266,8 @@ def _up(args: argparse.Namespace, stop: threading.Event) -> int:
 
     if args.actors < 1:
         raise ServiceError("--actors must be at least 1")
+    if not 1 <= args.eval_scenes <= 10:
+        raise ServiceError("--eval-scenes must be 1 to 10 (there are 10 test scenes)")
     if not port_free(args.port):
         raise ServiceError(
             f"port {args.port} on 127.0.0.1 is in use (another router or `iarl up`?): stop it or pass --port N"
@@ -280,10 +290,8 @@ def _up(args: argparse.Namespace, stop: threading.Event) -> int:
     from iarl.sim import scenarios
 
     scenarios.generate()
-    if args.algo in ("iarl", "iarl-noim"):
-        ensure_default_gate(log=lambda m: print(m, file=sys.stderr))
-    else:
-        ensure_default_gate(log=lambda m: print(m, file=sys.stderr))  # the evaluator's IAT needs G too
+    # every algorithm needs G: the evaluator's Intervention Aided Test runs the gated expert
+    ensure_default_gate(log=lambda m: print(m, file=sys.stderr))
 
     endpoint = f"tcp/127.0.0.1:{args.port}"
     children: list[Child] = []

@@ -532,7 +532,7 @@ def deployed(tmp_path_factory):
             capture_output=True, text=True, timeout=240,
         )  # fmt: skip
         assert r.returncode == 0, f"iarl {shlex.join(argv)} failed:\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}"
-    assert (cache / "gate.json").is_file()
+    assert len(list(cache.glob("gate-*.json"))) == 1  # the default gate, keyed by its configs
 
     router_port = free_port()
     volumes = {v: root / "volumes" / v for v in compose["volumes"]}

@@ -95,8 +95,11 @@ def test_dijkstra_marks_cells_cut_off_from_the_goal_unreachable():
     assert np.all(np.isinf(cost_to_go(free, np.zeros_like(free), (1.0, 1.0))))  # no goal at all
 
 
-def reference_dijkstra(free: np.ndarray, goal: np.ndarray, cell: tuple[float, float]) -> np.ndarray:
-    """A textbook heap Dijkstra over free cells, multi-source from the goal cells."""
+def reference_dijkstra(
+    free: np.ndarray, goal: np.ndarray, cell: tuple[float, float], factor: np.ndarray | None = None
+) -> np.ndarray:
+    """A textbook heap Dijkstra over free cells, multi-source from the goal cells; a move costs its length
+    times the mean `factor` of its two cells."""
     nx, ny = free.shape
     dist = np.full((nx, ny), np.inf)
     heap = []
@@ -111,7 +114,8 @@ def reference_dijkstra(free: np.ndarray, goal: np.ndarray, cell: tuple[float, fl
         for di, dj in NEIGHBOURS:
             a, b = i + di, j + dj
             if 0 <= a < nx and 0 <= b < ny and free[a, b]:
-                nd = d + math.hypot(di * cell[0], dj * cell[1])
+                move = 1.0 if factor is None else 0.5 * (factor[i, j] + factor[a, b])
+                nd = d + move * math.hypot(di * cell[0], dj * cell[1])
                 if nd < dist[a, b]:
                     dist[a, b] = nd
                     heapq.heappush(heap, (nd, a, b))
@@ -128,9 +132,15 @@ def test_dijkstra_matches_a_reference_on_random_grids_with_rectangular_cells():
         np.testing.assert_allclose(
             cost_to_go(free, goal, cell), reference_dijkstra(free, goal, cell), atol=1e-9
         )
+        factor = 1.0 + 3.0 * rng.random(free.shape)  # the planner's clearance cost per metre
+        cost = cost_to_go(free, goal, cell, factor)
+        np.testing.assert_allclose(cost, reference_dijkstra(free, goal, cell, factor), atol=1e-9)
+        assert_successors_descend(cost, successors(cost, cell, factor), cell, factor)
 
 
-def assert_successors_descend(cost: np.ndarray, succ: np.ndarray, cell: tuple[float, float]) -> None:
+def assert_successors_descend(
+    cost: np.ndarray, succ: np.ndarray, cell: tuple[float, float], factor: np.ndarray | None = None
+) -> None:
     nx, ny = cost.shape
     flat = np.flatnonzero(np.isfinite(cost.reshape(-1)) & (cost.reshape(-1) > 0))
     i, j = np.divmod(flat, ny)
@@ -138,6 +148,8 @@ def assert_successors_descend(cost: np.ndarray, succ: np.ndarray, cell: tuple[fl
     di, dj = si - i, sj - j
     assert np.all((np.abs(di) <= 1) & (np.abs(dj) <= 1) & ((di != 0) | (dj != 0)))  # a neighbour
     step = np.hypot(di * cell[0], dj * cell[1])
+    if factor is not None:  # a move costs its length times the mean cost per metre of its two ends
+        step = step * 0.5 * (factor[i, j] + factor[si, sj])
     # on a shortest path: the successor's cost plus the move is the cell's cost, so cost strictly falls
     np.testing.assert_allclose(cost[si, sj] + step, cost[i, j], atol=1e-9)
     assert np.all(cost[si, sj] < cost[i, j])
@@ -156,7 +168,7 @@ def test_successors_descend_the_cost_on_the_hand_grid():
 
 def test_successors_descend_on_a_real_plan_and_blocked_cells_escape(scenes):
     plan = plan_for(scenes[90], SIM, ECFG, SCFG)
-    assert_successors_descend(plan.cost, plan.succ, plan.cell)
+    assert_successors_descend(plan.cost, plan.succ, plan.cell, plan.factor)
     blocked = np.flatnonzero(~plan.reachable.reshape(-1))
     assert blocked.size > 0
     assert np.all(plan.reachable.reshape(-1)[plan.succ[blocked]])  # each leads to a reachable cell
@@ -189,6 +201,51 @@ def test_following_the_plan_reaches_the_goal_with_clearance(scenes):
                 break
         assert y >= SIM.goal_y, index
         assert length < 2.0 * (SIM.goal_y - SIM.start[1])  # no wandering
+
+
+def test_soft_clearance_cost_keeps_the_preferred_gap_where_there_is_room():
+    # one 3 m wall across the middle with 3.5 m of open arena either side: the distance-only path grazes
+    # its end; the clearance cost keeps the line at least preferred_gap from it, reachability unchanged
+    wall = obstacles((0, 5.0, 5.0, 0.0, 1.5, 0.05, 0.0, 3.0))
+    spacing = ECFG.ref_speed * SIM.dt
+
+    def min_gap(ecfg: ExpertConfig) -> tuple[float, Plan]:
+        plan = Plan(wall, SIM, ecfg)
+        x, y = SIM.start
+        gap = math.inf
+        for _ in range(3000):
+            ((x, y),) = plan.targets(x, y, 1, spacing)
+            gap = min(gap, float(wall.clearance(x, y)) - SIM.drone_radius)
+            if y >= SIM.goal_y:
+                break
+        assert y >= SIM.goal_y
+        return gap, plan
+
+    distance_only, plain = min_gap(ExpertConfig(clearance_weight=0.0))
+    soft, costed = min_gap(ECFG)
+    assert distance_only < ECFG.pilot_take_over_clearance  # the paper's shortest path: inside the zone
+    assert soft >= 0.85 * ECFG.preferred_gap  # the quadratic tail trades the last few cm against length
+    assert soft > 2 * ECFG.pilot_take_over_clearance
+    assert np.array_equal(plain.reachable, costed.reachable)
+
+
+def test_the_safety_pilot_does_not_take_over_from_the_reference_policy(nav_env, scenes):
+    # the expert's own line must not be what its pilot would intervene on (see iarl.expert.planner)
+    expert = Expert(SIM, ECFG, SCFG, mode="never")
+    steps = taken = 0
+    for scene in scen.split(scenes, SCFG)[1][:4]:
+        nav_env.reset(seed=0, options={"scene": scene})
+        expert.reset(scene.index)
+        pilot = gate.SafetyPilot(SIM, ECFG)
+        while True:
+            priv = nav_env.privileged()
+            taken += pilot.decide(priv.state, nav_env.geometry)
+            steps += 1
+            _, _, terminated, truncated, info = nav_env.step(expert.act(priv).a_ref)
+            if terminated or truncated:
+                break
+        assert info["success"], scene.index
+    assert taken <= 0.01 * steps, f"pilot took over on {taken} of {steps} steps"
 
 
 # --- 6. MPC ----------------------------------------------------------------------------------------------------

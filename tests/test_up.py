@@ -1,6 +1,14 @@
-"""`iarl up`: how it lays out the cluster on the cores it has."""
+"""`iarl up`: how it lays out the cluster on the cores it has, and one short run end to end."""
 
 from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import pytest
+from cluster_util import Proc, free_port
 
 from services.up import build_parser, learner_threads, service_commands
 
@@ -18,3 +26,45 @@ def test_the_learner_gets_its_thread_count(tmp_path) -> None:
     argv = cmds["learner"]
     assert argv[argv.index("--threads") + 1] == str(learner_threads(2))
     assert {"actor0", "actor1", "expert0", "expert1", "evaluator"} <= set(cmds)
+
+
+def _processes_mentioning(marker: str) -> list[int]:
+    """PIDs whose command line contains `marker` (every child of a run carries its run name)."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit() and int(entry.name) != os.getpid():
+            try:
+                cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            except OSError:
+                continue
+            if marker in cmdline:
+                pids.append(int(entry.name))
+    return pids
+
+
+@pytest.mark.slow
+def test_iarl_up_trains_evaluates_checkpoints_and_leaves_no_process(tmp_path) -> None:
+    port = free_port()
+    run = f"up-test-{port}"
+    argv = ["up", "--preset", "smoke", "--actors", "2", "--total-frames", "1000", "--iteration-frames", "500"]
+    argv += ["--eval-scenes", "2", "--port", str(port), "--runs-dir", str(tmp_path), "--run", run, "--quiet"]
+    up = Proc("up", argv, tmp_path)
+    try:
+        rc = up.proc.wait(timeout=420)
+    finally:
+        up.stop()
+    out = up.text()
+    assert rc == 0, out[-3000:]
+    run_dir = tmp_path / run
+    evals = [json.loads(line) for line in (run_dir / "eval.jsonl").read_text().splitlines()]
+    assert len({e["version"] for e in evals}) >= 2, evals
+    assert max(e["version"] for e in evals) >= 2  # two updates of 500 frames each were trained
+    assert all(e["n_scenes"] == 2 for e in evals)
+    assert list((run_dir / "checkpoints").glob("*.pt")), "no checkpoint written"
+    assert json.loads((run_dir / "config.json").read_text())["args"]["run"] == run
+    assert "trained to version" in out
+    # every child (router, learner, actors, experts, evaluator) is gone once `iarl up` returns
+    deadline = time.monotonic() + 10
+    while _processes_mentioning(run) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert _processes_mentioning(run) == []

@@ -264,8 +264,17 @@ class GateModel:
         return np.asarray(self.booster.inplace_predict(features))
 
 
+GATE_VERSION = 2  # bump when collection or fitting changes: a cached gate of another version is not used
+
+
 def default_gate_path() -> Path:
-    return cache_dir() / "gate.json"
+    """The cached default gate, keyed by every config that shapes its data (the pilot, the expert's planner
+    that the imperfect driver half-follows, the drone, the scenes), so a changed config never reuses a
+    gate fitted for another."""
+    import hashlib
+
+    key = repr((SimConfig(), ExpertConfig(), ScenarioConfig(), GATE_VERSION))
+    return cache_dir() / f"gate-{hashlib.sha256(key.encode()).hexdigest()[:16]}.json"
 
 
 def ensure_default_gate(frames: int | None = None, log: Callable[[str], None] = print) -> Path:

@@ -2,6 +2,14 @@
 
 A 300 x 300 grid over the arena, obstacles inflated by the drone's radius plus a margin, 8-neighbour moves
 costing the distance between cell centres, Dijkstra from the goal line for the cost-to-go of every cell.
+
+Deviation: a move also costs more the closer it passes to an obstacle (a costmap inflation layer): up to
+`clearance_weight` times its length at zero gap, falling quadratically to nothing at `preferred_gap`. The
+paper's expert paid distance only, so its shortest paths graze every obstacle they pass; here that is inside
+the safety pilot's take-over zone (predicted gap < 0.30 m), and G then took over from pi_ref itself 38% of
+the time on the test scenes. An expert that intervenes on its own line would make "imitate the expert" and
+"avoid being taken over" pull apart. With the soft cost the line keeps about `preferred_gap` where there is
+room and still threads gaps that are narrower.
 Each cell's successor is its neighbour on the shortest path (lowest neighbour cost plus move length), so
 following successors descends the cost-to-go. Cells inside inflated obstacles (a driver can push the drone
 there) lead to the nearest reachable free cell, so the expert always knows a way out.
@@ -28,10 +36,22 @@ def _span(d: int, n: int) -> tuple[slice, slice]:
     return slice(max(0, -d), n - max(0, d)), slice(max(0, d), n - max(0, -d))
 
 
-def cost_to_go(free: np.ndarray, goal: np.ndarray, cell: tuple[float, float]) -> np.ndarray:
-    """Dijkstra distance (m) from every cell to the nearest goal cell over free cells; inf if unreachable.
+def _move_factor(factor: np.ndarray | None, shape: tuple[int, int], di: int, dj: int) -> np.ndarray | float:
+    """Per-cell multiplier of the move from each cell to its (di, dj) neighbour: the mean of both ends."""
+    if factor is None:
+        return 1.0
+    padded = np.pad(factor, 1, mode="edge")
+    nx, ny = shape
+    return 0.5 * (factor + padded[1 + di : 1 + di + nx, 1 + dj : 1 + dj + ny])
 
-    `free`, `goal`: boolean (nx, ny); `cell`: the cell size (dx, dy) in metres.
+
+def cost_to_go(
+    free: np.ndarray, goal: np.ndarray, cell: tuple[float, float], factor: np.ndarray | None = None
+) -> np.ndarray:
+    """Dijkstra cost from every cell to the nearest goal cell over free cells; inf if unreachable.
+
+    `free`, `goal`: boolean (nx, ny); `cell`: the cell size (dx, dy) in metres; `factor`: optional (nx, ny)
+    cost per metre (>= 1) of each cell, a move costing its length times the mean of its two ends' factors.
     """
     nx, ny = free.shape
     idx = np.arange(nx * ny).reshape(nx, ny)
@@ -43,7 +63,8 @@ def cost_to_go(free: np.ndarray, goal: np.ndarray, cell: tuple[float, float]) ->
         src = idx[src_i, src_j][both]
         rows.append(src)
         cols.append(src + di * ny + dj)
-        weights.append(np.full(src.shape, math.hypot(di * cell[0], dj * cell[1])))
+        move = np.broadcast_to(_move_factor(factor, free.shape, di, dj), free.shape)[src_i, src_j][both]
+        weights.append(move * math.hypot(di * cell[0], dj * cell[1]))
     graph = coo_matrix(
         (np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))), shape=(nx * ny, nx * ny)
     ).tocsr()
@@ -54,17 +75,19 @@ def cost_to_go(free: np.ndarray, goal: np.ndarray, cell: tuple[float, float]) ->
     return dist.reshape(nx, ny)
 
 
-def successors(cost: np.ndarray, cell: tuple[float, float]) -> np.ndarray:
-    """Flat index of each cell's shortest-path successor; goal cells and dead ends point to themselves."""
+def successors(cost: np.ndarray, cell: tuple[float, float], factor: np.ndarray | None = None) -> np.ndarray:
+    """Flat index of each cell's shortest-path successor; goal cells and dead ends point to themselves.
+
+    `factor` must be the one `cost` was computed with, so the successor is the neighbour on the path."""
     nx, ny = cost.shape
     padded = np.pad(cost, 1, constant_values=np.inf)
     best = np.full_like(cost, np.inf)
     base = np.arange(nx * ny).reshape(nx, ny)
     succ = base.copy()
     for di, dj in NEIGHBOURS:
-        neighbour = padded[1 + di : 1 + di + nx, 1 + dj : 1 + dj + ny] + math.hypot(
-            di * cell[0], dj * cell[1]
-        )
+        neighbour = padded[1 + di : 1 + di + nx, 1 + dj : 1 + dj + ny] + _move_factor(
+            factor, cost.shape, di, dj
+        ) * math.hypot(di * cell[0], dj * cell[1])
         better = neighbour < best - 1e-12
         best = np.where(better, neighbour, best)
         succ = np.where(better, base + di * ny + dj, succ)
@@ -80,10 +103,15 @@ class Plan:
         self.sim, self.ecfg = sim, ecfg
         self.xs, self.ys = scen.grid_axes(sim, ecfg)
         self.cell = (float(self.xs[1] - self.xs[0]), float(self.ys[1] - self.ys[0]))
-        occ = scen.occupancy(geom, sim, ecfg)
+        gx, gy = np.meshgrid(self.xs, self.ys, indexing="ij")
+        centre_clearance = geom.clearance(gx, gy)
+        occ = centre_clearance < sim.drone_radius + ecfg.inflate_margin  # exactly scen.occupancy
+        gap = centre_clearance - sim.drone_radius  # frame-to-obstacle gap at each cell centre
+        closeness = np.clip(1.0 - gap / ecfg.preferred_gap, 0.0, 1.0) if ecfg.preferred_gap > 0 else 0.0 * gap
+        self.factor = 1.0 + ecfg.clearance_weight * closeness**2  # cost per metre of each cell
         goal = np.broadcast_to(self.ys >= sim.goal_y, occ.shape)
-        self.cost = cost_to_go(~occ, goal, self.cell)
-        self.succ = successors(self.cost, self.cell)
+        self.cost = cost_to_go(~occ, goal, self.cell, self.factor)
+        self.succ = successors(self.cost, self.cell, self.factor)
         reachable = np.isfinite(self.cost)
         # blocked or unreachable cells: go to the nearest reachable cell
         _, (ei, ej) = ndimage.distance_transform_edt(~reachable, sampling=self.cell, return_indices=True)
