@@ -120,6 +120,9 @@ class AlgoConfig:
     d_targ: float = 0.003
     beta_init: float = 1.0
     alpha: float = 2.0  # imitation weight; 0 for iarl-noim
+    loss_mean: str = (
+        "all_steps"  # all_steps | per_term: what divides each sum of eq. IARL-PPO (iarl.algos.iarl)
+    )
     sigma2_init: float = 1.8
     normalize_values: bool = True  # critic learns running-normalised targets (iarl.algos.value_norm)
     seq_mode: str = "chunk"  # chunk | window

@@ -93,8 +93,9 @@ def test_surrogate_gradient_ignores_intervened_steps(mode: str) -> None:
     assert not _same(kl_ref, _policy_grads(algo, b, dataclasses.replace(t, old_mu=old_mu), "kl_mb"))
 
 
-def test_imitation_gradient_comes_from_intervened_steps_only() -> None:
-    algo = IARL(SMALL, _cfg())
+@pytest.mark.parametrize("loss_mean", ["all_steps", "per_term"])
+def test_imitation_gradient_comes_from_intervened_steps_only(loss_mean: str) -> None:
+    algo = IARL(SMALL, dataclasses.replace(_cfg(), loss_mean=loss_mean))
     b = _batch()
     t = algo.prepare(b)
     ref = _policy_grads(algo, b, t, "imitation_loss")
@@ -112,9 +113,15 @@ def test_imitation_gradient_comes_from_intervened_steps_only() -> None:
         g = b.g[step]
         want = (mu - b.a_ref[step])[g].pow(2).sum(-1).mean()
     assert out["imitation_loss"].item() == pytest.approx(want.item(), rel=1e-5)
-    assert out["policy_loss"].item() == pytest.approx(
-        (out["surrogate"] + algo.beta * out["kl_mb"] + algo.alpha * out["imitation_loss"]).item(), rel=1e-5
-    )
+    # the three terms of eq. IARL-PPO: one shared normaliser (all valid steps), or each term's own steps
+    n1 = float(g.sum())
+    n0, n = float(step.shape[0]) - n1, float(step.shape[0])
+    on_terms = out["surrogate"] + algo.beta * out["kl_mb"]
+    if loss_mean == "all_steps":
+        want_loss = (n0 * on_terms + algo.alpha * n1 * out["imitation_loss"]) / n
+    else:
+        want_loss = on_terms + algo.alpha * out["imitation_loss"]
+    assert out["policy_loss"].item() == pytest.approx(want_loss.item(), rel=1e-5)
 
 
 def test_value_loss_uses_every_valid_step() -> None:

@@ -14,7 +14,12 @@ IARL-Reward); V_hat_t is the n-step target of eq. ValueEstimate. Choices the pap
 * A minibatch is 32 *sequences* (chunks of up to 25 steps; in window mode each step is its own 25-frame
   window built from shared frame embeddings), not 32 steps: a recurrent step needs its sequence.
 * Advantages are normalised (zero mean, unit std) over the g = 0 steps, the only ones the surrogate sees.
-* The means are over the minibatch's g = 0 (resp. g = 1, resp. valid) steps; an empty set gives 0.
+* The three sums of eq. IARL-PPO sit inside one expectation, so with AlgoConfig.loss_mean = "all_steps"
+  (default) each is divided by the minibatch's number of valid steps: an intervened step weighs alpha, an
+  on-policy step its advantage, whatever the intervention rate. "per_term" instead takes each term's mean
+  over its own steps (g = 0, resp. g = 1), which weighs the imitation term 1 / IR times more; at an IR of
+  3% that swamped the surrogate, and the KL penalty it drove up inflated sigma. The reported surrogate,
+  kl_mb and imitation_loss are always per-step means over their own steps (what one would plot).
 * With AlgoConfig.normalize_values (default) the critic fits (V_hat - m) / s for running statistics m, s
   of all targets seen, and V = s * V_phi + m; eq. ValueLoss is then in those units (iarl.algos.value_norm).
 * beta is adapted once per iteration from the mean KL over the batch's g = 0 steps, measured after the
@@ -85,6 +90,8 @@ class IARL(Algorithm):
         self, model_cfg: ModelConfig, algo_cfg: AlgoConfig, alpha: float | None = None, seed: int = 0
     ):
         super().__init__(model_cfg, algo_cfg, seed)
+        if algo_cfg.loss_mean not in ("all_steps", "per_term"):
+            raise ValueError(f"loss_mean must be all_steps or per_term, not {algo_cfg.loss_mean!r}")
         self.alpha = float(algo_cfg.alpha if alpha is None else alpha)
         self.beta = float(algo_cfg.beta_init)
         self.opt_pi = torch.optim.Adam(self.policy.parameters(), lr=algo_cfg.lr_policy)
@@ -144,16 +151,20 @@ class IARL(Algorithm):
         inp, step = b.inputs(rows)
         on, intervened = t.on[step], ~t.on[step] & b.g[step]
         n0, n1 = on.sum().clamp(min=1), intervened.sum().clamp(min=1)
+        shared = self.algo_cfg.loss_mean == "all_steps"
+        n_all = torch.tensor(float(step.shape[0]), device=step.device).clamp(min=1)
 
         mu, log_std = self.policy(inp)
         # ratio pi_theta / pi_theta' against the stored behaviour log-prob; masking the log-ratio (not the
         # product) keeps a g = 1 step's stored logp, which is not of pi_theta, from ever reaching exp()
         logp = gaussian_logp(b.action[step], mu, log_std)
         ratio = torch.exp(torch.where(on, logp - b.logp[step], torch.zeros_like(logp)))
-        surrogate = -(t.adv[step] * ratio * on).sum() / n0
-        kl = (gaussian_kl(t.old_mu[step], t.old_log_std, mu, log_std) * on).sum() / n0
-        imitation = ((mu - b.a_ref[step]).pow(2).sum(-1) * intervened).sum() / n1
-        policy_loss = surrogate + self.beta * kl + self.alpha * imitation
+        surrogate_sum = -(t.adv[step] * ratio * on).sum()
+        kl_sum = (gaussian_kl(t.old_mu[step], t.old_log_std, mu, log_std) * on).sum()
+        imitation_sum = ((mu - b.a_ref[step]).pow(2).sum(-1) * intervened).sum()
+        d0, d1 = (n_all, n_all) if shared else (n0, n1)
+        policy_loss = (surrogate_sum + self.beta * kl_sum) / d0 + self.alpha * imitation_sum / d1
+        surrogate, kl, imitation = surrogate_sum / n0, kl_sum / n0, imitation_sum / n1
 
         value_loss = (self.value(inp) - t.target_norm[step]).pow(2).mean()  # every valid step
         return {
