@@ -157,10 +157,14 @@ def preset(name: str) -> RunConfig:
     if name == "paper":
         return base
     if name == "quick":
-        # 2 cores: iterations of 4,000 frames, and smaller minibatches (8 sequences) so the short run still
-        # takes a few thousand gradient steps
+        # 2 cores, well under an hour: iterations of 2,000 frames (the paper: 10,000; its real-drone runs:
+        # 5,000) so the adaptive-KL budget d_targ is spent 50 times, 10 epochs of minibatches of 8 sequences
+        # (about 200 samples, the paper's are 32), and the policy's lr scaled by the square root of that
+        # ratio (1e-4 -> 3e-4), the rule for Adam (Malladi et al., 2022). docs/results.md has the runs.
         return _with(
-            base, total_frames=60_000, algo=_with(base.algo, iteration_frames=4_000, epochs=10, minibatch=8)
+            base,
+            total_frames=100_000,
+            algo=_with(base.algo, iteration_frames=2_000, epochs=10, minibatch=8, lr_policy=3e-4),
         )
     if name == "smoke":
         return _with(base, total_frames=3_000, algo=_with(base.algo, iteration_frames=1_000, epochs=1))

@@ -62,6 +62,12 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     )
     p.add_argument("--device", default="cpu", help="torch device, e.g. cuda (default: cpu)")
     p.add_argument("--threads", type=int, default=2, help="torch threads (default: 2)")
+    p.add_argument(
+        "--linger",
+        type=float,
+        default=5.0,
+        help="seconds to keep serving the final weights after the budget is reached (default: 5)",
+    )
     p.add_argument("--max-lag", type=int, help="drop chunks more than this many versions old (default: 2)")
     p.add_argument("--queue", type=int, default=512, help="bounded ingest queue, in chunks (default: 512)")
     p.add_argument(
@@ -310,6 +316,12 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             )
             done = frames_total >= total_frames
         publish_status("done" if done else "stopped")
+        if done and current.get("bytes") is not None:
+            # A put leaves asynchronously and closing the session can drop it: without this the final
+            # version's broadcast was lost whenever the learner exited right after it. Send it again and
+            # keep answering weights/latest a moment, so the evaluator and late actors get it.
+            weights_pub.put(current["bytes"])
+            stop.wait(args.linger)
     finally:
         sub.undeclare()
         latest_q.undeclare()
