@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import json
 import os
+import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -68,3 +71,22 @@ def test_iarl_up_trains_evaluates_checkpoints_and_leaves_no_process(tmp_path) ->
     while _processes_mentioning(run) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert _processes_mentioning(run) == []
+
+    # the run's checkpoint evaluates offline, and `iarl eval` stops at once on SIGTERM
+    ckpt = run_dir / "checkpoints" / "latest.pt"
+    r = subprocess.run(
+        [sys.executable, "-m", "iarl.cli", "eval", str(ckpt), "--scenes", "1", "--json"],
+        capture_output=True, text=True, timeout=240,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-2000:]
+    report = json.loads(r.stdout)
+    assert report["version"] == max(e["version"] for e in evals) and report["n_scenes"] == 1
+    assert 0.0 <= report["ir"] <= 1.0
+    long_eval = Proc("eval", ["eval", str(ckpt)], tmp_path)  # all 10 scenes: minutes if not stopped
+    try:
+        time.sleep(8)  # past start-up, into the flights
+        assert long_eval.alive()
+        long_eval.proc.send_signal(signal.SIGTERM)
+        assert long_eval.proc.wait(timeout=20) == 130
+    finally:
+        long_eval.stop()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import threading
 from pathlib import Path
 
 from services.common import ServiceError, limit_threads, run_service
@@ -33,11 +34,12 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
 
 
 def main(args: argparse.Namespace) -> int:
-    return run_service("eval", lambda _stop: _eval(args))
+    return run_service("eval", lambda stop: _eval(args, stop))
 
 
-def _eval(args: argparse.Namespace) -> int:
-    limit_threads(2)
+def _eval(args: argparse.Namespace, stop: threading.Event) -> int:
+    # batch-1 inference: a second thread only waits at every op's barrier (and thrashes next to other work)
+    limit_threads(1)
     from iarl.algos import load_checkpoint
     from iarl.config import ModelConfig
     from iarl.evaluation import evaluate
@@ -66,9 +68,19 @@ def _eval(args: argparse.Namespace) -> int:
     env = NavigationEnv(scenes=scenes)
     version = int(ckpt["extra"].get("version", 0))
     report = evaluate(
-        runner, version, env, expert, scenes, seed=args.seed, deterministic=args.eval_policy == "mean"
+        runner,
+        version,
+        env,
+        expert,
+        scenes,
+        seed=args.seed,
+        deterministic=args.eval_policy == "mean",
+        should_stop=stop.is_set,  # Ctrl-C / SIGTERM end it within a step
     )
     env.close()
+    if report is None:
+        print("iarl eval: interrupted", file=sys.stderr)
+        return 130
     if args.json:
         print(json.dumps(report.to_dict(), indent=2))
     else:
