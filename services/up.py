@@ -21,6 +21,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from iarl.process import learner_threads
 from services.common import ServiceError, die_with_parent, run_service
 
 FINAL_EVAL_GRACE_S = 180.0
@@ -107,16 +108,6 @@ def tail(path: Path, lines: int = 8) -> str:
         return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
     except OSError:
         return "(no log)"
-
-
-def learner_threads(actors: int, cores: int | None = None) -> int:
-    """Torch threads for the learner: the cores the actors and the evaluator leave free, at least 1.
-
-    On 2 cores a 2-thread learner next to busy actors is several times slower than a 1-thread one:
-    its threads meet at every op's barrier, and one of them is always waiting for a core.
-    """
-    cores = cores or os.cpu_count() or 1
-    return max(1, min(8, cores - actors - 1))
 
 
 def service_commands(

@@ -13,7 +13,8 @@ from pathlib import Path
 import pytest
 from cluster_util import Proc, free_port
 
-from services.up import build_parser, learner_threads, service_commands
+from iarl.process import learner_threads
+from services.up import build_parser, service_commands
 
 
 def test_learner_threads_leave_a_core_per_actor_and_the_evaluator() -> None:

@@ -17,7 +17,7 @@ import time
 import urllib.request
 from pathlib import Path
 
-from iarl.process import die_with_parent
+from iarl.process import die_with_parent, learner_threads
 
 
 def _free_port() -> int:
@@ -76,6 +76,8 @@ def _measure(n_actors: int, seconds: float, iteration_frames: int, epochs: int, 
             str(epochs),
             "--total-frames",
             "100000000",
+            "--threads",
+            str(learner_threads(n_actors)),  # laid out as `iarl up` lays it out
         ]
         spawn("learner", learner + ["--run-dir", str(log_dir / run), "--metrics-port", str(mport), *common])
         for i in range(n_actors):
