@@ -13,6 +13,7 @@ import time
 import msgpack
 import numpy as np
 import pytest
+import zenoh
 from cluster_util import Proc, free_port, sample_value, scrape, try_scrape, wait_for, wait_port
 
 pytestmark = pytest.mark.slow
@@ -206,7 +207,9 @@ def test_hostile_messages_are_rejected_counted_and_survived(cluster, client):
         msgpack.packb(wrong_shape),
         oversized,
     ):
-        client.put(traj_key, payload)
+        # BLOCK: a put drops by default when the link's queue stays full for 1 ms, and a 4 MiB sample
+        # behind five others sometimes was; the test is about what the learner does with what arrives
+        client.put(traj_key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
     # weights: garbage, the model's names and shapes under a wrong hash, and a consistent message of wrong shapes
     from iarl.policy.model import ActorCritic
 

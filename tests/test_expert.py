@@ -5,9 +5,14 @@ Expected values are derived by hand or by an independent reference implementatio
 
 from __future__ import annotations
 
+import contextlib
 import heapq
 import json
 import math
+import os
+import signal
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -450,6 +455,28 @@ def fitted_gate(tmp_path_factory, scenes):
         mp.setattr(gate.os, "cpu_count", lambda: 1)
         stats = gate.fit(data, path)
     return data, path, stats, captured["booster"]
+
+
+def test_gate_collect_ends_in_a_process_with_a_service_sigterm_handler():
+    # `iarl up` fits the default gate after installing its SIGTERM handler (which only sets a flag); the
+    # forked collection workers must still die when the pool is terminated early, or fitting hangs forever
+    code = (
+        "import signal; signal.signal(signal.SIGTERM, lambda *a: None)\n"
+        "from iarl.expert.gate import collect\n"
+        "print(len(collect(1300, workers=2).y))"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        start_new_session=True,
+    )  # fmt: skip
+    try:
+        out, err = proc.communicate(timeout=120)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)  # the process and any worker it forked
+        proc.wait()
+    assert proc.returncode == 0, err[-2000:]
+    assert out.split()[-1] == "1300"
 
 
 def test_gate_collect_gives_labelled_frames(fitted_gate):

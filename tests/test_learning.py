@@ -45,9 +45,9 @@ def test_behaviour_cloning_of_the_reference_policy_learns_and_flies_a_test_scene
     env = NavigationEnv(scenes=scenes)
     expert = Expert(mode="always")
     # a small data set (a few minutes of flight), so more and smaller steps than the paper's 50 epochs
-    algo_cfg = dataclasses.replace(AlgoConfig(seq_mode="chunk"), lr_policy=1e-3, sl_epochs=5, minibatch=8)
+    algo_cfg = dataclasses.replace(AlgoConfig(seq_mode="chunk"), lr_policy=1e-3, sl_epochs=8, minibatch=8)
     runner = PolicyRunner(ModelConfig(), "chunk")
-    train_batch = Batch.from_chunks(_fly_reference(env, runner, expert, train[:6], seed=1), algo_cfg)
+    train_batch = Batch.from_chunks(_fly_reference(env, runner, expert, train[:10], seed=1), algo_cfg)
     held_batch = Batch.from_chunks(_fly_reference(env, runner, expert, train[60:62], seed=2), algo_cfg)
 
     sl = make_algorithm("sl", ModelConfig(), algo_cfg, seed=0)

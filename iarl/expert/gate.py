@@ -14,6 +14,7 @@ import collections
 import math
 import multiprocessing as mp
 import os
+import signal
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -126,6 +127,14 @@ class GateData:
     episode: np.ndarray  # (N,) episode id, to split held-out data by episode
 
 
+def _worker_signals() -> None:
+    """Pool initializer: a worker forked from a service inherits its Python SIGTERM handler, which only sets
+    a stop flag; then Pool.terminate() (leaving the pool early, once enough frames are in) could never end
+    the worker and the collection hung. Workers die on SIGTERM and leave Ctrl-C to the parent."""
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _collect_episodes(args: tuple) -> tuple[list, list, list]:
     from iarl.expert.expert import Expert  # local: the worker builds its own world
 
@@ -174,7 +183,7 @@ def collect(
     xs: list = []
     ys: list = []
     eps: list = []
-    with mp.get_context("fork").Pool(workers) as pool:
+    with mp.get_context("fork").Pool(workers, initializer=_worker_signals) as pool:
         # imap keeps results in episode order, so the data set is the same for any worker count
         for bx, by, be in pool.imap(
             _collect_episodes, [(w, c, sim, ecfg, scfg) for w, c in enumerate(chunks)]
