@@ -38,7 +38,7 @@ from iarl.algos.batch import Batch, rows_in_minibatches
 from iarl.algos.returns import gae, nstep_returns
 from iarl.algos.value_norm import ValueNormalizer
 from iarl.config import AlgoConfig, ModelConfig
-from iarl.policy.model import gaussian_kl, gaussian_logp
+from iarl.policy.model import SeqInputs, gaussian_kl, gaussian_logp
 
 EVAL_ROWS = 64  # rows per no-grad forward in the passes before and after the epochs
 
@@ -112,7 +112,7 @@ class IARL(Algorithm):
         if self.value_norm is not None and state.get("value_norm") is not None:
             self.value_norm.load_state_dict(state["value_norm"])
 
-    def values_of(self, inp) -> torch.Tensor:
+    def values_of(self, inp: SeqInputs) -> torch.Tensor:
         """V(s) in return units."""
         v = self.value(inp)
         return self.value_norm.denormalize(v) if self.value_norm is not None else v
