@@ -45,6 +45,12 @@ def make_chunk(t: int = SEQ_LEN, *, window: int = 0, end: str | None = None, see
         terminated[-1] = 1
     elif end == "truncated":
         truncated[-1] = 1
+    # physically possible values (ChunkLimits): the stored action is a_ref where the expert flew, an LSTM
+    # hidden state h lies in [-1, 1]
+    g = (rng.random(t) < 0.3).astype(np.uint8)
+    a_ref = rng.uniform(-1, 1, (t, 2)).astype(f32)
+    state = rng.standard_normal((4, HIDDEN)).astype(f32)
+    state[0::2] = np.tanh(state[0::2])
     return Chunk(
         actor="actor-0",
         episode=7,
@@ -54,16 +60,16 @@ def make_chunk(t: int = SEQ_LEN, *, window: int = 0, end: str | None = None, see
         t0=50,
         depth=rng.random((t, DEPTH_H, DEPTH_W), dtype=f32),
         features=rng.random((t, N_FEATURES), dtype=f32),
-        action=rng.standard_normal((t, 2)).astype(f32) * 3,
-        a_ref=rng.uniform(-1, 1, (t, 2)).astype(f32),
-        g=(rng.random(t) < 0.3).astype(np.uint8),
+        action=np.where(g[:, None] == 1, a_ref, rng.standard_normal((t, 2)) * 3).astype(f32),
+        a_ref=a_ref,
+        g=g,
         reward=rng.standard_normal(t).astype(f32),
         terminated=terminated,
         truncated=truncated,
         logp=rng.standard_normal(t).astype(f32),
         next_depth=rng.random((DEPTH_H, DEPTH_W), dtype=f32),
         next_features=rng.random(N_FEATURES, dtype=f32),
-        state=np.zeros((0, HIDDEN), f32) if window else rng.standard_normal((4, HIDDEN)).astype(f32),
+        state=np.zeros((0, HIDDEN), f32) if window else state,
         context_depth=rng.random((window, DEPTH_H, DEPTH_W), dtype=f32),
         context_features=rng.random((window, N_FEATURES), dtype=f32),
     )
@@ -238,9 +244,15 @@ def test_random_bytes_are_rejected() -> None:
             assert reason_of(fn, data) in {"not_msgpack", "bad_schema", "oversized"}
     assert reason_of(decode_chunk, "not bytes") == "not_msgpack"
     assert reason_of(decode_chunk, repack([1, 2, 3])) == "bad_schema"  # valid msgpack, not a map
+    # an extension type (a timestamp) in a field of the schema is refused as it is unpacked; under a name the
+    # schema lacks it is never unpacked and the field is refused for its name
+    assert (
+        reason_of(decode_chunk, repack({"schema": "traj", "v": 1, "actor": msgpack.Timestamp(1, 0)}))
+        == "not_msgpack"
+    )
     assert (
         reason_of(decode_chunk, repack({"schema": "traj", "v": 1, "ts": msgpack.Timestamp(1, 0)}))
-        == "not_msgpack"
+        == "unknown_field"
     )
 
 
@@ -299,9 +311,9 @@ def test_chunk_rejections() -> None:
         reason_of(decode_chunk, _mutated_chunk(lambda m: _set_array(m, "depth", nan_depth))) == "non_finite"
     )
     g2 = np.full(t, 2, np.uint8)
-    assert reason_of(decode_chunk, _mutated_chunk(lambda m: _set_array(m, "g", g2))) == "bad_value"
+    assert reason_of(decode_chunk, _mutated_chunk(lambda m: _set_array(m, "g", g2))) == "out_of_range"
     a_ref = np.full((t, 2), 1.5, np.float32)
-    assert reason_of(decode_chunk, _mutated_chunk(lambda m: _set_array(m, "a_ref", a_ref))) == "bad_value"
+    assert reason_of(decode_chunk, _mutated_chunk(lambda m: _set_array(m, "a_ref", a_ref))) == "out_of_range"
     mid_end = np.zeros(t, np.uint8)
     mid_end[2] = 1
     assert (

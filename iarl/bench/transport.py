@@ -40,6 +40,11 @@ def make_chunk(t: int = SEQ_LEN, hidden: int | None = None, seed: int = 0) -> Ch
     hidden = hidden or ModelConfig().lstm_hidden
     rng = np.random.default_rng(seed)
     f32 = np.float32
+    g = (rng.random(t) < 0.2).astype(np.uint8)
+    a_ref = rng.uniform(-1, 1, (t, 2)).astype(f32)
+    # physically possible values (Chunk.check bounds them): the stored action is a_ref where the expert flew,
+    # an LSTM hidden state lies in [-1, 1]
+    action = np.where(g[:, None] == 1, a_ref, rng.standard_normal((t, 2))).astype(f32)
     return Chunk(
         actor=ACTOR,
         episode=1,
@@ -49,16 +54,16 @@ def make_chunk(t: int = SEQ_LEN, hidden: int | None = None, seed: int = 0) -> Ch
         t0=0,
         depth=rng.random((t, DEPTH_H, DEPTH_W), dtype=f32),
         features=rng.random((t, N_FEATURES), dtype=f32),
-        action=rng.standard_normal((t, 2)).astype(f32),
-        a_ref=rng.uniform(-1, 1, (t, 2)).astype(f32),
-        g=(rng.random(t) < 0.2).astype(np.uint8),
+        action=action,
+        a_ref=a_ref,
+        g=g,
         reward=rng.standard_normal(t).astype(f32),
         terminated=np.zeros(t, np.uint8),
         truncated=np.zeros(t, np.uint8),
         logp=rng.standard_normal(t).astype(f32),
         next_depth=rng.random((DEPTH_H, DEPTH_W), dtype=f32),
         next_features=rng.random(N_FEATURES, dtype=f32),
-        state=rng.standard_normal((4, hidden)).astype(f32),
+        state=np.tanh(rng.standard_normal((4, hidden))).astype(f32),
     )
 
 

@@ -4,9 +4,12 @@ Every message is `{"schema": <name>, "v": <int>, ...fields}`; a numpy array is `
 with the raw little-endian bytes, and only the dtypes of `DTYPES` are accepted. Nothing is ever unpickled.
 
 A decoder trusts nothing: before unpacking it bounds the payload size of its schema, msgpack itself is told the
-largest string, binary, array and map it may build (so a 10-byte message cannot ask for a 4 GiB allocation), and
-every field is checked for type, range, dtype, shape and finiteness. Any failure raises `WireError`, whose
-`reason` is a short stable label for the rejection metric (`iarl.metrics.Rejections`).
+largest string, binary, array and map it may build (so a 10-byte message cannot ask for a 4 GiB allocation), the
+top-level map is read one field at a time so an unknown field, or a container where a number belongs, is refused
+before its value is built (`FIELDS`), and every field is checked for type, range, dtype, shape and finiteness; a
+chunk's values must lie where the environment and the policy can put them (`iarl.trajectory.ChunkLimits`). Any
+failure raises `WireError`, whose `reason` is a short stable label for the rejection metric
+(`iarl.metrics.Rejections`).
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ import msgpack
 import numpy as np
 
 from iarl.config import DEPTH_H, DEPTH_W, N_FEATURES, SEQ_LEN
-from iarl.trajectory import STEP_ARRAYS, Chunk
+from iarl.trajectory import STEP_ARRAYS, Chunk, ChunkError, ChunkLimits
 from iarl.wire.keys import NAME_RE
 
 MiB = 1024 * 1024
@@ -39,6 +42,8 @@ REASONS = (
     "bad_shape",  # an array (or a list) of the wrong shape; weights whose names/shapes differ from the model's
     "non_finite",  # NaN or infinity where a number must be finite
     "bad_value",  # a field of the wrong type or out of range
+    "out_of_range",  # a chunk value outside what the environment and policy can produce (ChunkLimits)
+    "unknown_field",  # a field (top level, or inside an array object) that the schema does not have
     "unknown_actor",
     "bad_hash",  # weights whose content hash does not match their tensors
     "stale",  # older than the receiver accepts (weights version, policy lag, a reply to another query)
@@ -74,6 +79,42 @@ _CONTAINER_LIMITS: dict[str, tuple[int, int, int]] = {
     "eval": (256, 100_000, 64),
     "ack": (256, 20_000, 16),
 }
+
+# The fields of each schema besides "schema" and "v": name -> "scalar" (a number or a string: a map or an array
+# there is refused before it is unpacked) or "container" (an array object, a map or a list). Any other field is
+# `unknown_field`: unread data would otherwise cost memory and CPU without ever being counted.
+_S, _C = "scalar", "container"
+FIELDS: dict[str, dict[str, str]] = {
+    "traj": {
+        **dict.fromkeys(("actor", "episode", "seq", "version", "scenario", "t0"), _S),
+        **dict.fromkeys(
+            ("depth", "features", "action", "a_ref", "g", "reward", "terminated", "truncated", "logp"), _C
+        ),
+        **dict.fromkeys(("next_depth", "next_features", "state", "context_depth", "context_features"), _C),
+    },
+    "weights": {"version": _S, "hash": _S, "tensors": _C},
+    "expert_query": {
+        **dict.fromkeys(("actor", "query_id", "scenario", "step"), _S),
+        "pos": _C,
+        "vel": _C,
+        "att": _C,
+    },
+    "expert_reply": {"query_id": _S, "g": _S, "p": _S, "a_ref": _C},
+    "eval": {
+        **dict.fromkeys(
+            ("version", "n_scenes", "r_nt", "r_iat", "ir", "collision_rate_nt", "success_rate_nt"), _S
+        ),
+        "per_scene": _C,
+    },
+    "ack": {"actor": _S, "seqs": _C},
+    "grant_request": dict.fromkeys(("actor", "epoch", "flown"), _S),
+    "grant": dict.fromkeys(("epoch", "version", "limit", "state"), _S),
+}
+_ARRAY_KEYS = frozenset(("dtype", "shape", "data"))
+if set(SCHEMA_VERSIONS) - set(
+    FIELDS
+):  # a new schema must say which fields it has, or every message is refused
+    raise RuntimeError(f"codec.FIELDS lacks the schemas {sorted(set(SCHEMA_VERSIONS) - set(FIELDS))}")
 
 # The dtypes an array may have, by wire name -> little-endian numpy dtype.
 DTYPES: dict[str, np.dtype] = {
@@ -126,43 +167,99 @@ def _as_bytes(data: Any) -> bytes | bytearray | memoryview:
     raise WireError("not_msgpack", f"payload is a {type(data).__name__}, not bytes")
 
 
+def _msgpack_error(e: Exception, schema: str) -> WireError:
+    if isinstance(e, msgpack.OutOfData):
+        return WireError("not_msgpack", "truncated msgpack")
+    text = str(e)
+    # msgpack's FormatError, StackError, ExtraData and limit errors are ValueErrors
+    if isinstance(e, ValueError):
+        if "exceeds max_ext_len" in text:
+            return WireError("not_msgpack", "msgpack extension types (timestamps included) are not accepted")
+        if "exceeds max_" in text:
+            return WireError("oversized", f"{schema}: {text}")
+        return WireError("not_msgpack", f"{type(e).__name__}: {text or 'invalid msgpack'}")
+    return WireError("not_msgpack", f"{type(e).__name__}: {text}")  # anything else msgpack may raise
+
+
+def _is_map(b: int) -> bool:
+    return 0x80 <= b <= 0x8F or b in (0xDE, 0xDF)
+
+
+def _is_container(b: int) -> bool:  # a msgpack map or array header
+    return 0x80 <= b <= 0x9F or b in (0xDC, 0xDD, 0xDE, 0xDF)
+
+
+def _is_str(b: int) -> bool:
+    return 0xA0 <= b <= 0xBF or b in (0xD9, 0xDA, 0xDB)
+
+
 def _unpack(data: Any, schema: str) -> dict:
     buf = _as_bytes(data)
     limit = MAX_BYTES[schema]
     if len(buf) > limit:
         raise WireError("oversized", f"{schema} message of {len(buf)} bytes is over the {limit}-byte limit")
+    if len(buf) == 0:
+        raise WireError("not_msgpack", "empty payload")
     max_str, max_array, max_map = _CONTAINER_LIMITS[schema]
+    fields = FIELDS[schema]
+    unpacker = msgpack.Unpacker(
+        raw=False,
+        strict_map_key=True,
+        use_list=True,
+        max_buffer_size=len(buf),
+        max_bin_len=limit,
+        max_str_len=max_str,
+        max_array_len=max_array,
+        max_map_len=max_map,
+        max_ext_len=0,  # no extension types (timestamps included) are part of any schema
+    )
+    msg: dict[str, Any] = {}
+    unknown: list[str] = []
+    misplaced: list[str] = []
     try:
-        msg = msgpack.unpackb(
-            buf,
-            raw=False,
-            strict_map_key=True,
-            use_list=True,
-            max_bin_len=limit,
-            max_str_len=max_str,
-            max_array_len=max_array,
-            max_map_len=max_map,
-            max_ext_len=0,  # no extension types (timestamps included) are part of any schema
-        )
-    except ValueError as e:  # msgpack's FormatError, StackError, ExtraData and limit errors are ValueErrors
-        text = str(e)
-        if "exceeds max_ext_len" in text:
-            raise WireError(
-                "not_msgpack", "msgpack extension types (timestamps included) are not accepted"
-            ) from None
-        if "exceeds max_" in text:
-            raise WireError("oversized", f"{schema}: {text}") from None
-        raise WireError("not_msgpack", f"{type(e).__name__}: {text or 'invalid msgpack'}") from None
-    except Exception as e:  # anything else msgpack may raise on hostile input
-        raise WireError("not_msgpack", f"{type(e).__name__}: {e}") from None
-    if not isinstance(msg, dict):
-        raise WireError("bad_schema", f"message is a msgpack {type(msg).__name__}, not a map")
+        unpacker.feed(buf)
+        if not _is_map(buf[0]):
+            # not a message; walk it without building objects only to tell garbage from another type
+            unpacker.skip()
+            if unpacker.tell() != len(buf):
+                raise WireError("not_msgpack", "trailing data after the msgpack object")
+            raise WireError("bad_schema", "message is not a msgpack map")
+        n = unpacker.read_map_header()
+        if n > max_map:  # read_map_header does not apply max_map_len itself
+            raise WireError("oversized", f"{schema}: {n} fields, at most {max_map}")
+        for _ in range(n):
+            if not _is_str(buf[unpacker.tell()]):
+                raise WireError("not_msgpack", "a message field name is not a string")
+            name = unpacker.unpack()
+            kind = "scalar" if name in ("schema", "v") else fields.get(name)
+            if name in msg:
+                misplaced.append(f"{name[:64]!r} appears twice")
+                unpacker.skip()
+            elif kind is None:
+                unknown.append(name)
+                unpacker.skip()  # parsed in C, never built: an unknown field costs no allocation
+            elif kind == "scalar" and _is_container(buf[unpacker.tell()]):
+                misplaced.append(f"{name} must be a number or a string, got a container")
+                unpacker.skip()
+            else:
+                msg[name] = unpacker.unpack()
+        if unpacker.tell() != len(buf):
+            raise WireError("not_msgpack", "trailing data after the msgpack map")
+    except WireError:
+        raise
+    except Exception as e:
+        raise _msgpack_error(e, schema) from None
     got = msg.get("schema")
     if got != schema:
         raise WireError("bad_schema", f"expected schema {schema!r}, got {str(got)[:64]!r}")
     v = msg.get("v")
     if not isinstance(v, int) or isinstance(v, bool) or v != SCHEMA_VERSIONS[schema]:
         raise WireError("bad_version", f"{schema} version {str(v)[:32]!r} is not {SCHEMA_VERSIONS[schema]}")
+    if unknown:
+        names = ", ".join(repr(x[:64]) for x in unknown[:3])
+        raise WireError("unknown_field", f"{schema} message has {len(unknown)} unknown field(s): {names}")
+    if misplaced:
+        raise WireError("bad_value", misplaced[0])
     return msg
 
 
@@ -230,8 +327,11 @@ def decode_array(
     finite: bool = False,
 ) -> np.ndarray:
     """Check and build one array. `shape` may hold None for "any size"; the result is a writable native copy."""
-    if not isinstance(obj, dict) or not {"dtype", "shape", "data"} <= obj.keys():
+    if not isinstance(obj, dict) or not obj.keys() >= _ARRAY_KEYS:
         raise WireError("bad_value", f"{name} is not an array ({{dtype, shape, data}})")
+    if len(obj) != len(_ARRAY_KEYS):
+        extra = sorted(str(k)[:32] for k in obj.keys() - _ARRAY_KEYS)
+        raise WireError("unknown_field", f"{name}: array object has unknown field(s) {extra[:3]}")
     dt, shp, raw = obj["dtype"], obj["shape"], obj["data"]
     if not isinstance(dt, str) or dt not in DTYPES:
         raise WireError("bad_dtype", f"{name}: dtype {str(dt)[:32]!r} is not one of {', '.join(DTYPES)}")
@@ -276,9 +376,10 @@ _CHUNK_INTS = ("episode", "seq", "version", "scenario", "t0")
 _CHUNK_EXTRA = ("next_depth", "next_features", "state", "context_depth", "context_features")
 
 
-def encode_chunk(chunk: Chunk) -> bytes:
-    """A chunk as a `traj` v1 message. Runs `Chunk.check()` first: a bad chunk fails here, at its source."""
-    chunk.check()
+def encode_chunk(chunk: Chunk, limits: ChunkLimits | None = None) -> bytes:
+    """A chunk as a `traj` v1 message. Runs `Chunk.check(limits=limits)` first: a bad chunk fails here, at its
+    source (ChunkError, a ValueError)."""
+    chunk.check(limits=limits)
     fields: dict[str, Any] = {"actor": chunk.actor}
     if NAME_RE.fullmatch(chunk.actor) is None:
         raise ValueError(f"actor name {chunk.actor!r} is not valid ([A-Za-z0-9_-]{{1,64}})")
@@ -298,12 +399,15 @@ def decode_chunk(
     *,
     min_version: int | None = None,
     expect_actor: str | None = None,
+    limits: ChunkLimits | None = None,
 ) -> Chunk:
-    """Decode and validate a `traj` message: codec checks, then `Chunk.check(hidden)`.
+    """Decode and validate a `traj` message: codec checks, then `Chunk.check(hidden, limits)`.
 
     `known_actors`: reject other actors (`unknown_actor`). `expect_actor`: the actor named by the key it came on;
     a chunk claiming another actor is rejected (`bad_value`). `min_version`: chunks produced by older weights are
-    `stale` (the learner passes `current - max_policy_lag`).
+    `stale` (the learner passes `current - max_policy_lag`). `limits`: the physical bounds of rewards, log-probs,
+    actions, observations and LSTM states (default `ChunkLimits.from_config()` of the default SimConfig); a value
+    outside them is `out_of_range`.
     """
     msg = _unpack(data, "traj")
     actor = _name(msg, "actor")
@@ -343,11 +447,11 @@ def decode_chunk(
     )
     chunk = Chunk(actor=actor, **ints, **arrays)
     try:
-        chunk.check(hidden)
-    except ValueError as e:  # the contract of iarl.trajectory; map its message to a reason
-        text = str(e)
-        reason = "non_finite" if "non-finite" in text else "bad_shape" if "shape" in text else "bad_value"
-        raise WireError(reason, text) from None
+        chunk.check(hidden, limits)
+    except ChunkError as e:  # the contract of iarl.trajectory: its reason is one of REASONS
+        raise WireError(e.reason, e.detail) from None
+    except ValueError as e:
+        raise WireError("bad_value", str(e)) from None
     return chunk
 
 
