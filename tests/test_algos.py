@@ -4,13 +4,20 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import pickle
 
 import numpy as np
 import pytest
 import torch
 
-from iarl.algos import ALGORITHMS, IARL, adapt_beta, load_checkpoint, make_algorithm, save_checkpoint
+from iarl.algos import (
+    ALGORITHMS,
+    IARL,
+    CheckpointError,
+    adapt_beta,
+    load_checkpoint,
+    make_algorithm,
+    save_checkpoint,
+)
 from iarl.algos.batch import Batch, synthetic_chunks
 from iarl.algos.imitation import DAgger
 from iarl.algos.value_norm import ValueNormalizer
@@ -269,11 +276,12 @@ class _Evil:
         return (print, ("unpickled!",))
 
 
-def test_load_checkpoint_never_unpickles_objects(tmp_path) -> None:
+def test_load_checkpoint_never_unpickles_objects(tmp_path, capsys) -> None:
     path = tmp_path / "evil.pt"
-    torch.save({"format": 1, "state": _Evil()}, path)
-    with pytest.raises(pickle.UnpicklingError):
+    torch.save({"format": 1, "state": _Evil()}, path)  # a bare torch.save, as format 1 checkpoints were
+    with pytest.raises(CheckpointError, match="unreadable"):
         load_checkpoint(path)
+    assert "unpickled!" not in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("name", ALGORITHMS)

@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import dataclasses
 
-from iarl.algos.base import Algorithm, load_checkpoint, save_checkpoint, tune_process
+from iarl.algos.base import (
+    Algorithm,
+    CheckpointError,
+    CheckpointWriteError,
+    load_checkpoint,
+    save_checkpoint,
+    tune_process,
+)
 from iarl.algos.batch import Batch
 from iarl.algos.iarl import IARL, adapt_beta
 from iarl.algos.imitation import SL, DAgger
@@ -39,6 +46,8 @@ __all__ = [
     "ALGORITHMS",
     "Algorithm",
     "Batch",
+    "CheckpointError",
+    "CheckpointWriteError",
     "DAgger",
     "IARL",
     "PPO",

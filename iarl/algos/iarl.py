@@ -41,6 +41,10 @@ from iarl.config import AlgoConfig, ModelConfig
 from iarl.policy.model import SeqInputs, gaussian_kl, gaussian_logp
 
 EVAL_ROWS = 64  # rows per no-grad forward in the passes before and after the epochs
+# |log pi_theta - log pi_theta'| is clamped before exp(): a behaviour logp far from the policy's (a stale or
+# forged chunk) would otherwise give a ratio of inf, a NaN gradient and NaN weights. exp(20) ~ 5e8 is far beyond
+# any ratio of real data (PPO's own trust region keeps them near 1), so ordinary batches see no change.
+LOG_RATIO_CLAMP = 20.0
 
 
 def adapt_beta(beta: float, kl: float, d_targ: float) -> float:
@@ -158,7 +162,8 @@ class IARL(Algorithm):
         # ratio pi_theta / pi_theta' against the stored behaviour log-prob; masking the log-ratio (not the
         # product) keeps a g = 1 step's stored logp, which is not of pi_theta, from ever reaching exp()
         logp = gaussian_logp(b.action[step], mu, log_std)
-        ratio = torch.exp(torch.where(on, logp - b.logp[step], torch.zeros_like(logp)))
+        log_ratio = torch.where(on, logp - b.logp[step], torch.zeros_like(logp))
+        ratio = torch.exp(log_ratio.clamp(-LOG_RATIO_CLAMP, LOG_RATIO_CLAMP))
         surrogate_sum = -(t.adv[step] * ratio * on).sum()
         kl_sum = (gaussian_kl(t.old_mu[step], t.old_log_std, mu, log_std) * on).sum()
         imitation_sum = ((mu - b.a_ref[step]).pow(2).sum(-1) * intervened).sum()
@@ -200,7 +205,7 @@ class IARL(Algorithm):
             target_norm = target
         return IterationData(on, values, adv, target, target_norm, old_mu, old_log_std, adv_raw_mean)
 
-    def update(self, batch: Batch) -> dict[str, float]:
+    def _update(self, batch: Batch) -> dict[str, float]:
         cfg = self.algo_cfg
         t_start = time.perf_counter()
         self.check_batch(batch)

@@ -78,7 +78,7 @@ class SL(Supervised):
 
     name = "sl"
 
-    def update(self, batch: Batch) -> dict[str, float]:
+    def _update(self, batch: Batch) -> dict[str, float]:
         self.frames += batch.n_steps
         return self.fit(batch, self.algo_cfg.sl_epochs) | {"frames": float(batch.n_steps)}
 
@@ -115,7 +115,7 @@ class DAgger(Supervised):
             self.parts[0] = oldest.select(torch.arange(k, oldest.n_rows))
             break
 
-    def update(self, batch: Batch) -> dict[str, float]:
+    def _update(self, batch: Batch) -> dict[str, float]:
         self.check_batch(batch)
         self.frames += batch.n_steps
         self.parts.append(batch.to("cpu").with_depth_dtype(torch.float16))
@@ -143,3 +143,12 @@ class DAgger(Supervised):
         self.new_frames = int(state["new_frames"])
         self.max_frames = int(state["max_frames"])
         self.parts = [Batch.from_state_dict(p) for p in state["dataset"]]
+
+    def rollback_extra_state(self) -> dict:
+        # the parts by reference, not copied (up to 1.4 GB): an update only appends, replaces parts[0] by a
+        # selection, or concatenates into a new Batch; it never writes into a part
+        return {"new_frames": self.new_frames, "max_frames": self.max_frames, "parts": list(self.parts)}
+
+    def load_rollback_extra_state(self, state: dict) -> None:
+        self.new_frames, self.max_frames = state["new_frames"], state["max_frames"]
+        self.parts = list(state["parts"])
