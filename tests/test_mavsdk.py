@@ -343,7 +343,7 @@ def flight(cluster):
     """Scene 0, the pilot takes over 4 s after the first OFFBOARD for 3 s flying pi_ref's a_ref."""
     f = start_flight(
         cluster, "drone0",
-        ["--scene", "0", "--takeover", f"{TAKEOVER_AT}:{TAKEOVER_FOR}"],
+        ["--scene", "0", "--takeover", f"{TAKEOVER_AT}:{TAKEOVER_FOR}", "--handover-after", "1"],
         ["--arm", "--max-learner-gap", "0"],
     )  # fmt: skip
     procs = [f["sitl"], f["actor"], cluster["procs"]["learner"]]
@@ -365,9 +365,11 @@ def test_end_to_end_arms_flies_offboard_and_records_the_pilots_takeover_as_g1_wi
     rec = read_record(flight["record"])
     modes = mode_events(rec)
     arm = next(e for e in rec if e["type"] == "arm")
+    # the actor takes the vehicle only on the pilot's hand-back (the mode switch to OFFBOARD), with a setpoint
     entry = next(e for e in modes if e["to"] == "OFFBOARD")
-    assert arm["by"] == "command" and entry["by"] == "command" and arm["t"] <= entry["t"]
-    assert setpoints(rec)[0]["t"] <= entry["t"]  # a setpoint before offboard starts
+    assert arm["by"] == "command" and entry["by"] == "pilot" and arm["t"] <= entry["t"]
+    assert not [e for e in setpoints(rec) if e["t"] < entry["t"]]  # nothing sent before the hand-back
+    entry = {"t": setpoints(rec)[0]["t"]}  # the first flown OFFBOARD (the take-over windows count from it)
     take = next(e for e in modes if e["by"] == "pilot" and e["to"] == "ALTCTL")
     back = next(e for e in modes if e["by"] == "pilot" and e["to"] == "OFFBOARD")
     assert take["t"] - entry["t"] == pytest.approx(TAKEOVER_AT, abs=0.3)
@@ -468,18 +470,18 @@ def safety_flights(cluster):
     stale = start_flight(
         cluster,
         "stale",
-        ["--scene", "empty", "--pilot", "none", "--depth-pause", "3:5"],
+        ["--scene", "empty", "--pilot-stick", "0,0", "--depth-pause", "3:5", "--handover-after", "1"],
         ["--arm", "--hold-timeout", "1.5"],
     )
     fence = start_flight(
         cluster,
         "fence",
-        ["--scene", "empty", "--pilot", "none", "--wind", "0.5,0"],
+        ["--scene", "empty", "--pilot-stick", "0,0", "--wind", "0.5,0", "--handover-after", "1"],
         ["--arm", "--geofence", "1.0"],
     )
     switch = start_flight(
         cluster, "switch",
-        ["--armed", "--scene", "empty", "--pilot-stick", "0.4,-0.3", "--takeover", "2:2", "--handback", "channel", "--handback-channel", "7"],
+        ["--armed", "--scene", "empty", "--pilot-stick", "0.4,-0.3", "--takeover", "2:2", "--handback", "channel", "--handback-channel", "7", "--handover-after", "1"],
         ["--handback-channel", "7"],
     )  # fmt: skip
     yield stale, fence, switch
@@ -552,7 +554,8 @@ def test_pilot_hands_back_with_the_switch_and_the_actor_never_arms_unasked(clust
 
     rec = wait_for(handed_back, 150, "the hand-back by switch and 3 s of flight after it", procs)
     assert not [e for e in rec if e["type"] == "arm" or (e["type"] == "command" and e["command"] == 400)]
-    pulse = next(e for e in rec if e["type"] == "handback_switch")
+    take = next(e for e in rec if e["type"] == "takeover")
+    pulse = next(e for e in rec if e["type"] == "handback_switch" and e["t"] > take["t"])
     entry = [e for e in mode_events(rec) if e["to"] == "OFFBOARD" and e["by"] == "command"][1]
     assert pulse["t"] < entry["t"] < pulse["t"] + 1.0  # the actor restarted offboard on the switch
     assert next(e for e in setpoints(rec) if e["t"] > pulse["t"])["t"] <= entry["t"]  # a setpoint first
@@ -571,3 +574,258 @@ def test_pilot_hands_back_with_the_switch_and_the_actor_never_arms_unasked(clust
     assert len(moved) >= g.sum() - 2 and np.allclose(moved, sticks[0], atol=1e-4)
     m = try_scrape(switch["metrics"])
     assert m is not None and sample_value(m, "iarl_actor_interventions", actor="switch") == g.sum()
+
+
+# --- the transitions: hand-back, start-up, take-over timing, landing, arming, link loss, the port, signals -----
+
+
+def test_px4_mode_slots_follow_rc_update_and_the_emulated_switch_selects_each_mode():
+    # PX4 rc_update: -1 is slot 1, the centre slot 4, +1 slot 6 (six slots over [-1.05, 1.05])
+    assert [px4.mode_slot(v) for v in (-1.0, -0.7, -0.3, 0.0, 0.3, 0.7, 1.0)] == [1, 2, 3, 4, 5, 6, 6]
+    sw = px4.ModeSwitch(5, px4.RcChannel(), ("POSCTL", None, "MANUAL", "ALTCTL", "HOLD", "OFFBOARD"))
+    for mode in ("POSCTL", "MANUAL", "ALTCTL", "HOLD", "OFFBOARD"):
+        assert sw.selected({5: sw.pwm_for(mode)}) == mode
+    assert sw.selected({5: 1200}) is None and sw.selected({}) is None  # unassigned slot / no signal
+    offb = px4.ModeSwitch(0, offboard_channel=8, offboard_th=0.75)
+    assert offb.offboard_on({8: 1950}) is True and offb.offboard_on({8: 1500}) is False
+
+
+def test_entry_gate_refuses_each_missing_condition_and_the_watchers_need_a_watched_transition():
+    from services.actor.mavsdk_safety import Fitness, HandbackWatcher, TakeoverGuard, entry_refusal
+
+    ok = dict(link_up=True, armed=True, in_air=True, altitude=1.0, alt_band=(0.5, 3.0), outside=None,
+              observations=None, weights=True)  # fmt: skip
+    assert entry_refusal(Fitness(**ok)) is None
+    for change, words in (
+        ({"link_up": False}, "link"),
+        ({"armed": False}, "disarmed"),
+        ({"in_air": False}, "ground"),
+        ({"altitude": 0.1}, "altitude"),
+        ({"outside": "geofence: 11 m"}, "geofence"),
+        ({"observations": "no depth image yet"}, "depth"),
+        ({"weights": False}, "weights"),
+    ):
+        assert words in entry_refusal(Fitness(**(ok | change)))
+    w = HandbackWatcher(lambda rc: rc.get(7, 0) > 1700)
+    assert not w.update({7: 1900}, True)  # already high at start-up: not a hand-back
+    assert not w.update({7: 1100}, True) and w.update({7: 1900}, True)  # low -> high, watched
+    w.reset()  # a Hold: the switch left high is no hand-back
+    assert not w.update({7: 1900}, True) and not w.update({7: 1900}, False)
+    sw = px4.ModeSwitch(5, px4.RcChannel(), ("POSCTL", None, None, "ALTCTL", None, "OFFBOARD"))
+    g = TakeoverGuard(sw)
+    g.arm({5: sw.pwm_for("OFFBOARD")})
+    g.on_rc({5: sw.pwm_for("OFFBOARD")}, 1.0)
+    assert not g.blocked()
+    g.on_rc({5: sw.pwm_for("ALTCTL")}, 2.0)
+    assert g.blocked() and g.seen() == (2.0, "ALTCTL")
+
+
+def actor_proc(cluster, name: str, argv: list[str]) -> ModProc:
+    procs = cluster["procs"]
+    common = [
+        "--run",
+        RUN,
+        "--connect",
+        cluster["endpoint"],
+        "--spool-dir",
+        str(cluster["root"] / f"spool-{name}"),
+    ]
+    procs[f"actor-{name}"] = ModProc(
+        f"actor-{name}", "services.actor.mavsdk_backend", ["--actor", name, *argv, *common], cluster["logs"]
+    )
+    return procs[f"actor-{name}"]
+
+
+def sitl_proc(cluster, name: str, udp: int, argv: list[str]) -> tuple[ModProc, Path]:
+    record = cluster["root"] / f"{name}.jsonl"
+    procs = cluster["procs"]
+    procs[f"sitl-{name}"] = ModProc(
+        f"sitl-{name}", "services.sitl.main",
+        ["--actor", name, "--target", f"127.0.0.1:{udp}", "--bind", "127.0.0.1:0", "--record", str(record),
+         "--heartbeat-hz", "1", "--run", RUN, "--connect", cluster["endpoint"], *argv],
+        cluster["logs"],
+    )  # fmt: skip
+    return procs[f"sitl-{name}"], record
+
+
+def commands(rec: list[dict], number: int) -> list[dict]:
+    return [e for e in rec if e["type"] == "command" and e["command"] == number]
+
+
+@pytest.fixture(scope="module")
+def transitions(cluster):
+    """Armed in HOLD at start with a fresh actor; the pilot hands over 8 s in (channel 7), takes over 3 s
+    after the first OFFBOARD for 2 s with fixed sticks, hands back, then lands armed at 24 s and works the
+    hand-back switch again at 26 s. HEARTBEAT at 1 Hz."""
+    udp = free_udp_port()
+    sitl, record = sitl_proc(cluster, "trans", udp, [
+        "--armed", "--start-mode", "HOLD", "--scene", "empty", "--pilot-stick", "0.5,-0.4", "--takeover", "3:2",
+        "--handback", "channel", "--handback-channel", "7", "--handover-after", "8", "--land-at", "24",
+        "--handback-at", "26"])  # fmt: skip
+    actor = actor_proc(cluster, "trans", ["--system-address", f"udpin://127.0.0.1:{udp}", "--connect-wait", "60",
+                                          "--handback-channel", "7", "--max-learner-gap", "0"])  # fmt: skip
+
+    def refused_after_landing():
+        check_alive(sitl, actor)
+        return "hand-back refused: on the ground" in actor.text()
+
+    wait_for(refused_after_landing, 90, "the refused hand-back after the landing", [sitl, actor])
+    time.sleep(1.0)
+    yield {"rec": read_record(record), "log": actor.text(), "actor": actor, "sitl": sitl}
+    actor.stop()
+    sitl.stop()
+
+
+@pytest.mark.slow
+def test_fresh_actor_next_to_an_armed_vehicle_in_hold_waits_for_the_pilots_handback(transitions):
+    rec, text = transitions["rec"], transitions["log"]
+    handover = next(e for e in rec if e["type"] == "handback_switch")
+    sp = setpoints(rec)
+    # the actor was up and watching while the vehicle sat armed in HOLD, and did nothing
+    assert text.index("waiting for the pilot's hand-back (vehicle in HOLD)") < text.index("entering offboard")
+    assert sp and not [e for e in sp if e["t"] < handover["t"]]
+    assert not [e for e in commands(rec, 176) if e["t"] < handover["t"]]  # no mode change either
+    assert mode_events(rec)[0]["from"] == "HOLD" and mode_events(rec)[0]["by"] == "command"
+    assert sp[0]["t"] < mode_events(rec)[0]["t"] < sp[0]["t"] + 0.5  # a setpoint first, then OFFBOARD
+
+
+@pytest.mark.slow
+def test_takeover_at_1hz_heartbeat_is_labelled_from_the_switch_within_200ms_and_stops_setpoints(
+    cluster, transitions
+):
+    rec, text = transitions["rec"], transitions["log"]
+    take = next(e for e in rec if e["type"] == "takeover")
+    back = next(e for e in rec if e["type"] == "handback_switch" and e["t"] > take["t"])
+    detected = float(
+        text.split("the pilot took over (ALTCTL, seen in RC_CHANNELS")[1].split("monotonic ")[1].split(")")[0]
+    )
+    assert 0.0 <= detected - take["t"] <= 0.2  # from RC_CHANNELS, not the next 1 Hz heartbeat
+    # no setpoint at all reaches the vehicle after the switch, until the pilot hands back
+    assert not [e for e in setpoints(rec) if take["t"] < e["t"] < back["t"]]
+    first = setpoints(rec)[0]["t"]
+
+    def chunks_through_takeover():
+        chunks = cluster["tap"].of("trans")
+        g = np.concatenate([c.g for c in chunks]) if chunks else np.zeros(0)
+        return chunks if g.sum() >= 15 and g[-1] == 0 else None
+
+    chunks = wait_for(chunks_through_takeover, 30, "trans's chunks", [transitions["actor"]])
+    g = np.concatenate([c.g for c in chunks]).astype(bool)
+    a_ref = np.concatenate([c.a_ref for c in chunks])
+    ones = np.flatnonzero(g)
+    # g = 0 steps only while the policy flew: (switch - first setpoint) / 0.1 s, to within 0.2 s
+    assert ones[0] <= round((take["t"] - first) / 0.1) + 2
+    assert 15 <= g.sum() <= 2.0 * 10 + 3
+    assert np.allclose(a_ref[ones], [0.5, -0.4], atol=3e-3)  # the sticks are a_ref from the first g = 1 step
+
+
+@pytest.mark.slow
+def test_pilot_lands_armed_and_raises_the_switch_no_offboard_and_the_refusal_logged(transitions):
+    rec, text = transitions["rec"], transitions["log"]
+    landed = next(e for e in rec if e["type"] == "landed")
+    assert landed["armed"]
+    assert not [e for e in setpoints(rec) if e["t"] > landed["t"]]
+    assert not [e for e in commands(rec, 176) if e["t"] > landed["t"] and e["params"][1] == 6]
+    assert not [e for e in mode_events(rec) if e["t"] > landed["t"] and e["to"] == "OFFBOARD"]
+    assert text.count("hand-back refused: on the ground") == 1
+
+
+@pytest.mark.slow
+def test_arm_without_depth_or_a_range_sensor_never_arms_and_says_what_is_missing(cluster):
+    udp = free_udp_port()
+    sitl, record = sitl_proc(
+        cluster, "noarm", udp, ["--no-zenoh", "--scene", "empty", "--pilot", "none", "--ranges", "left,front"]
+    )
+    actor = actor_proc(
+        cluster, "noarm", ["--system-address", f"udpin://127.0.0.1:{udp}", "--connect-wait", "60", "--arm"]
+    )
+    wait_for(lambda: "not arming (--arm)" in actor.text(), 60, "the actor's reason not to arm", [actor])
+    time.sleep(3.0)
+    assert actor.stop() == 0
+    rec, text = read_record(record), actor.text()
+    line = next(ln for ln in text.splitlines() if "not arming (--arm)" in ln)
+    assert "no depth image" in line and "right (orientation 90" in line
+    assert text.count("not arming (--arm)") == 1  # said once, not every tick
+    assert not commands(rec, 400) and not [e for e in rec if e["type"] == "arm"]
+    assert "armed" not in [ln.rsplit(" ", 1)[-1] for ln in text.splitlines()]
+    sitl.stop()
+
+
+@pytest.mark.slow
+def test_link_blackout_and_a_killed_vehicle_say_link_lost_once_each_with_bounded_holds(cluster):
+    udp = free_udp_port()
+    sitl, record = sitl_proc(cluster, "link", udp, ["--armed", "--scene", "empty", "--pilot-stick", "0,0",
+                                                    "--handover-after", "1", "--blackout", "2:4"])  # fmt: skip
+    actor = actor_proc(cluster, "link", ["--system-address", f"udpin://127.0.0.1:{udp}", "--connect-wait", "60",
+                                         "--link-timeout", "1", "--link-lost-exit", "5", "--max-learner-gap", "0"])  # fmt: skip
+    wait_for(
+        lambda: "vehicle link back" in actor.text(), 90, "the blackout and the link's return", [sitl, actor]
+    )
+    time.sleep(2.0)
+    rec = read_record(record)
+    back = next(e for e in rec if e["type"] == "link_back")
+    assert not [e for e in setpoints(rec) if e["t"] > back["t"]]  # no flying again without a hand-back
+    sitl.kill()
+    killed = time.monotonic()
+    assert actor.proc.wait(timeout=15) == 2
+    took = time.monotonic() - killed
+    text = actor.text()
+    assert 5.0 <= took <= 5.0 + 1.0 + 3.0  # --link-timeout, then --link-lost-exit, then the shutdown
+    assert text.count("vehicle link lost: no MAVLink") == 2  # once per loss
+    gave_up = next(ln for ln in text.splitlines() if "giving up after" in ln)
+    assert int(gave_up.split("giving up after ")[1].split()[0]) <= 5 / 2 + 1  # one Hold per 2 s
+    assert "range sensor" not in text and "ultrasonic" not in text  # the reason is the link
+    assert len([ln for ln in text.splitlines() if "WARNING" in ln or "ERROR" in ln]) <= 6
+
+
+@pytest.mark.slow
+def test_second_actor_on_the_port_exits_with_one_line_and_sigint_in_the_connect_wait_stops_within_1s(cluster):
+    import signal
+
+    udp = free_udp_port()
+    first = actor_proc(
+        cluster, "porta", ["--system-address", f"udpin://127.0.0.1:{udp}", "--connect-wait", "60"]
+    )
+    wait_for(
+        lambda: "connecting to the vehicle" in first.text(), 60, "the first actor's connect wait", [first]
+    )
+    second = subprocess.run(
+        [sys.executable, "-m", "services.actor.mavsdk_backend", "--actor", "portb", "--system-address",
+         f"udpin://127.0.0.1:{udp}", "--run", RUN, "--connect", cluster["endpoint"]],
+        capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+    lines = [ln for ln in (second.stdout + second.stderr).splitlines() if ln.strip()]
+    assert second.returncode == 2 and len(lines) == 1 and "already uses the vehicle connection" in lines[0]
+    time.sleep(1.0)
+    t = time.monotonic()
+    os.kill(first.pid, signal.SIGINT)
+    assert first.proc.wait(timeout=10) == 0
+    assert time.monotonic() - t <= 1.0
+
+
+def test_bad_actor_name_is_one_line():
+    r = subprocess.run(
+        [sys.executable, "-m", "services.actor.mavsdk_backend", "--actor", "bad/name", "--connect", "tcp/127.0.0.1:9"],
+        capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+    lines = [ln for ln in (r.stdout + r.stderr).splitlines() if ln.strip()]
+    assert r.returncode == 2 and len(lines) == 1 and "actor" in lines[0] and "Traceback" not in r.stderr
+
+
+@pytest.mark.slow
+def test_an_unreadable_channel_map_is_one_line_and_no_flight(cluster):
+    udp = free_udp_port()
+    sitl, record = sitl_proc(
+        cluster,
+        "nomap",
+        udp,
+        ["--armed", "--scene", "empty", "--pilot", "none", "--hide-param", "RC_MAP_ROLL"],
+    )
+    actor = actor_proc(
+        cluster, "nomap", ["--system-address", f"udpin://127.0.0.1:{udp}", "--connect-wait", "60"]
+    )
+    assert actor.proc.wait(timeout=60) == 2
+    text = actor.text()
+    assert "cannot read the vehicle parameter RC_MAP_ROLL" in text and "not flying" in text
+    assert "Traceback" not in text and not setpoints(read_record(record))
+    sitl.stop()

@@ -6,9 +6,16 @@ minimum hold and hysteresis). What the sticks do meanwhile: the reference policy
 `iarl.expert.expert.Expert`) or a fixed deflection, written as PWMs with the vehicle's RC calibration, so an
 actor that reads RC_CHANNELS and normalises them with RCx_MIN/TRIM/MAX recovers a_ref.
 
-How to hand back: "mode" flips the mode switch back to OFFBOARD (the emulator accepts it; a real PX4 refuses
-Offboard without a live setpoint stream), "channel" raises a hand-back switch channel for a second, on which
-the actor itself restarts offboard (what a real PX4 needs; see the actor's --handback-channel).
+How to hand back: "mode" flips the mode switch (RC_MAP_FLTMODE) to its OFFBOARD slot (the emulator accepts it;
+a real PX4 refuses Offboard without a live setpoint stream, so the actor commands it on seeing the switch),
+"channel" raises a hand-back switch channel for a second, on which the actor itself starts offboard (see the
+actor's --handback-channel). Every mode change of the pilot moves the mode switch first, so RC_CHANNELS shows
+it at once while HEARTBEAT shows the new mode up to a second later, as on PX4.
+
+Scripted besides the windows: `handover_after` (the pilot hands the vehicle over that many seconds after it
+is armed, and again every HANDOVER_RETRY_S while it has not been flown in OFFBOARD: an actor only takes
+control on a hand-back it watched) and `land_at` (seconds after the start: the pilot takes over if need be,
+lands and stays armed).
 """
 
 from __future__ import annotations
@@ -22,6 +29,7 @@ from iarl.sim.drone import DroneState
 
 SWITCH_LOW, SWITCH_HIGH = 1100, 1900
 HANDBACK_PULSE_S = 1.0
+HANDOVER_RETRY_S = 3.0
 
 
 @dataclass(frozen=True)
@@ -56,6 +64,10 @@ class EmulatedPilot:
         handback: str = "mode",
         handback_channel: int = 0,
         on_event: Callable[[dict], None] | None = None,
+        handover_after: float | None = None,
+        land_at: tuple[float, ...] = (),
+        handback_at: tuple[float, ...] = (),
+        t0: float = 0.0,
     ) -> None:
         """`rule`: a SafetyPilot deciding from the true state and `geometry` (instead of `windows`)."""
         if handback not in ("mode", "channel"):
@@ -67,6 +79,11 @@ class EmulatedPilot:
         self.on_event = on_event or (lambda _e: None)
         self.in_control = False
         self._pulse_until: float | None = None
+        self.handover_after, self.t0 = handover_after, t0
+        self._armed_at: float | None = None
+        self._next_handover: float | None = None
+        self._landings = sorted(land_at)
+        self._handbacks = sorted(handback_at)
         if handback_channel:
             vehicle.set_channel(handback_channel, SWITCH_LOW)
 
@@ -77,18 +94,57 @@ class EmulatedPilot:
         t = now - v.first_offboard
         return any(w.at <= t < w.at + w.duration for w in self.windows)
 
+    def _hand_over(self, now: float) -> None:
+        """The hand-back input: the mode switch to OFFBOARD, or a pulse of the hand-back channel."""
+        if self.handback == "mode":
+            self.v.pilot_switch("OFFBOARD", now)
+        else:
+            self.v.set_channel(self.handback_channel, SWITCH_HIGH)
+            self._pulse_until = now + HANDBACK_PULSE_S
+            self.on_event({"type": "handback_switch", "t": now, "channel": self.handback_channel})
+
+    def _scripted(self, now: float) -> None:
+        v = self.v
+        if self._landings and now - self.t0 >= self._landings[0]:
+            self._landings.pop(0)
+            self.in_control = False
+            v.set_sticks(None)
+            if v.mode not in ("ALTCTL", "POSCTL", "STABILIZED", "MANUAL"):
+                v.pilot_switch(self.pilot_mode, now)
+            v.land(now)
+        if self._handbacks and now - self.t0 >= self._handbacks[0] and self._pulse_until is None:
+            self._handbacks.pop(0)
+            if self.handback == "mode" and v.mode_switch.selected(v.rc) == "OFFBOARD":
+                v.pilot_switch(self.pilot_mode, now)  # the switch must come from below to be a transition
+            self._hand_over(now)
+        if self.handover_after is None or not v.in_air or v.first_offboard is not None:
+            return
+        if self._armed_at is None:
+            self._armed_at = now
+            self._next_handover = now + self.handover_after
+        if now < self._next_handover or self._pulse_until is not None:
+            return
+        self._next_handover = now + HANDOVER_RETRY_S
+        if self.handback == "mode" and v.mode_switch.selected(v.rc) == "OFFBOARD":
+            v.pilot_switch(self.pilot_mode, now)  # not taken: back to the pilot's mode, to try again
+            return
+        self.on_event({"type": "handover", "t": now, "by": self.handback})
+        self._hand_over(now)
+
     def update(self, now: float) -> None:
         """Call at the decision rate (10 Hz)."""
         v = self.v
         if self._pulse_until is not None and now >= self._pulse_until:
             v.set_channel(self.handback_channel, SWITCH_LOW)
             self._pulse_until = None
-        if v.first_offboard is None or not v.armed:
+        self._scripted(now)
+        if v.first_offboard is None or not v.in_air:
             return
         want = self.wants_control(now)
         if want and not self.in_control and v.mode == "OFFBOARD":
             self.in_control = True
-            v.set_mode(self.pilot_mode, now, "pilot")
+            v.pilot_switch(self.pilot_mode, now)
+            self.on_event({"type": "takeover", "t": now, "mode": self.pilot_mode})
         if not self.in_control:
             return
         if v.mode != self.pilot_mode:  # someone else changed the mode meanwhile: let go, hand nothing back
@@ -110,9 +166,4 @@ class EmulatedPilot:
         # hand back: sticks centred first, then the switch
         self.in_control = False
         v.set_sticks(None)
-        if self.handback == "mode":
-            v.set_mode("OFFBOARD", now, "pilot")
-        else:
-            v.set_channel(self.handback_channel, SWITCH_HIGH)
-            self._pulse_until = now + HANDBACK_PULSE_S
-            self.on_event({"type": "handback_switch", "t": now, "channel": self.handback_channel})
+        self._hand_over(now)

@@ -124,3 +124,81 @@ class StickMap:
         if p is None or r is None or p in (0, 65535) or r in (0, 65535):  # 0 / UINT16_MAX: channel unused
             return None
         return self.pitch.normalise(p), self.roll.normalise(r)
+
+
+# --- the pilot's mode switch -------------------------------------------------------------------------------------
+# PX4 maps one RC channel (RC_MAP_FLTMODE) to six mode slots; COM_FLTMODE1..6 say which mode each slot selects
+# (values from PX4's commander_params.c; -1 = unassigned). The actor reads the switch from RC_CHANNELS because
+# PX4 sends HEARTBEAT (the flight mode) at 1 Hz only: the switch is seen within one RC_CHANNELS period.
+MODE_SLOT_NUM = 6
+FLTMODE_VALUES: dict[int, str] = {
+    0: "MANUAL",
+    1: "ALTCTL",
+    2: "POSCTL",
+    3: "MISSION",
+    4: "HOLD",
+    5: "RETURN_TO_LAUNCH",
+    6: "ACRO",
+    7: "OFFBOARD",
+    8: "STABILIZED",
+    10: "TAKEOFF",
+    11: "LAND",
+}
+FLTMODE_OF_NAME = {name: value for value, name in FLTMODE_VALUES.items()}
+
+
+def mode_slot(value: float) -> int:
+    """The slot 1..6 a normalised mode-switch value in [-1, 1] selects, as PX4's rc_update computes it."""
+    half = 1.0 / MODE_SLOT_NUM
+    lo, hi = -1.05, 1.05  # PX4 offsets the range a little beyond -1 / +1
+    slot = int((((value - lo) * MODE_SLOT_NUM + half) / (hi - lo)) + half) + 1
+    return max(1, min(MODE_SLOT_NUM, slot))
+
+
+def slot_value(slot: int) -> float:
+    """A normalised switch value in the middle of `slot` (the inverse of `mode_slot`, for an emulated radio)."""
+    values = [v / 1000.0 for v in range(-1000, 1001)]
+    inside = [v for v in values if mode_slot(v) == slot]
+    if not inside:
+        raise ValueError(f"mode slot {slot} is not reachable")
+    return (inside[0] + inside[-1]) / 2.0
+
+
+@dataclass(frozen=True)
+class ModeSwitch:
+    """The pilot's mode switch (RC_MAP_FLTMODE with COM_FLTMODE1..6) and, where mapped, the offboard switch
+    (RC_MAP_OFFB_SW with its threshold RC_OFFB_TH, on PX4 versions that have it)."""
+
+    channel: int = 0  # 0: no mode switch mapped
+    cal: RcChannel = RcChannel()
+    slots: tuple[str | None, ...] = (None,) * MODE_SLOT_NUM  # the mode each slot selects, None = unassigned
+    offboard_channel: int = 0
+    offboard_cal: RcChannel = RcChannel()
+    offboard_th: float = 0.75
+
+    def slot(self, channels: dict[int, int]) -> int | None:
+        pwm = channels.get(self.channel) if self.channel else None
+        if pwm is None or pwm in (0, 65535):
+            return None
+        return mode_slot(self.cal.normalise(pwm))
+
+    def selected(self, channels: dict[int, int]) -> str | None:
+        """The mode the switch selects now (None: no switch, no signal, or an unassigned slot)."""
+        s = self.slot(channels)
+        return None if s is None else self.slots[s - 1]
+
+    def offboard_on(self, channels: dict[int, int]) -> bool | None:
+        pwm = channels.get(self.offboard_channel) if self.offboard_channel else None
+        if pwm is None or pwm in (0, 65535):
+            return None
+        v = 0.5 * self.offboard_cal.normalise(pwm) + 0.5  # PX4: [-1, 1] -> [0, 1], then the threshold
+        return v < -self.offboard_th if self.offboard_th < 0 else v > self.offboard_th
+
+    def pwm_for(self, mode: str) -> int:
+        """The PWM that selects `mode` (for an emulated pilot); ValueError if no slot selects it."""
+        if mode not in self.slots:
+            raise ValueError(f"no mode slot selects {mode}")
+        return self.cal.pwm(slot_value(self.slots.index(mode) + 1))
+
+    def param_names(self) -> dict[str, str]:
+        return {f"slot{i}": f"COM_FLTMODE{i}" for i in range(1, MODE_SLOT_NUM + 1)}

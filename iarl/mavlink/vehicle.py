@@ -37,9 +37,10 @@ from iarl.sim.drone import Drone, DroneState
 PHYSICS_HZ = 40  # Drone's 240 Hz inner loops in blocks of 6
 HOME = (47.397742, 8.545594, 488.0)  # lat, lon (deg), AMSL altitude (m): PX4 SITL's default home
 EARTH_R = 6_378_137.0
-# telemetry rates (Hz); PX4 sends HEARTBEAT at 1 Hz, faster here so a mode change is seen within 0.2 s
+# telemetry rates (Hz); HEARTBEAT at PX4's 1 Hz, strictly periodic as PX4's stream (a mode change waits for
+# the next one), so an actor must read the pilot's switch from RC_CHANNELS to see a take-over in time
 RATES = {
-    "heartbeat": 5.0,
+    "heartbeat": 1.0,
     "sys_status": 1.0,
     "extended_sys_state": 2.0,
     "attitude": 20.0,
@@ -56,13 +57,33 @@ ULTRASONIC = (
     (mav.MAV_SENSOR_ROTATION_NONE, 1),
     (mav.MAV_SENSOR_ROTATION_YAW_90, 2),
 )
+ORIENTATION_DEG = {
+    mav.MAV_SENSOR_ROTATION_YAW_270: 270,
+    mav.MAV_SENSOR_ROTATION_NONE: 0,
+    mav.MAV_SENSOR_ROTATION_YAW_90: 90,
+}
 
 
-def default_params(stick: px4.StickMap, hover_thrust: float = 0.5, offboard_loss_s: float = 1.0) -> dict:
+# the emulated radio's mode switch: RC_MAP_FLTMODE = 5, a slot for each mode the pilot or the actor uses
+MODE_SWITCH = px4.ModeSwitch(
+    channel=5, slots=("POSCTL", "STABILIZED", "MANUAL", "ALTCTL", "HOLD", "OFFBOARD")
+)
+
+
+def default_params(
+    stick: px4.StickMap,
+    hover_thrust: float = 0.5,
+    offboard_loss_s: float = 1.0,
+    mode_switch: px4.ModeSwitch = MODE_SWITCH,
+) -> dict:
     """name -> (value, MAV_PARAM_TYPE) of the parameters the emulator serves."""
     p: dict[str, tuple[float, int]] = {}
     for ch in range(1, 9):
-        cal = {stick.roll_channel: stick.roll, stick.pitch_channel: stick.pitch}.get(ch, px4.RcChannel())
+        cal = {
+            stick.roll_channel: stick.roll,
+            stick.pitch_channel: stick.pitch,
+            mode_switch.channel: mode_switch.cal,
+        }.get(ch, px4.RcChannel())
         for field, name in px4.rc_param_names(ch).items():
             p[name] = (float(getattr(cal, field)), mav.MAV_PARAM_TYPE_REAL32)
     for name, ch in (
@@ -70,8 +91,14 @@ def default_params(stick: px4.StickMap, hover_thrust: float = 0.5, offboard_loss
         ("RC_MAP_PITCH", stick.pitch_channel),
         ("RC_MAP_THROTTLE", 3),
         ("RC_MAP_YAW", 4),
+        ("RC_MAP_FLTMODE", mode_switch.channel),
+        ("RC_MAP_OFFB_SW", mode_switch.offboard_channel),
     ):
         p[name] = (ch, mav.MAV_PARAM_TYPE_INT32)
+    for i, mode in enumerate(mode_switch.slots, 1):
+        value = -1 if mode is None else px4.FLTMODE_OF_NAME[mode]
+        p[f"COM_FLTMODE{i}"] = (value, mav.MAV_PARAM_TYPE_INT32)
+    p["RC_OFFB_TH"] = (mode_switch.offboard_th, mav.MAV_PARAM_TYPE_REAL32)
     p["MPC_THR_HOVER"] = (hover_thrust, mav.MAV_PARAM_TYPE_REAL32)
     p["COM_OF_LOSS_T"] = (offboard_loss_s, mav.MAV_PARAM_TYPE_REAL32)
     return p
@@ -128,12 +155,17 @@ class EmulatedVehicle:
         now: float = 0.0,
         system_id: int = 1,
         armed: bool = False,
+        mode_switch: px4.ModeSwitch = MODE_SWITCH,
+        ranges: tuple[int, ...] = (270, 0, 90),
+        hidden_params: tuple[str, ...] = (),
     ) -> None:
         """`start`: (x, y, yaw) in the simulation's frame, also the local NED origin (default the scene's
         start); `stick_tilt`: the tilt a full stick commands in the pilot's modes (default the simulation's
         0.1 rad, so a_ref means what the policy's action means); `wind`: a steady acceleration (east, north)
         in m/s^2; `on_event(dict)`: every mode change, setpoint, command and collision, for a flight record; `armed`:
-        start armed and hovering, as after the pilot's take-off."""
+        start armed and hovering, as after the pilot's take-off; `ranges`: the DISTANCE_SENSOR orientations
+        fitted, as yaw degrees (270 left, 0 front, 90 right); `hidden_params`: parameters never answered (a
+        read of them times out, as over a lossy link)."""
         base = sim or SimConfig()
         self.stick = stick or px4.StickMap()
         self.stick_tilt = base.max_tilt if stick_tilt is None else stick_tilt
@@ -146,8 +178,12 @@ class EmulatedVehicle:
         self.world = world
         self.hover_thrust, self.max_climb = hover_thrust, max_climb
         self.offboard_loss_s, self.wind = offboard_loss_s, wind
-        self.params = default_params(self.stick, hover_thrust, offboard_loss_s)
+        self.mode_switch = mode_switch
+        self.params = default_params(self.stick, hover_thrust, offboard_loss_s, mode_switch)
+        for name in hidden_params:
+            self.params.pop(name, None)
         self._param_names = list(self.params)
+        self.range_orientations = tuple(ranges)
         self.on_event = on_event or (lambda _e: None)
         self.mav = mav.MAVLink(_Writer(send), srcSystem=system_id, srcComponent=mav.MAV_COMP_ID_AUTOPILOT1)
         self.mav.robust_parsing = True
@@ -162,6 +198,11 @@ class EmulatedVehicle:
         self.first_offboard: float | None = None
         self._offboard_since = now
         self.rc = {ch: 1500 for ch in range(1, 9)}
+        if mode_switch.channel and start_mode in mode_switch.slots:
+            self.rc[mode_switch.channel] = mode_switch.pwm_for(
+                start_mode
+            )  # the switch where the pilot left it
+        self.landed = False  # armed on the ground after the pilot's landing
         self.z_ref = self.cfg.height
         self.yaw_ref = yaw0
         self.ranges = [4.0, 4.0, 4.0]
@@ -195,12 +236,32 @@ class EmulatedVehicle:
         self.mode = name
         if name == "OFFBOARD":
             self._offboard_since = now  # the loss timer starts at the switch (a pilot's hand-back included)
-            if self.first_offboard is None:
+            fresh = self.setpoint is not None and now - self.setpoint.t <= OFFBOARD_SIGNAL_S
+            if self.first_offboard is None and fresh:
                 self.first_offboard = now
         # a mode change takes the current altitude and heading as the ones to hold
         self.z_ref = max(self.drone.s.z, 0.2) if self.armed else self.cfg.height
         self.yaw_ref = self.drone.s.yaw
-        self._next["heartbeat"] = now  # announce it at once, as PX4 does
+        # no HEARTBEAT at once: PX4's heartbeat stream keeps its rate, the new mode shows in the next one
+
+    def pilot_switch(self, name: str, now: float) -> None:
+        """The pilot moves the mode switch to `name`'s slot: RC_CHANNELS shows it at once, the mode follows
+        (as PX4 switches on a change of slot)."""
+        if self.mode_switch.channel and name in self.mode_switch.slots:
+            self.rc[self.mode_switch.channel] = self.mode_switch.pwm_for(name)
+            self._next["rc"] = now
+        self.set_mode(name, now, "pilot")
+
+    @property
+    def in_air(self) -> bool:
+        return self.armed and not self.landed and not self.crashed
+
+    def land(self, now: float) -> None:
+        """The pilot lands and stays armed (the landing itself is not emulated, as the take-off is not)."""
+        s = self.drone.s
+        s.z, s.vx, s.vy, s.vz = 0.0, 0.0, 0.0, 0.0
+        self.landed = True
+        self.on_event({"type": "landed", "t": now, "armed": self.armed})
 
     def set_sticks(self, a_ref: tuple[float, float] | None) -> None:
         """The pilot's right stick at (pitch, roll) in [-1, 1] (None: centred), as PWMs on the mapped channels."""
@@ -237,6 +298,7 @@ class EmulatedVehicle:
                 result = mav.MAV_RESULT_DENIED
             elif arm != self.armed:
                 self.armed = arm
+                self.landed = False
                 s = self.drone.s
                 # the pilot's take-off (or landing) is instantaneous: armed means hovering at flight height
                 s.z = self.cfg.height if arm else 0.0
@@ -317,6 +379,8 @@ class EmulatedVehicle:
         )
         if not ignore_attitude:
             self.setpoint = Setpoint(now, roll, pitch, yaw, thrust)
+            if self.mode == "OFFBOARD" and self.first_offboard is None:
+                self.first_offboard = now  # the pilot's switch to OFFBOARD counts once it is flown
 
     def _on_param_request_read(self, msg: Any, now: float) -> None:
         name = (
@@ -374,7 +438,7 @@ class EmulatedVehicle:
 
     def _physics(self, now: float) -> None:
         dt = 1.0 / PHYSICS_HZ
-        if not self.armed or self.crashed:
+        if not self.in_air:
             self.t_physics = now
             return
         blocks = 0
@@ -431,7 +495,7 @@ class EmulatedVehicle:
         self.mav.sys_status_send(sensors, sensors, sensors, 200, 16000, 1000, 90, 0, 0, 0, 0, 0, 0)
 
     def _send_extended(self) -> None:
-        landed = mav.MAV_LANDED_STATE_IN_AIR if self.armed else mav.MAV_LANDED_STATE_ON_GROUND
+        landed = mav.MAV_LANDED_STATE_IN_AIR if self.in_air else mav.MAV_LANDED_STATE_ON_GROUND
         self.mav.extended_sys_state_send(mav.MAV_VTOL_STATE_UNDEFINED, landed)
 
     def _send_extended_sys_state(self, now: float) -> None:
@@ -481,6 +545,8 @@ class EmulatedVehicle:
             self.ranges = [float(r) for r in self.world.ultrasonic(self.drone.s)]
         max_cm = int(self.cfg.ultrasonic_max * 100)
         for (orientation, sensor_id), r in zip(ULTRASONIC, self.ranges, strict=True):
+            if ORIENTATION_DEG[orientation] not in self.range_orientations:
+                continue  # not fitted on this drone
             cm = max(US_MIN_CM, min(max_cm, round(r * 100)))
             self.mav.distance_sensor_send(
                 self._ms(now),

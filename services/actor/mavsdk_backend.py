@@ -8,12 +8,14 @@ and are clamped to --max-tilt; yaw is held at the heading where the actor took c
 this actor's own altitude loop (attitude offboard does not hold altitude). A level setpoint is sent before
 offboard is started, as PX4 requires.
 
-The expert is the safety pilot: the flight mode leaving OFFBOARD for a pilot mode (ALTCTL, POSCTL,
-STABILIZED, MANUAL) is g = 1, and the sticks (RC_CHANNELS through MAVSDK's MavlinkDirect, normalised with
-the vehicle's RC_MAP_ROLL / RC_MAP_PITCH and RCx_MIN / TRIM / MAX / REV / DZ parameters) are a_ref. While the
-pilot flies, this actor sends nothing; it records, and the policy keeps seeing every frame. The pilot hands
-back by switching to OFFBOARD again or, on a real PX4 (which refuses Offboard without a live setpoint
-stream), with the --handback-channel switch, on which the actor restarts offboard itself.
+The expert is the safety pilot. The actor never takes the vehicle by itself: after start-up, after any Hold
+and after a lost link it flies only once it has watched the pilot's hand-back happen (the --handback-channel
+switch, or the mode switch to its OFFBOARD slot, seen off then on), and only through one entry gate (armed,
+in the air, inside --alt-band and the geofence, fresh depth / ranges / position / RC, weights loaded). A refused
+entry is logged with its reason once. The take-over is read from RC_CHANNELS (the mode switch of RC_MAP_FLTMODE
+with COM_FLTMODE1..6, or RC_MAP_OFFB_SW) the moment it arrives, besides HEARTBEAT (1 Hz on PX4): from then on
+no setpoint goes out, the steps are g = 1 and the sticks (RC_MAP_ROLL / RC_MAP_PITCH with RCx_MIN / TRIM / MAX
+/ REV / DZ) are a_ref. A channel map that cannot be read is said in one line and the actor does not fly.
 
 Observations, built exactly as the simulation's (`iarl.sim.sensors.Sensors.encode`): the depth image of the
 companion computer's camera from Zenoh (`iarl/<run>/depth/<actor>`, format in `iarl.mavlink.depth`), the
@@ -22,10 +24,15 @@ velocity from LOCAL_POSITION_NED rotated into the body frame, and the goal angle
 --goal, both placed in the simulation's frame by the pose where the actor first took control
 (`iarl.mavlink.frames.EntryFrame`).
 
-Safety: it arms only with --arm and enters offboard only armed and in the air. Stale observations (depth
-older than --max-obs-age, ultrasonic or position likewise) or a learner gone for --max-learner-gap make it
-hold: a level setpoint at once, PX4's Hold mode after --hold-timeout. Leaving the --geofence box around the
-entry point ends offboard and commands Hold. After any Hold, only the pilot's hand-back starts it again.
+Safety: it arms only with --arm, only once everything needed to fly is present (depth, the three ranges,
+position, RC, weights), and disarms on exit if it armed and the vehicle never left the ground. Stale
+observations (depth older than --max-obs-age, ultrasonic, position or RC likewise) or a learner gone for
+--max-learner-gap make it hold: a level setpoint at once, PX4's Hold mode after --hold-timeout. Leaving the
+--geofence box around the entry point ends offboard and commands Hold. No MAVLink from the vehicle for
+--link-timeout is "vehicle link lost" (said once): setpoints stop, Hold is commanded once every
+LINK_HOLD_PERIOD_S (2 s) if the actor had control, and the actor exits after --link-lost-exit (or waits; 0).
+One actor per vehicle connection: a second on the same port exits with one line. SIGINT / SIGTERM stop it
+within a second in every wait.
 
 Data: each chunk is written to the spool (services/actor/spool.py, one file per chunk, atomically) before it
 is published on `iarl/<run>/traj/<actor>`, and resent until the learner acknowledges it on
@@ -40,12 +47,23 @@ import logging
 import math
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
+from services.actor.mavsdk_safety import (
+    Fitness,
+    HandbackWatcher,
+    Notice,
+    State,
+    TakeoverGuard,
+    entry_refusal,
+    reason_key,
+)
+from services.actor.mavsdk_vehicle import US_NAMES, Interrupted, PortLock, Vehicle
 from services.common import (
     ServiceError,
     add_standard_args,
+    check_name,
     limit_threads,
     open_zenoh,
     run_service,
@@ -56,10 +74,10 @@ from services.common import (
 log = logging.getLogger("actor")
 
 REAL_SCENARIO = 1000  # the chunk's scenario field for real flights (the simulation's scenes are 0..99)
-ENTRY_CONFIRM_S = 3.0  # how long offboard.start() may take to show OFFBOARD in the heartbeat
-HANDBACK_PWM = 1700  # a hand-back switch above this is "on"
-# DISTANCE_SENSOR orientation -> index in the simulation's (left, front, right) ranges
-US_ORIENTATION = {6: 0, 0: 1, 2: 2}
+ENTRY_CONFIRM_S = 3.0  # how long the OFFBOARD command may take to be acknowledged and show in HEARTBEAT
+HANDBACK_PWM = 1700  # a hand-back switch above this is "on", below 1300 "off"
+HANDBACK_OFF_PWM = 1300
+LINK_HOLD_PERIOD_S = 2.0  # with the link lost, Hold is commanded at most once per this period
 
 
 def _pair(text: str) -> tuple[float, float]:
@@ -128,19 +146,29 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     g.add_argument(
         "--arm",
         action="store_true",
-        help="arm the vehicle if it is disarmed (default: never arm; the pilot arms)",
+        help="arm the vehicle if it is disarmed, once depth, the three ranges, position, RC and weights are all "
+        "present; disarm on exit if it never left the ground (default: never arm; the pilot arms)",
     )
     g.add_argument(
         "--handback-channel",
         type=int,
         default=0,
-        help="RC channel of the pilot's hand-back switch: while the pilot flies, the switch going high makes the actor restart offboard (a real PX4 refuses an RC switch to Offboard without a setpoint stream). 0 = off: the pilot hands back by switching to OFFBOARD",
+        help="RC channel of the pilot's hand-back switch: switched from low (<1300) to high (>1700) while the "
+        "actor watches, it hands the vehicle to the actor, which starts offboard itself (a real PX4 refuses an "
+        "RC switch to Offboard without a setpoint stream). 0 = the mode switch (RC_MAP_FLTMODE) moved to the "
+        "slot that selects Offboard is the hand-back. The actor never takes control without one",
     )
     g.add_argument(
-        "--wait-handback",
-        action="store_true",
-        help="take control only when the pilot hands over (mode switch to OFFBOARD or --handback-channel), "
-        "the first time too (default: the actor starts offboard itself once armed and in the air)",
+        "--link-timeout",
+        type=_positive,
+        default=1.5,
+        help="seconds without any MAVLink from the vehicle before the link is lost (default: 1.5)",
+    )
+    g.add_argument(
+        "--link-lost-exit",
+        type=_non_negative,
+        default=30.0,
+        help="exit (code 2) after the link has been lost this many seconds; 0 = wait for it forever (default: 30)",
     )
     g.add_argument(
         "--mavsdk-log",
@@ -183,6 +211,13 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         type=_positive,
         default=1.5,
         help="metres above or below the entry altitude that also end offboard (default: 1.5)",
+    )
+    c.add_argument(
+        "--alt-band",
+        type=_pair,
+        default=(0.5, 3.0),
+        metavar="MIN,MAX",
+        help="offboard is entered only between these heights in metres above home (default: 0.5,3)",
     )
     c.add_argument(
         "--goal",
@@ -264,204 +299,14 @@ def _reason(problem: str) -> str:
     for word, label in (
         ("depth", "depth"),
         ("position", "telemetry"),
-        ("ultrasonic", "ranges"),
+        ("range", "ranges"),
         ("learner", "learner"),
+        ("link", "link"),
+        ("RC_CHANNELS", "rc"),
     ):
         if word in problem:
             return label
     return "other"
-
-
-# --- what MAVSDK tells us ----------------------------------------------------------------------------------------
-
-
-@dataclass
-class Telemetry:
-    """The latest of each stream with the monotonic time it arrived; written by MAVSDK's callback thread."""
-
-    lock: threading.Lock = field(default_factory=threading.Lock)
-    mode: str = "UNKNOWN"
-    armed: bool = False
-    in_air: bool = False
-    pos: tuple = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # north, east, down, v_north, v_east, v_down
-    pos_t: float = -math.inf
-    att: tuple = (0.0, 0.0, 0.0)  # roll, pitch, yaw (radians, FRD / NED)
-    att_t: float = -math.inf
-    rc: dict = field(default_factory=dict)  # channel -> PWM
-    rc_t: float = -math.inf
-    ranges: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    ranges_t: list = field(default_factory=lambda: [-math.inf] * 3)
-
-    def on_mode(self, mode, _ud=None) -> None:
-        with self.lock:
-            self.mode = mode.name
-
-    def on_armed(self, armed, _ud=None) -> None:
-        self.armed = bool(armed)
-
-    def on_in_air(self, in_air, _ud=None) -> None:
-        self.in_air = bool(in_air)
-
-    def on_position_velocity(self, pv, _ud=None) -> None:
-        p, v = pv.position, pv.velocity
-        with self.lock:
-            self.pos = (p.north_m, p.east_m, p.down_m, v.north_m_s, v.east_m_s, v.down_m_s)
-            self.pos_t = time.monotonic()
-
-    def on_attitude(self, e, _ud=None) -> None:
-        with self.lock:
-            self.att = (math.radians(e.roll_deg), math.radians(e.pitch_deg), math.radians(e.yaw_deg))
-            self.att_t = time.monotonic()
-
-    def on_rc(self, msg, _ud=None) -> None:
-        f = json.loads(msg.fields_json)
-        n = int(f.get("chancount", 18)) or 18
-        rc = {ch: int(f.get(f"chan{ch}_raw", 0)) for ch in range(1, min(n, 18) + 1)}
-        with self.lock:
-            self.rc, self.rc_t = rc, time.monotonic()
-
-    def on_distance(self, msg, _ud=None) -> None:
-        f = json.loads(msg.fields_json)
-        i = US_ORIENTATION.get(int(f.get("orientation", -1)))
-        if i is None:
-            return
-        with self.lock:
-            self.ranges[i] = float(f.get("current_distance", 0)) / 100.0
-            self.ranges_t[i] = time.monotonic()
-
-
-class Vehicle:
-    """The MAVSDK side: connection, parameters, telemetry subscriptions and the few commands the actor sends."""
-
-    def __init__(self, args: argparse.Namespace) -> None:
-        try:
-            import mavsdk
-        except ImportError:
-            raise ServiceError(
-                "the MAVSDK backend needs the mavsdk package (4.x): pip install -c constraints.txt -e '.[drone]'"
-            ) from None
-        from mavsdk import ComponentType, Configuration, ConnectionResult, Mavsdk
-        from mavsdk.plugins.action import Action
-        from mavsdk.plugins.mavlink_direct import MavlinkDirect
-        from mavsdk.plugins.offboard import Attitude, Offboard
-        from mavsdk.plugins.param import Param
-        from mavsdk.plugins.telemetry import Telemetry as MavTelemetry
-
-        self._install_log(mavsdk, args.mavsdk_log)
-        self.Attitude = Attitude
-        self.mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER))
-        result = self.mavsdk.add_any_connection(args.system_address)
-        if result != ConnectionResult.SUCCESS:
-            raise ServiceError(
-                f"MAVSDK cannot open {args.system_address}: {result.name}; check the URL (udpin://HOST:PORT, serial:///dev/...:BAUD) and that the port is free"
-            )
-        system = self.mavsdk.first_autopilot(args.connect_wait)
-        if system is None:
-            raise ServiceError(
-                f"no autopilot heartbeat on {args.system_address} within {args.connect_wait:.0f}s: is the vehicle (or `iarl sitl`) sending there?"
-            )
-        self.system = system
-        kind = system.autopilot_type().name
-        if kind != "PX4":
-            log.warning("the autopilot reports itself as %s: flight modes are read as PX4's", kind)
-        self.tel = Telemetry()
-        self.telemetry = MavTelemetry(system)
-        self.offboard = Offboard(system)
-        self.action = Action(system)
-        self.param = Param(system)
-        self.direct = MavlinkDirect(system)
-        t = self.tel
-        self.telemetry.subscribe_flight_mode(t.on_mode)
-        self.telemetry.subscribe_armed(t.on_armed)
-        self.telemetry.subscribe_in_air(t.on_in_air)
-        self.telemetry.subscribe_position_velocity_ned(t.on_position_velocity)
-        self.telemetry.subscribe_attitude_euler(t.on_attitude)
-        self.direct.subscribe_message("RC_CHANNELS", t.on_rc)
-        self.direct.subscribe_message("DISTANCE_SENSOR", t.on_distance)
-
-    @staticmethod
-    def _install_log(mavsdk, level_name: str) -> None:
-        """MAVSDK's log lines into our logging, at or above `level_name`."""
-        lowest = getattr(logging, str(level_name).upper(), logging.WARNING)
-        to_py = {0: logging.DEBUG, 1: logging.INFO, 2: logging.WARNING, 3: logging.ERROR}
-        mlog = logging.getLogger("mavsdk")
-
-        def handler(level, message, _file, _line) -> bool:
-            lv = to_py.get(int(level), logging.INFO)
-            if lv >= lowest:
-                mlog.log(lv, "%s", message)
-            return True  # never MAVSDK's own colour lines on stdout
-
-        mavsdk.log_subscribe(handler)
-
-    def param_float(self, name: str, default: float | None = None) -> float:
-        try:
-            return float(self.param.get_param_float(name))
-        except Exception as e:
-            if default is None:
-                raise ServiceError(f"cannot read the vehicle parameter {name}: {e}") from None
-            return default
-
-    def param_int(self, name: str, default: int | None = None) -> int:
-        try:
-            return int(self.param.get_param_int(name))
-        except Exception as e:
-            if default is None:
-                raise ServiceError(f"cannot read the vehicle parameter {name}: {e}") from None
-            log.warning("vehicle parameter %s unreadable (%s): using %d", name, e, default)
-            return default
-
-    def stick_map(self):
-        """RC_MAP_ROLL / RC_MAP_PITCH and their channels' calibration, read from the vehicle."""
-        from iarl.mavlink import px4
-
-        chans = {"roll": self.param_int("RC_MAP_ROLL", 1), "pitch": self.param_int("RC_MAP_PITCH", 2)}
-        cal = {}
-        for axis, ch in chans.items():
-            names = px4.rc_param_names(ch)
-            values = {f: self.param_float(n) for f, n in names.items() if f in ("min", "trim", "max")}
-            values["rev"] = self.param_float(names["rev"], 1.0)
-            values["dz"] = self.param_float(names["dz"], 0.0)
-            if not values["min"] < values["trim"] < values["max"]:
-                raise ServiceError(
-                    f"RC{ch} calibration min {values['min']} / trim {values['trim']} / max {values['max']} is not ordered: calibrate the radio"
-                )
-            cal[axis] = px4.RcChannel(**values)
-        return px4.StickMap(chans["roll"], chans["pitch"], cal["roll"], cal["pitch"])
-
-    def set_attitude(self, roll: float, pitch: float, yaw: float, thrust: float) -> None:
-        """FRD / NED radians and normalised thrust."""
-        self.offboard.set_attitude(
-            self.Attitude(math.degrees(roll), math.degrees(pitch), math.degrees(yaw), thrust)
-        )
-
-    def start_offboard(self) -> str | None:
-        """Start offboard (a setpoint must have been set); None on success, else the reason."""
-        try:
-            self.offboard.start()
-            return None
-        except Exception as e:
-            return str(e)
-
-    def hold(self) -> None:
-        """End offboard into PX4's Hold (MAVSDK's offboard.stop commands Hold); action.hold as a fallback."""
-        try:
-            self.offboard.stop()
-        except Exception as e:
-            log.warning("offboard.stop failed (%s): commanding Hold", e)
-            try:
-                self.action.hold()
-            except Exception as e2:
-                log.error("Hold was not accepted: %s; the pilot must take over", e2)
-
-    def arm(self) -> None:
-        try:
-            self.action.arm()
-        except Exception as e:
-            raise ServiceError(f"the vehicle refused to arm: {e}") from None
-
-    def close(self) -> None:
-        self.mavsdk.destroy()
 
 
 # --- the actor -----------------------------------------------------------------------------------------------------
@@ -485,6 +330,18 @@ class MavsdkActor:
 
     # every loop below is bounded by `stop` and a deadline
     def run(self) -> int:
+        check_name(self.args.actor, "actor")  # a bad name is one line, not a traceback
+        # the vehicle connection is this actor's alone: checked before anything is loaded or connected
+        self.port_lock = PortLock(self.args.system_address)
+        try:
+            return self._run()
+        except Interrupted:
+            log.info("stopped while waiting")
+            return 0
+        finally:
+            self.port_lock.release()
+
+    def _run(self) -> int:
         limit_threads(1)
         import numpy as np
 
@@ -499,13 +356,14 @@ class MavsdkActor:
         from services.actor.spool import Spool
 
         args = self.args
-        keys.check_name(args.actor, "actor")
         if args.max_tilt > 0.35:
             raise ServiceError("--max-tilt above 0.35 rad (20 degrees) is not a safe limit for this policy")
         if not 0.0 <= args.thrust_range[0] < args.thrust_range[1] <= 1.0:
             raise ServiceError("--thrust-range must be MIN,MAX with 0 <= MIN < MAX <= 1")
         if args.handback_channel < 0 or args.handback_channel > 18:
-            raise ServiceError("--handback-channel must be an RC channel 1..18 (0 = off)")
+            raise ServiceError("--handback-channel must be an RC channel 1..18 (0 = the mode switch)")
+        if not args.alt_band[0] < args.alt_band[1]:
+            raise ServiceError("--alt-band must be MIN,MAX metres with MIN < MAX")
         self.sim = SimConfig()
         self.sensors = Sensors(None, self.sim)  # encode() only: the ranges come from the vehicle
         self.np = np
@@ -602,17 +460,36 @@ class MavsdkActor:
                 self.version,
                 args.system_address,
             )
-            self.vehicle = Vehicle(args)
-            self.stick = self.vehicle.stick_map()
+            self.vehicle = Vehicle(args, self.stop)
+            v = self.vehicle
+            self.stick = v.stick_map()
+            self.switch = v.mode_switch()
+            if (
+                not args.handback_channel
+                and "OFFBOARD" not in self.switch.slots
+                and not self.switch.offboard_channel
+            ):
+                raise ServiceError(
+                    "no hand-back input: no COM_FLTMODE1..6 slot selects Offboard and no offboard switch is mapped; "
+                    "assign Offboard to a mode-switch slot or pass --handback-channel"
+                )
             self.hover = (
                 args.hover_thrust
                 if args.hover_thrust is not None
-                else self.vehicle.param_float("MPC_THR_HOVER", 0.5)
+                else v.param_float("MPC_THR_HOVER", "hover thrust", 0.5)
             )
+            self.guard = TakeoverGuard(self.switch)
+            v.tel.on_rc_hook = self.guard.on_rc
             log.info(
-                "vehicle found: RC roll ch%d, pitch ch%d; hover thrust %.2f",
+                "vehicle found: RC roll ch%d, pitch ch%d; mode switch ch%d (slots %s)%s; hand-back by %s; hover thrust %.2f",
                 self.stick.roll_channel,
                 self.stick.pitch_channel,
+                self.switch.channel,
+                ",".join(m or "-" for m in self.switch.slots),
+                f", offboard switch ch{self.switch.offboard_channel}" if self.switch.offboard_channel else "",
+                f"channel {args.handback_channel}"
+                if args.handback_channel
+                else "the mode switch to OFFBOARD",
                 self.hover,
             )
             self._fly()
@@ -697,24 +574,52 @@ class MavsdkActor:
                 list(t.ranges_t),
             )
 
-    def _problem(self, now: float) -> str | None:
-        """Why the actor must not fly the policy now (None: it may)."""
+    def _problems(self, now: float) -> list[str]:
+        """Every reason the actor must not fly the policy now (empty: it may)."""
         a = self.args
-        _mode, _pos, pos_t, _att, att_t, _rc, _rc_t, _r, ranges_t = self._snapshot()
+        _mode, _pos, pos_t, _att, att_t, _rc, rc_t, _r, ranges_t = self._snapshot()
+        out = []
         if self.depth is None:
-            return "no depth image yet"
-        frame, arrived = self.depth
-        age = max(now - arrived, time.time() - frame.stamp)
-        self.m["obs_age"].set(age)
-        if age > a.max_obs_age:
-            return f"depth image {age:.2f}s old"
+            out.append("no depth image yet (iarl/<run>/depth/<actor>)")
+        else:
+            frame, arrived = self.depth
+            age = max(now - arrived, time.time() - frame.stamp)
+            self.m["obs_age"].set(age)
+            if age > a.max_obs_age:
+                out.append(f"depth image {age:.2f}s old")
         if now - min(pos_t, att_t) > a.max_obs_age:
-            return "position or attitude stale"
-        if now - min(ranges_t) > a.max_obs_age:
-            return "ultrasonic ranges stale"
+            out.append("position or attitude stale")
+        for i, t in enumerate(ranges_t):
+            if t == -math.inf:
+                out.append(f"no range sensor {US_NAMES[i]} (this drone needs left, front and right)")
+            elif now - t > a.max_obs_age:
+                out.append(f"range sensor {US_NAMES[i].split(' ')[0]} stale")
+        if now - rc_t > a.max_obs_age:
+            out.append("RC_CHANNELS stale: the pilot's switch cannot be watched")
         if a.max_learner_gap and not self.learners and now - self.learner_seen > a.max_learner_gap:
-            return f"no learner for {now - self.learner_seen:.0f}s"
-        return None
+            out.append(f"no learner for {now - self.learner_seen:.0f}s")
+        return out
+
+    def _problem(self, now: float) -> str | None:
+        p = self._problems(now)
+        return p[0] if p else None
+
+    def _gate(self, now: float) -> str | None:
+        """The one entry gate (first entry, hand-back, restart): why not, or None."""
+        v = self.vehicle
+        _mode, pos, *_ = self._snapshot()
+        return entry_refusal(
+            Fitness(
+                link_up=self.link_lost_since is None,
+                armed=v.tel.armed,
+                in_air=v.tel.in_air,
+                altitude=-pos[2],
+                alt_band=self.args.alt_band,
+                outside=self._outside() if self.frame is not None else None,
+                observations=self._problem(now),
+                weights=self.version is not None,
+            )
+        )
 
     def _state(self, frame):
         _mode, pos, _pt, att, _at, *_ = self._snapshot()
@@ -739,15 +644,19 @@ class MavsdkActor:
         # down is positive: below the target (pos[2] > d_target) needs more thrust; sinking (v_down > 0) too
         return min(hi, max(lo, self.hover + kp * (pos[2] - self.d_target) + kd * pos[5]))
 
-    def _setpoint(self, pitch_sim: float, roll_sim: float) -> None:
-        """Send a tilt in the simulation's sense (+ pitch forward, + roll right), clamped to --max-tilt."""
+    def _setpoint(self, pitch_sim: float, roll_sim: float) -> bool:
+        """Send a tilt in the simulation's sense (+ pitch forward, + roll right), clamped to --max-tilt; False
+        (nothing sent) once the pilot's switch has been seen."""
+        if self.guard.blocked():
+            return False
         lim = self.args.max_tilt
         roll = min(lim, max(-lim, roll_sim))
         pitch = min(lim, max(-lim, pitch_sim))
-        self.vehicle.set_attitude(roll, -pitch, self.yaw_hold, self._thrust())
+        self.vehicle.send_attitude(roll, -pitch, self.yaw_hold, self._thrust())
+        return True
 
-    def _level(self) -> None:
-        self._setpoint(0.0, 0.0)
+    def _level(self) -> bool:
+        return self._setpoint(0.0, 0.0)
 
     def _fix_frame(self) -> None:
         """The first entry fixes the frame: the goal, the geofence, the heading and the altitude to hold."""
@@ -769,17 +678,6 @@ class MavsdkActor:
             pos[2],
             math.degrees(att[2]) % 360,
         )
-
-    def _enter_offboard(self, now: float) -> bool:
-        self._fix_frame()
-        self._level()  # PX4 (and MAVSDK) need a setpoint before offboard starts
-        why = self.vehicle.start_offboard()
-        if why is not None:
-            log.warning("offboard refused: %s", why)
-            return False
-        self.entered_at = now
-        log.info("offboard started")
-        return True
 
     def _outside(self) -> str | None:
         _mode, pos, *_ = self._snapshot()
@@ -888,10 +786,17 @@ class MavsdkActor:
         ep.last_obs = obs
         return np.clip(action, -1.0, 1.0)
 
+    def _relabel_pending(self, a_ref) -> None:
+        """The open step's setpoint was blocked by the pilot's switch: the step is the pilot's (g = 1)."""
+        ep = self.episode
+        if ep is None or ep.pending is None:
+            return
+        a = self.np.asarray(a_ref, self.np.float32)
+        ep.pending = (a, a, 1, ep.pending[3])
+
     # --- the loop ------------------------------------------------------------------------------------------------
     def _fly(self) -> None:
         from iarl.config import SEQ_LEN
-        from iarl.mavlink import px4
 
         a, v = self.args, self.vehicle
         self.sim_seq_len = SEQ_LEN
@@ -900,186 +805,319 @@ class MavsdkActor:
         self.episode: Episode | None = None
         self.episodes = 0
         self.episode_id = self.next_seq = int(time.time() * 1000) * 1000  # never reused by a restarted actor
-        self.state = "IDLE"
-        self.hold_since = 0.0
-        self.entered_at = 0.0
+        self.state = State.WAITING
+        self.hold_since = self.entered_at = self.enter_sent_t = 0.0
+        self.hold_cmd_t = -math.inf
+        self.hb_confirmed = False
         self.yaw_hold = 0.0
         self.d_target = 0.0
-        # the first entry is the actor's (unless --wait-handback); later ones are the pilot's hand-back
-        self.auto_start = not a.wait_handback
-        self.hold_cmd_t = -math.inf
-        self.awaiting_exit = False  # a Hold was commanded and the heartbeat has not shown it yet
-        last_note, handback_was = 0.0, False
-        if not v.tel.armed:
-            if a.arm:
-                deadline = time.monotonic() + a.connect_wait
-                while not self.stop.is_set() and not v.tel.armed and time.monotonic() < deadline:
-                    v.arm()
-                    self.stop.wait(0.5)
-                log.info("armed")
-            else:
-                log.info("waiting for the pilot to arm (pass --arm to let the actor arm)")
+        self.handback = HandbackWatcher(self._handback_on)
+        self.wait_notice, self.arm_notice = Notice(), Notice()
+        self.link_lost_since: float | None = None
+        self.link_hold_t, self.link_holds, self.had_control = -math.inf, 0, False
+        self.we_armed, self.left_ground, self.arm_sent_t = False, False, None
+        if not v.tel.armed and not a.arm:
+            log.info("waiting for the pilot to arm (pass --arm to let the actor arm)")
+        handlers = {
+            State.WAITING: self._waiting,
+            State.ENTERING: self._entering,
+            State.FLYING: self._flying,
+            State.HOLDING: self._holding,
+            State.PILOT: self._piloting,
+        }
         dt = self.sim.dt
         tick = time.monotonic()
         while not self.stop.is_set() and not (a.max_episodes and self.episodes >= a.max_episodes):
             tick += dt
             self.stop.wait(max(0.0, tick - time.monotonic()))
-            if time.monotonic() - tick > 1.0:  # far behind (a long blocking call): resynchronise
+            if time.monotonic() - tick > 1.0:  # far behind (a long stall): resynchronise
                 tick = time.monotonic()
             now = time.monotonic()
             self._drain()
             self._send_spooled()
-            mode, pos, *_rest = self._snapshot()
+            if not self._watch_link(now):
+                continue
+            self._arming(now)
+            if self.we_armed and v.tel.in_air:
+                self.left_ground = True
+            mode, _pos, *_r = self._snapshot()
             rc, rc_t = self._snapshot()[5:7]
-            problem = self._problem(now)
-            handback = (
-                bool(a.handback_channel) and now - rc_t < 1.0 and rc.get(a.handback_channel, 0) > HANDBACK_PWM
-            )
-            handback_edge, handback_was = handback and not handback_was, handback
+            rc_fresh = now - rc_t <= a.max_obs_age
+            edge = self.handback.update(rc, rc_fresh)
+            handlers[self.state](now, mode, rc, rc_fresh, edge)
 
-            if self.state == "IDLE":
-                flying_ok = v.tel.armed and v.tel.in_air and problem is None
-                outside = self._outside() if self.frame is not None else None
-                if mode != "OFFBOARD":
-                    self.awaiting_exit = False
-                elif self.awaiting_exit and now - self.hold_cmd_t < ENTRY_CONFIRM_S:
-                    continue  # our own Hold is on its way: this OFFBOARD is not the pilot's hand-back
-                if mode == "OFFBOARD":
-                    if flying_ok and outside is None:  # the pilot handed back by the mode switch
-                        self._fix_frame()
-                        self.auto_start = False
-                        self.state, self.entered_at = "FLYING", now
-                        self._new_episode()
-                        log.info("the pilot handed back: flying")
-                    elif now - self.hold_cmd_t > 2.0:
-                        log.warning(
-                            "in OFFBOARD but not fit to fly (%s): commanding Hold",
-                            problem or outside or "not armed / in the air",
-                        )
-                        self._level()
-                        self._hold(now)
-                    continue
-                start = (self.auto_start and flying_ok) or (
-                    handback_edge and flying_ok and mode in (*px4.PILOT_MODES, "HOLD")
+    def _handback_on(self, rc: dict) -> bool | None:
+        """The pilot's hand-back input: the --handback-channel switch, else the mode switch at OFFBOARD."""
+        ch = self.args.handback_channel
+        if ch:
+            pwm = rc.get(ch)
+            if pwm is None or pwm in (0, 65535) or HANDBACK_OFF_PWM <= pwm <= HANDBACK_PWM:
+                return None  # no signal, or between the positions: nothing seen
+            return pwm > HANDBACK_PWM
+        sel, offb = self.switch.selected(rc), self.switch.offboard_on(rc)
+        if sel is None and offb is None:
+            return None
+        return sel == "OFFBOARD" or bool(offb)
+
+    def _watch_link(self, now: float) -> bool:
+        """False while the vehicle link is lost: said once, Hold once per LINK_HOLD_PERIOD_S if the actor had
+        control, and past --link-lost-exit the actor gives up."""
+        a, v = self.args, self.vehicle
+        silent = now - v.tel.link_t()
+        if silent > a.link_timeout:
+            if self.link_lost_since is None:
+                self.link_lost_since = now
+                self.had_control = self.state in (State.FLYING, State.HOLDING, State.ENTERING)
+                log.warning(
+                    "vehicle link lost: no MAVLink from the vehicle for %.1fs (--link-timeout %.1f); %s",
+                    silent,
+                    a.link_timeout,
+                    f"commanding Hold every {LINK_HOLD_PERIOD_S:.0f}s until it answers"
+                    if self.had_control
+                    else "the pilot had control: commanding nothing",
                 )
-                if start and outside is None:
-                    if self._enter_offboard(now):
-                        self.auto_start = False
-                        self.state = "ENTERING"
-                elif now - last_note > 5.0:
-                    last_note = now
-                    log.info(
-                        "idle in %s (%s)",
-                        mode,
-                        problem
-                        or outside
-                        or (
-                            "disarmed"
-                            if not v.tel.armed
-                            else "on the ground"
-                            if not v.tel.in_air
-                            else "waiting for the pilot's hand-back"
-                        ),
-                    )
-                continue
+                if self.had_control:
+                    self.m["holds"].labels(actor=a.actor, reason="link").inc()
+                self._end_episode("vehicle link lost")
+                self.guard.disarm()
+                self.state = State.WAITING
+                self.handback.reset()
+            if self.had_control and now - self.link_hold_t >= LINK_HOLD_PERIOD_S:
+                self.link_hold_t = now
+                if v.set_mode("HOLD"):
+                    self.link_holds += 1
+            if a.link_lost_exit and now - self.link_lost_since > a.link_lost_exit:
+                raise ServiceError(
+                    f"vehicle link lost for {now - self.link_lost_since:.0f}s (--link-lost-exit {a.link_lost_exit:g}): giving up after {self.link_holds} Hold attempts"
+                )
+            return False
+        if self.link_lost_since is not None:
+            log.info(
+                "vehicle link back after %.1fs (%d Hold attempts): waiting for the pilot's hand-back",
+                now - self.link_lost_since,
+                self.link_holds,
+            )
+            self.link_lost_since, self.link_holds = None, 0
+            self.hold_cmd_t = now
+            if self.had_control:
+                v.set_mode("HOLD")  # whatever it did meanwhile, it is not flown by this actor any more
+            self.had_control = False
+        return True
 
-            if self.state == "ENTERING":
-                self._level()
-                if mode == "OFFBOARD":
-                    self.state = "FLYING"
-                    self._new_episode()
-                elif now - self.entered_at > ENTRY_CONFIRM_S:
-                    log.warning("offboard accepted but the vehicle stayed in %s: not flying", mode)
-                    self._hold(now)
-                    self.state = "IDLE"
-                continue
+    def _arming(self, now: float) -> None:
+        """--arm: arm once, only when everything needed to fly is present."""
+        a, v = self.args, self.vehicle
+        if not a.arm or self.we_armed:
+            return
+        if self.arm_sent_t is not None:
+            r = v.ack("arm", self.arm_sent_t)
+            if r == "accepted":
+                self.we_armed = True
+                log.info("armed")
+                return
+            if r is not None:
+                self.arm_notice.say("refused " + r, "the vehicle refused to arm: %s", r)
+                if now - self.arm_sent_t < 5.0:
+                    return
+            elif now - self.arm_sent_t < 5.0:
+                return
+        if v.tel.armed:
+            return  # the pilot armed it: nothing to do
+        missing = self._problems(now)
+        if missing:
+            self.arm_notice.say(reason_key("; ".join(missing)), "not arming (--arm): %s", "; ".join(missing))
+            return
+        self.arm_notice.say("arming", "arming: depth, ranges, position, RC and weights are present")
+        self.arm_sent_t = now
+        v.arm()
 
-            if self.state in ("FLYING", "HOLDING") and mode != "OFFBOARD":
-                if mode in px4.PILOT_MODES and self.state == "FLYING":
-                    self.state = "PILOT"
-                    log.info("the pilot took over (%s)", mode)
-                else:
-                    self._end_episode(f"vehicle left offboard for {mode}")
-                    self.state = "IDLE"
-                    continue
+    def _try_entry(self, now: float, rc: dict, why: str) -> None:
+        refusal = self._gate(now)
+        if refusal is not None:
+            log.warning("%s refused: %s", why, refusal)
+            return
+        self._fix_frame()
+        self.guard.arm(
+            rc
+        )  # the switch's position at entry: any move to a pilot mode from here is a take-over
+        self._level()  # PX4 needs a setpoint before it enters offboard
+        self.vehicle.set_mode("OFFBOARD")
+        self.enter_sent_t = now
+        self.state = State.ENTERING
+        self.wait_notice.clear()
+        log.info("%s: entering offboard", why)
 
-            if self.state == "HOLDING":
-                if problem is None:
-                    log.info("observations back after %.1fs: flying a new episode", now - self.hold_since)
-                    self.state = "FLYING"
-                    self._new_episode()
-                elif now - self.hold_since > a.hold_timeout:
-                    log.warning("still %s after %.1fs: ending offboard, Hold", problem, now - self.hold_since)
-                    self._hold(now)
-                    self.state = "IDLE"
-                    continue
-                else:
-                    self._level()
-                    continue
+    def _waiting(self, now: float, mode: str, rc: dict, rc_fresh: bool, edge: bool) -> None:
+        if edge:
+            self._try_entry(now, rc, "the pilot's hand-back")
+            return
+        refusal = self._gate(now)
+        text = f"not fit to fly: {refusal}" if refusal else "waiting for the pilot's hand-back"
+        self.wait_notice.say(reason_key(text), "%s (vehicle in %s)", text, mode)
 
-            if self.state == "PILOT":
-                if mode == "OFFBOARD":
-                    log.info("the pilot handed back")
-                    self.state = "FLYING"
-                elif mode not in px4.PILOT_MODES:
-                    self._end_episode(f"the pilot switched to {mode}")
-                    self.state = "IDLE"
-                    continue
-                else:
-                    a_ref = self.stick.a_ref(rc) if now - rc_t <= a.max_obs_age else None
-                    if problem is not None or a_ref is None:
-                        self._end_episode(f"not recording under the pilot: {problem or 'RC_CHANNELS stale'}")
-                        self.state = "IDLE"  # the pilot flies; the actor commands nothing
-                        continue
-                    if self.episode is None:
-                        self._new_episode()
-                    self._step(1, a_ref)
-                    if handback_edge:
-                        self._level()
-                        if v.start_offboard() is None:
-                            log.info("hand-back switch: offboard restarted")
-                    continue
-
-            # FLYING
-            if problem is not None:
-                self.m["holds"].labels(actor=a.actor, reason=_reason(problem)).inc()
-                log.warning("holding level: %s", problem)
-                self._end_episode(f"hold: {problem}")
-                self.state, self.hold_since = "HOLDING", now
-                self._level()
-                continue
-            outside = self._outside()
-            if outside is not None:
-                self.m["holds"].labels(actor=a.actor, reason="geofence").inc()
-                log.warning("%s: ending offboard, Hold", outside)
-                self._end_episode("geofence")
-                self._hold(now)
-                self.state = "IDLE"
-                continue
+    def _entering(self, now: float, mode: str, rc: dict, rc_fresh: bool, edge: bool) -> None:
+        if self._pilot_took_over(now, mode, rc, rc_fresh):
+            return
+        self._level()
+        r = self.vehicle.ack("mode-OFFBOARD", self.enter_sent_t)
+        if r == "accepted":
+            self.state, self.entered_at, self.hb_confirmed = State.FLYING, now, False
+            log.info("offboard started")
             if self.episode is None:
                 self._new_episode()
-            flown = self._step(0, None)
-            if flown is None:  # the episode ended at the goal or the time limit
-                self._hold(now)
-                self.state = "IDLE"
-                continue
-            tilt = self.sim.max_tilt  # action 1.0 means the simulation's full tilt
-            self._setpoint(float(flown[0]) * tilt, float(flown[1]) * tilt)
+        elif r is not None:
+            log.warning("the vehicle refused offboard: %s", r)
+            self.guard.disarm()
+            self.state = State.WAITING
+            self.handback.reset()
+        elif now - self.enter_sent_t > ENTRY_CONFIRM_S:
+            log.warning("no answer to the offboard command within %.0fs: commanding Hold", ENTRY_CONFIRM_S)
+            self._hold(now, "offboard not confirmed")
 
-    def _hold(self, now: float) -> None:
-        """End offboard into Hold, and remember it so the heartbeat's lag is not read as a hand-back."""
-        self.vehicle.hold()
-        self.hold_cmd_t, self.awaiting_exit = now, True
+    def _pilot_took_over(self, now: float, mode: str, rc: dict, rc_fresh: bool) -> bool:
+        """The pilot's switch (RC_CHANNELS, at once) or a pilot mode / another mode in HEARTBEAT (1 Hz): True
+        when the actor gave up control here."""
+        from iarl.mavlink import px4
+
+        v = self.vehicle
+        if mode == "OFFBOARD":
+            self.hb_confirmed = True
+        # a heartbeat right after the entry may predate it: a non-OFFBOARD one counts once OFFBOARD was
+        # seen, or once a full heartbeat period and more has passed since the entry
+        with v.tel.lock:
+            hb_t = v.tel.hb_t
+        left = mode != "OFFBOARD" and (self.hb_confirmed or hb_t - self.enter_sent_t > 1.5)
+        seen = self.guard.seen()
+        if seen is not None or (left and mode in px4.PILOT_MODES):
+            self.guard.arm_block()
+            t_switch, what = seen if seen is not None else (hb_t, mode)
+            self.state = State.PILOT
+            log.info(
+                "the pilot took over (%s, seen %s %.3fs after it arrived; monotonic %.3f): g = 1 from this step, no setpoints",
+                what,
+                "in RC_CHANNELS" if seen is not None else "in HEARTBEAT",
+                now - t_switch,
+                now,
+            )
+            self._piloting(now, mode, rc, rc_fresh, False)
+            return True
+        if left:
+            self._end_episode(f"vehicle left offboard for {mode}")
+            self.guard.disarm()
+            self.state = State.WAITING
+            self.handback.reset()
+            log.warning("the vehicle left offboard for %s: waiting for the pilot's hand-back", mode)
+            return True
+        return False
+
+    def _flying(self, now: float, mode: str, rc: dict, rc_fresh: bool, edge: bool) -> None:
+        a = self.args
+        if self._pilot_took_over(now, mode, rc, rc_fresh):
+            return
+        problem = self._problem(now)
+        if problem is not None:
+            self.m["holds"].labels(actor=a.actor, reason=_reason(problem)).inc()
+            log.warning("holding level: %s", problem)
+            self._end_episode(f"hold: {problem}")
+            self.state, self.hold_since = State.HOLDING, now
+            self._level()
+            return
+        outside = self._outside()
+        if outside is not None:
+            self.m["holds"].labels(actor=a.actor, reason="geofence").inc()
+            log.warning("%s: ending offboard, Hold", outside)
+            self._hold(now, "geofence")
+            return
+        if self.episode is None:
+            self._new_episode()
+        flown = self._step(0, None)
+        if flown is None:  # the episode ended at the goal or the time limit
+            self._hold(now, "episode over")
+            return
+        tilt = self.sim.max_tilt  # action 1.0 means the simulation's full tilt
+        if not self._setpoint(float(flown[0]) * tilt, float(flown[1]) * tilt):
+            # the switch arrived between the decision and its setpoint: that step is the pilot's
+            a_ref = self.stick.a_ref(self._snapshot()[5])
+            self._relabel_pending(a_ref if a_ref is not None else (0.0, 0.0))
+
+    def _holding(self, now: float, mode: str, rc: dict, rc_fresh: bool, edge: bool) -> None:
+        if self._pilot_took_over(now, mode, rc, rc_fresh):
+            return
+        problem = self._problem(now)
+        if problem is None:
+            log.info("observations back after %.1fs: flying a new episode", now - self.hold_since)
+            self.state = State.FLYING
+            self._new_episode()
+        elif now - self.hold_since > self.args.hold_timeout:
+            log.warning("still %s after %.1fs: ending offboard, Hold", problem, now - self.hold_since)
+            self._hold(now, problem)
+        else:
+            self._level()
+
+    def _piloting(self, now: float, mode: str, rc: dict, rc_fresh: bool, edge: bool) -> None:
+        from iarl.mavlink import px4
+
+        with self.vehicle.tel.lock:
+            hb_t = self.vehicle.tel.hb_t
+        if mode not in px4.PILOT_MODES and mode != "OFFBOARD" and hb_t > self.guard_seen_t() + 1.5:
+            self._end_episode(f"the pilot switched to {mode}")
+            self.state = State.WAITING
+            self.handback.reset()
+            return
+        if edge:
+            refusal = self._gate(now)
+            if refusal is not None:
+                log.warning("the pilot's hand-back refused: %s", refusal)
+            else:
+                self._try_entry(now, rc, "the pilot's hand-back")
+                return
+        a_ref = self.stick.a_ref(rc) if rc_fresh else None
+        problem = self._problem(now)
+        if problem is not None or a_ref is None:
+            if self.episode is not None:
+                self._end_episode(f"not recording under the pilot: {problem or 'no stick positions'}")
+            return  # the pilot flies; the actor records nothing and commands nothing
+        if self.episode is None:
+            if self.frame is None:
+                return
+            self._new_episode()
+        self._step(1, a_ref)
+
+    def guard_seen_t(self) -> float:
+        seen = self.guard.seen()
+        return seen[0] if seen is not None else -math.inf
+
+    def _hold(self, now: float, why: str) -> None:
+        """End offboard into PX4's Hold; the actor waits for a fresh hand-back after it."""
+        self._end_episode(f"hold: {why}")
+        self.vehicle.set_mode("HOLD")
+        self.guard.disarm()
+        self.hold_cmd_t = now
+        self.state = State.WAITING
+        self.handback.reset()
 
     def _shutdown(self) -> None:
         v = self.vehicle
         try:
             if v is not None and getattr(self, "episode", None) is not None:
                 self._end_episode("stopped")
-            if v is not None and getattr(self, "state", "IDLE") in ("FLYING", "HOLDING", "ENTERING"):
+            state = getattr(self, "state", State.WAITING)
+            if v is not None and state in (State.FLYING, State.HOLDING, State.ENTERING):
                 log.info("stopping: ending offboard, Hold")
                 self._level()
-                v.hold()
+                t = time.monotonic()
+                v.set_mode("HOLD")
+                while v.ack("mode-HOLD", t) is None and time.monotonic() - t < 1.0:
+                    time.sleep(0.05)
+            if v is not None and getattr(self, "we_armed", False) and not self.left_ground:
+                t = time.monotonic()
+                v.arm(False)
+                while v.ack("disarm", t) is None and time.monotonic() - t < 1.0:
+                    time.sleep(0.05)
+                log.info(
+                    "disarm: %s (armed by this actor, it never left the ground)",
+                    v.ack("disarm", t) or "no answer",
+                )
         finally:
             deadline = time.monotonic() + self.args.drain_timeout
             while len(self.spool) and time.monotonic() < deadline:  # bounded wait for the last acks

@@ -13,6 +13,12 @@ looking at a flight afterwards.
 
 The vehicle starts disarmed, on the ground, in `--start-mode` (or, with --armed, hovering as after the
 pilot's take-off); arming it puts it in a hover at the flight height at once (the take-off is not emulated).
+
+As PX4: HEARTBEAT at 1 Hz (`--heartbeat-hz`), strictly periodic, so a mode change shows up to a second late
+while the pilot's mode switch (RC_MAP_FLTMODE = 5 with COM_FLTMODE1..6) shows in RC_CHANNELS at once. Scripted
+transitions for the actor's safety tests: `--handover-after` (the pilot hands the vehicle over once armed),
+`--land-at` (the pilot lands and stays armed), `--blackout` (the link goes silent both ways), `--ranges`
+(which range sensors are fitted) and `--hide-param` (a parameter whose read times out).
 """
 
 from __future__ import annotations
@@ -155,7 +161,50 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         default=1.0,
         help="COM_OF_LOSS_T: seconds without setpoints before OFFBOARD falls back to HOLD (default: 1)",
     )
-    p.add_argument("--heartbeat-hz", type=float, default=5.0, help="HEARTBEAT rate (default: 5; PX4 uses 1)")
+    p.add_argument("--heartbeat-hz", type=float, default=1.0, help="HEARTBEAT rate (default: 1, as PX4)")
+    p.add_argument(
+        "--handover-after",
+        type=float,
+        metavar="S",
+        help="the pilot hands the vehicle over (--handback's way) S seconds after it is armed and in the air, "
+        "again every 3 s until the actor flies it (default: never; the actor flies only after a hand-back)",
+    )
+    p.add_argument(
+        "--land-at",
+        type=float,
+        action="append",
+        default=[],
+        metavar="T",
+        help="T seconds after the start the pilot takes over, lands and stays armed; repeatable",
+    )
+    p.add_argument(
+        "--handback-at",
+        type=float,
+        action="append",
+        default=[],
+        metavar="T",
+        help="T seconds after the start the pilot works the hand-back input once more (--handback's way); repeatable",
+    )
+    p.add_argument(
+        "--blackout",
+        type=_window,
+        action="append",
+        default=[],
+        metavar="AT:DURATION",
+        help="the MAVLink link goes silent both ways AT seconds after the first OFFBOARD for DURATION seconds; repeatable",
+    )
+    p.add_argument(
+        "--ranges",
+        default="left,front,right",
+        help="the range sensors fitted, of left,front,right (DISTANCE_SENSOR orientations 270, 0, 90); 'none' for none (default: all three)",
+    )
+    p.add_argument(
+        "--hide-param",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="never answer a read of this parameter (it times out, as over a bad link); repeatable",
+    )
     p.add_argument(
         "--max-tilt",
         type=float,
@@ -246,6 +295,10 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     for name in ("depth_hz", "offboard_loss", "heartbeat_hz"):
         if getattr(args, name) <= 0:
             raise ServiceError(f"--{name.replace('_', '-')} must be positive")
+    orient = {"left": 270, "front": 0, "right": 90}
+    fitted = [] if args.ranges == "none" else [x.strip() for x in args.ranges.split(",") if x.strip()]
+    if any(x not in orient for x in fitted):
+        raise ServiceError(f"--ranges {args.ranges!r}: a comma list of left, front, right, or 'none'")
     sim = SimConfig()
     scene, geometry = _scene(args, sim)
     sticks = _stick_source(args, scene, sim) if args.pilot != "none" else None
@@ -254,7 +307,17 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     record = open(args.record, "a", buffering=1, encoding="utf-8") if args.record else None  # noqa: SIM115
 
     def on_event(event: dict) -> None:
-        if event["type"] in ("mode", "collision", "arm", "disarm", "rejected"):
+        if event["type"] in (
+            "mode",
+            "collision",
+            "arm",
+            "disarm",
+            "rejected",
+            "landed",
+            "blackout",
+            "link_back",
+            "handover",
+        ):
             log.info("%s", {k: v for k, v in event.items() if k != "type"} | {"event": event["type"]})
         if record is not None:
             record.write(json.dumps(event) + "\n")
@@ -269,12 +332,24 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     sock.setblocking(False)
     peer = {"addr": args.target}
 
+    t0 = time.monotonic()
+    blackout = {"on": False}
+
+    def in_blackout(now: float) -> bool:
+        first = vehicle.first_offboard
+        on = first is not None and any(w.at <= now - first < w.at + w.duration for w in args.blackout)
+        if on != blackout["on"]:
+            blackout["on"] = on
+            on_event({"type": "blackout" if on else "link_back", "t": now})
+        return on
+
     def send(data: bytes) -> None:
+        if blackout["on"]:
+            return  # the radio link is down: nothing goes out
         # nobody listening yet (ICMP port unreachable) or a full buffer: MAVLink is lossy, as a radio link is
         with contextlib.suppress(OSError):
             sock.sendto(data, peer["addr"])
 
-    t0 = time.monotonic()
     vehicle = EmulatedVehicle(
         send,
         sim=sim,
@@ -287,6 +362,8 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         on_event=on_event,
         now=t0,
         armed=args.armed,
+        ranges=tuple(orient[x] for x in fitted),
+        hidden_params=tuple(args.hide_param),
     )
     pilot = None
     if args.pilot != "none":
@@ -300,6 +377,10 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             handback=args.handback,
             handback_channel=args.handback_channel,
             on_event=on_event,
+            handover_after=args.handover_after,
+            land_at=tuple(args.land_at),
+            handback_at=tuple(args.handback_at),
+            t0=t0,
         )
     session = publisher = None
     if not args.no_zenoh:
@@ -327,8 +408,11 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
                     break
                 except OSError:  # ICMP errors of earlier sends surface here
                     break
+                if in_blackout(now):
+                    continue  # the link is down: what was sent is lost
                 peer["addr"] = addr  # answer wherever MAVSDK writes from, as PX4 does
                 vehicle.receive(data, now)
+            in_blackout(now)
             vehicle.tick(now)
             if pilot is not None and now >= next_pilot:
                 next_pilot = max(next_pilot + sim.dt, now)
