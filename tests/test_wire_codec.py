@@ -384,8 +384,9 @@ def test_weights_rejections() -> None:
     msg = unpack(data)
     _set_array(msg["tensors"], "policy.conv0.bias", np.zeros(16, np.float64))
     assert reason_of(decode_weights, repack(msg)) == "bad_dtype"
-    nan = {**ts, "policy.conv0.bias": np.full(16, np.nan, np.float32)}
-    assert reason_of(decode_weights, encode_weights(3, nan)) == "non_finite"
+    msg = unpack(data)  # encode_weights refuses NaN: build it by hand, as a forger would
+    _set_array(msg["tensors"], "policy.conv0.bias", np.full(16, np.nan, np.float32))
+    assert reason_of(decode_weights, repack(msg)) == "non_finite"
     assert reason_of(decode_weights, data, min_version=4) == "stale"
     msg = unpack(data)
     msg["tensors"] = {}
@@ -573,3 +574,12 @@ def test_fuzzed_messages_raise_only_wire_errors() -> None:
                 decode(repack(_mutate(base, rng, values)))
             except WireError as e:
                 assert e.reason in codec.REASONS
+
+
+def test_non_finite_weights_are_never_encoded() -> None:
+    t = tensors()
+    name = next(iter(t))
+    t[name] = np.array(t[name], np.float32)
+    t[name].reshape(-1)[0] = np.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        encode_weights(1, t)

@@ -18,6 +18,8 @@ import io
 import logging
 import math
 import os
+import pickle
+import re
 import struct
 import sys
 import tempfile
@@ -326,7 +328,8 @@ class CheckpointWriteError(CheckpointError):
 
 
 def _one_line(e: BaseException, limit: int = 160) -> str:
-    text = " ".join(str(e).split()) or type(e).__name__
+    text = re.sub(r"\x1b\[[0-9;]*[A-Za-z]", "", str(e))  # terminal escapes some libraries put in messages
+    text = "".join(c for c in " ".join(text.split()) if c.isprintable()) or type(e).__name__
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
@@ -456,7 +459,12 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
         raise _corrupt(path, "not an iarl checkpoint (unknown header)")
     try:
         ckpt = torch.load(io.BytesIO(payload), map_location="cpu", weights_only=True)
-    except Exception as e:  # UnpicklingError for objects weights_only refuses, RuntimeError for a bad archive
+    except pickle.UnpicklingError:
+        # torch's own text here advises loading with weights_only=False, which would run the file's code
+        raise _corrupt(
+            path, "unreadable (not tensors and plain values; refused, nothing in it was run)"
+        ) from None
+    except Exception as e:  # RuntimeError for a damaged archive, and whatever else a hostile payload provokes
         raise _corrupt(path, f"unreadable ({type(e).__name__}: {_one_line(e, 120)})") from None
     _validate(ckpt, path, fmt)
     return ckpt

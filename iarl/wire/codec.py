@@ -489,12 +489,18 @@ def weights_hash(tensors: Mapping[str, np.ndarray]) -> str:
 
 
 def encode_weights(version: int, tensors: Mapping[str, Any]) -> bytes:
-    """A `weights` v1 message; tensors are sent as float32 and hashed with `weights_hash`."""
+    """A `weights` v1 message; tensors are sent as float32 and hashed with `weights_hash`.
+
+    Raises ValueError for a non-finite tensor: non-finite weights must never be broadcast (every receiver would
+    refuse them anyway, so this fails at the sender, as `_pack` does for size).
+    """
     arrays = {}
     for name, t in tensors.items():
         if not isinstance(name, str) or _TENSOR_NAME_RE.fullmatch(name) is None:
             raise ValueError(f"tensor name {name!r} is not valid ([{TENSOR_NAME_CHARS}]{{1,200}})")
         arrays[name] = _le_f32(t)
+        if not np.isfinite(arrays[name]).all():
+            raise ValueError(f"tensor {name} has NaN or infinite values: refusing to send non-finite weights")
     return _pack(
         "weights",
         {

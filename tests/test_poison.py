@@ -1,0 +1,395 @@
+"""A learner that bad data cannot break: physically bounded chunk values, unknown fields refused before they are
+built, a clamped PPO ratio, and updates that roll back when they would leave a NaN or an infinity anywhere."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+import tracemalloc
+
+import msgpack
+import numpy as np
+import pytest
+import torch
+
+from iarl.algos import iarl as iarl_mod
+from iarl.algos import make_algorithm
+from iarl.algos.batch import Batch, synthetic_chunks
+from iarl.config import ACTION_DIM, AlgoConfig, ModelConfig, SimConfig
+from iarl.metrics import Rejections
+from iarl.sim.env import base_reward
+from iarl.trajectory import (
+    BASE_REWARD_MAX,
+    LOGP_MAX,
+    LOGP_MIN,
+    SIGMA_MAX,
+    SIGMA_MIN,
+    ChunkLimits,
+)
+from iarl.wire import codec
+from iarl.wire.codec import WireError, decode_chunk, encode_chunk
+
+SMALL = ModelConfig(conv_channels=(4, 4, 8, 8), lstm_hidden=16, frame_embed=16)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _cfg(**kw) -> AlgoConfig:
+    return AlgoConfig(**{"seq_mode": "chunk", "epochs": 1, "minibatch": 4, **kw})
+
+
+def _chunks(n: int = 4, seed: int = 0) -> list:
+    return synthetic_chunks(n, _cfg(), hidden=SMALL.lstm_hidden, episode_len=40, g_frac=0.3, seed=seed)
+
+
+def _batch(n: int = 6, seed: int = 0) -> Batch:
+    return Batch.from_chunks(_chunks(n, seed), _cfg())
+
+
+def reason_of(data: bytes, **kw) -> str:
+    with pytest.raises(WireError) as e:
+        decode_chunk(data, hidden=SMALL.lstm_hidden, **kw)
+    return e.value.reason
+
+
+def _mutated(mutate) -> bytes:
+    """A valid chunk message with one array changed (the codec is bypassed at the sender, as an attacker would)."""
+    msg = msgpack.unpackb(encode_chunk(_chunks(1)[0]), raw=False)
+    arrays = {k: np.frombuffer(v["data"], v["dtype"]).reshape(v["shape"]).copy() for k, v in _arrays(msg)}
+    mutate(arrays)
+    for k, a in arrays.items():
+        msg[k] = codec.encode_array(a)
+    return msgpack.packb(msg, use_bin_type=True)
+
+
+def _arrays(msg: dict):
+    return [(k, v) for k, v in msg.items() if isinstance(v, dict) and "dtype" in v]
+
+
+# --- the bounds --------------------------------------------------------------------------------------------------
+
+
+def test_reward_bounds_cover_what_the_env_can_produce_and_follow_the_config() -> None:
+    v = np.linspace(-2.0, 2.0, 401)
+    best = max(
+        base_reward(0.0, vy, 5.0, 0.0, (5.0, 11.0)) for vy in v
+    )  # v_d = v: flying straight at the goal
+    assert best == pytest.approx(7.0) and best <= BASE_REWARD_MAX
+    assert min(base_reward(vx, vy, 5.0, 0.0, (5.0, 11.0)) for vx in v[::20] for vy in v[::20]) == 0.0
+    lim = ChunkLimits.from_config(SimConfig())
+    # a collision (r - 25) by an intervened step stored as r_mix (- b) is still inside, with margin
+    assert lim.reward_min < 0.0 - 25.0 - 5.0 and lim.reward_max > 7.0
+    assert lim.reward_min >= -32.0 and lim.reward_max <= 9.0  # and not much wider
+    harsher = ChunkLimits.from_config(dataclasses.replace(SimConfig(), collision_penalty=100.0))
+    assert harsher.reward_min < -105.0
+
+
+def test_logp_bounds_hold_every_sample_of_the_gaussian_head() -> None:
+    rng = np.random.default_rng(0)
+    half_log_2pi = 0.5 * math.log(2 * math.pi)
+    for log_sigma in np.linspace(math.log(SIGMA_MIN), math.log(SIGMA_MAX), 9):
+        z = rng.standard_normal((100_000, ACTION_DIM))
+        logp = (-0.5 * z * z - log_sigma - half_log_2pi).sum(-1)
+        assert logp.min() > LOGP_MIN and logp.max() < LOGP_MAX
+    # the deterministic action of the narrowest policy is the largest logp there is
+    assert ACTION_DIM * (-math.log(SIGMA_MIN) - half_log_2pi) == pytest.approx(LOGP_MAX)
+    assert LOGP_MIN > -1e4 and LOGP_MAX < 20.0
+
+
+def test_real_chunks_pass() -> None:
+    for c in _chunks(8):
+        assert decode_chunk(encode_chunk(c), hidden=SMALL.lstm_hidden).seq == c.seq
+    # a collision step, and r_mix of an intervened collision, are legal rewards
+    ok = _mutated(lambda a: a["reward"].__setitem__(slice(0, 2), [-25.0, -30.0]))
+    assert decode_chunk(ok, hidden=SMALL.lstm_hidden).reward[1] == -30.0
+
+
+# --- codec rejections --------------------------------------------------------------------------------------------
+
+
+def _set(name: str, value, index=0):
+    def mutate(a: dict) -> None:
+        a[name][index] = value
+
+    return mutate
+
+
+@pytest.mark.parametrize(
+    "name, mutate, reason",
+    [
+        ("reward 3e38", _set("reward", 3e38), "out_of_range"),
+        ("reward -1e4", _set("reward", -1e4), "out_of_range"),
+        ("logp -1e4", _set("logp", -1e4), "out_of_range"),
+        ("logp +50", _set("logp", 50.0), "out_of_range"),
+        ("logp +inf", _set("logp", np.inf), "non_finite"),
+        ("raw action 25", _set("action", [25.0, 0.0]), "out_of_range"),
+        ("a_ref 1.5", _set("a_ref", [1.5, 0.0]), "out_of_range"),
+        ("depth 1.5", _set("depth", 1.5), "out_of_range"),
+        ("depth -0.1", _set("next_depth", -0.1), "out_of_range"),
+        ("features 2", _set("features", 2.0), "out_of_range"),
+        ("LSTM h 3", _set("state", 3.0, (0, 0)), "out_of_range"),
+        ("LSTM c 1e6", _set("state", 1e6, (1, 0)), "out_of_range"),
+        ("LSTM state 3e38", _set("state", 3e38, (3, 0)), "out_of_range"),
+        ("g 2", _set("g", 2), "out_of_range"),
+        ("terminated 7", _set("terminated", 7, -1), "out_of_range"),
+    ],
+)
+def test_codec_rejects_physically_impossible_values(name: str, mutate, reason: str) -> None:
+    assert reason_of(_mutated(mutate)) == reason, name
+
+
+def test_action_flown_by_the_expert_is_inside_the_action_box() -> None:
+    def at_intervened_step(a: dict) -> None:
+        i = int(np.flatnonzero(a["g"] == 0)[0])
+        a["g"][i] = 1  # the stored action of an intervened step is a_ref, in [-1, 1]
+        a["action"][i] = [1.7, 0.0]
+
+    assert reason_of(_mutated(at_intervened_step)) == "out_of_range"
+
+
+def test_rejections_are_counted_by_reason(caplog) -> None:
+    rej = Rejections("traj_poison_test", logging.getLogger("test_poison"))
+    payloads = [
+        _mutated(_set("reward", 3e38)),
+        _mutated(_set("logp", -1e4)),
+        _mutated(_set("action", [-30.0, 0.0])),
+        _with_extra_field("junk", 1),
+        encode_chunk(_chunks(1)[0]),  # a good one in between is accepted
+    ]
+    accepted = 0
+    for p in payloads:
+        try:
+            decode_chunk(p, hidden=SMALL.lstm_hidden)
+            accepted += 1
+        except WireError as e:
+            rej.count(e)
+    assert accepted == 1
+    assert rej.counts == {"out_of_range": 3, "unknown_field": 1}
+    assert all(r in codec.REASONS for r in rej.counts)
+
+
+# --- unknown fields and containers -------------------------------------------------------------------------------
+
+
+def _with_extra_field(name: str, value) -> bytes:
+    msg = msgpack.unpackb(encode_chunk(_chunks(1)[0]), raw=False)
+    msg[name] = value
+    return msgpack.packb(msg, use_bin_type=True)
+
+
+def test_megabytes_of_tiny_ints_under_an_unknown_field_are_refused_without_being_built() -> None:
+    level = [1] * 15
+    for _ in range(4):
+        level = [level] * 15  # 15^5 = 759,375 one-byte ints
+    junk = [level] * 4  # ~3 M ints
+    data = _with_extra_field("junk", junk)
+    assert 3.0e6 < len(data) < codec.MAX_BYTES["traj"]
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    try:
+        with pytest.raises(WireError) as e:
+            decode_chunk(data, hidden=SMALL.lstm_hidden)
+        elapsed = time.perf_counter() - t0
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert e.value.reason == "unknown_field" and "junk" in e.value.detail
+    # building 3 M ints in lists would take > 25 MB of pointers; refused, it costs the buffer copy at most
+    assert peak < 16 * 2**20, peak
+    assert elapsed < 2.0
+
+
+def test_every_schema_refuses_an_unknown_field() -> None:
+    good = {
+        codec.decode_weights: codec.encode_weights(1, {"w": np.zeros(3, np.float32)}),
+        codec.decode_expert_query: codec.encode_expert_query(
+            codec.ExpertQuery("a", 1, 2, 3, np.zeros(3), np.zeros(3), np.zeros(3))
+        ),
+        codec.decode_expert_reply: codec.encode_expert_reply(
+            codec.ExpertReply(1, 0, np.zeros(2, np.float32), 0.5)
+        ),
+        codec.decode_eval: codec.encode_eval(codec.EvalResult(1, 1.0, 2.0, 0.1, 0.0, 1.0, 1)),
+        codec.decode_ack: codec.encode_ack("a", [1, 2, 5]),
+        codec.decode_chunk: encode_chunk(_chunks(1)[0]),
+    }
+    for decode, data in good.items():
+        decode(data)  # the untouched message is fine
+        msg = msgpack.unpackb(data, raw=False)
+        with pytest.raises(WireError) as e:
+            decode(msgpack.packb({**msg, "extra": 0}, use_bin_type=True))
+        assert e.value.reason == "unknown_field", decode.__name__
+
+
+def test_an_unknown_key_inside_an_array_object_is_refused() -> None:
+    msg = msgpack.unpackb(encode_chunk(_chunks(1)[0]), raw=False)
+    msg["reward"]["note"] = "x"
+    assert reason_of(msgpack.packb(msg, use_bin_type=True)) == "unknown_field"
+
+
+def test_a_container_where_a_number_belongs_is_refused_before_it_is_built() -> None:
+    level = [0] * 15
+    for _ in range(3):
+        level = [level] * 15
+    assert reason_of(_with_extra_field("seq", level)) == "bad_value"
+
+
+# --- the clamped ratio -------------------------------------------------------------------------------------------
+
+
+def test_clamped_ratio_gives_the_same_losses_on_ordinary_data(monkeypatch) -> None:
+    b = _batch()
+    algo = make_algorithm("iarl", SMALL, _cfg(), seed=3)
+    algo.update(b)  # move off the behaviour policy so the ratios are not all 1
+    t = algo.prepare(b)
+    rows = torch.arange(b.n_rows)
+    clamped = algo.losses(b, rows, t)
+    monkeypatch.setattr(iarl_mod, "LOG_RATIO_CLAMP", math.inf)  # the formula before the clamp
+    unclamped = algo.losses(b, rows, t)
+    assert (clamped["ratio"] - 1).abs().max() > 1e-3
+    for k in ("policy_loss", "surrogate", "kl_mb", "imitation_loss", "value_loss", "ratio_mean", "ratio"):
+        assert torch.equal(clamped[k], unclamped[k]), k
+
+
+def test_clamped_ratio_stays_finite_for_an_absurd_behaviour_logp(monkeypatch) -> None:
+    b = _batch()
+    on = ~b.g
+    b.logp[on.nonzero()[0, 0]] = -1e4  # past validation, straight to the algorithm
+    algo = make_algorithm("iarl", SMALL, _cfg(), seed=3)
+    t = algo.prepare(b)
+    out = algo.losses(b, torch.arange(b.n_rows), t)
+    assert torch.isfinite(out["ratio"]).all() and out["ratio"].max() <= math.exp(20.0) * 1.0001
+    monkeypatch.setattr(iarl_mod, "LOG_RATIO_CLAMP", math.inf)
+    assert not torch.isfinite(algo.losses(b, torch.arange(b.n_rows), t)["ratio"]).all()  # what it was
+
+
+# --- updates that would go non-finite roll back ----------------------------------------------------------------
+
+
+def _state_copy(algo) -> dict:
+    return {
+        "model": {k: v.clone() for k, v in algo.model.state_dict().items()},
+        "opt": {
+            k: {i: {n: x.clone() for n, x in st.items()} for i, st in o.state_dict()["state"].items()}
+            for k, o in algo.optimizers().items()
+        },
+        "extra": dict(algo.extra_state()),
+        "iterations": algo.iterations,
+    }
+
+
+def _assert_same_state(algo, before: dict) -> None:
+    for k, v in algo.model.state_dict().items():
+        assert torch.equal(v, before["model"][k]), k
+        assert torch.isfinite(v).all(), k
+    for k, o in algo.optimizers().items():
+        st = o.state_dict()["state"]
+        assert st.keys() == before["opt"][k].keys()
+        for i, s in st.items():
+            for n, x in s.items():
+                assert torch.equal(x, before["opt"][k][i][n]), (k, i, n)
+    assert algo.extra_state() == before["extra"]
+    assert algo.iterations == before["iterations"]
+
+
+@pytest.mark.parametrize("name", ["iarl", "ppo"])
+def test_update_that_produces_nan_rolls_back(name: str, monkeypatch, caplog) -> None:
+    b = _batch()
+    algo = make_algorithm(name, SMALL, _cfg(), seed=1)
+    assert algo.update(b)["trained"] == 1.0  # optimizer moments and value statistics now exist
+    algo.beta = 0.25
+    before = _state_copy(algo)
+    real = type(algo).losses
+
+    def nan_losses(self, *args, **kw):
+        out = real(self, *args, **kw)
+        out["policy_loss"] = out["policy_loss"] * float("nan")
+        return out
+
+    monkeypatch.setattr(type(algo), "losses", nan_losses)
+    with caplog.at_level(logging.WARNING, logger="iarl.algos.base"):
+        stats = algo.update(b)
+    assert stats["trained"] == 0.0 and stats["rejected"] == 1.0 and stats["rejected_total"] == 1.0
+    assert all(math.isfinite(v) for v in stats.values())
+    _assert_same_state(algo, before)
+    assert algo.beta == 0.25 and algo.rejected_batches == 1
+    assert any("rejected a batch" in r.getMessage() for r in caplog.records)
+    # and it trains on as before
+    monkeypatch.setattr(type(algo), "losses", real)
+    assert algo.update(b)["trained"] == 1.0
+    assert not algo.non_finite_state()
+
+
+def test_a_huge_but_finite_reward_past_validation_is_rolled_back(caplog) -> None:
+    b = _batch()
+    b.reward[3] = 3e38  # the attack of issue 11, fed to the algorithm directly
+    b.r_mix[3] = 3e38
+    algo = make_algorithm("iarl", SMALL, _cfg(), seed=1)
+    algo.update(_batch(seed=1))
+    before = _state_copy(algo)
+    with caplog.at_level(logging.WARNING, logger="iarl.algos.base"):
+        stats = algo.update(b)
+    assert stats["trained"] == 0.0 and stats["rejected"] == 1.0
+    # 3e38 is finite: the batch passed the up-front check, training overflowed, and the update was undone
+    assert any("rolled back" in r.getMessage() for r in caplog.records)
+    _assert_same_state(algo, before)  # value-normaliser statistics included
+    assert all(math.isfinite(v) for v in algo.value_norm.state_dict().values())
+
+
+def test_a_non_finite_batch_is_refused_before_training(monkeypatch) -> None:
+    b = _batch()
+    b.logp[0] = float("inf")
+    algo = make_algorithm("iarl", SMALL, _cfg(), seed=1)
+    before = _state_copy(algo)
+
+    def must_not_train(self, batch):
+        raise AssertionError("trained on a non-finite batch")
+
+    monkeypatch.setattr(type(algo), "_update", must_not_train)
+    stats = algo.update(b)
+    assert stats["trained"] == 0.0 and stats["rejected"] == 1.0
+    _assert_same_state(algo, before)
+    assert algo.frames == b.n_steps  # received, counted, not trained on
+
+
+def test_an_exception_inside_an_update_rolls_back_and_propagates(monkeypatch) -> None:
+    b = _batch()
+    algo = make_algorithm("iarl", SMALL, _cfg(epochs=2), seed=1)
+    algo.update(b)
+    before = _state_copy(algo)
+    real = type(algo).losses
+    calls = []
+
+    def fail_later(self, *args, **kw):
+        calls.append(1)
+        if len(calls) > 1:  # after one optimizer step has changed the weights
+            raise RuntimeError("boom")
+        return real(self, *args, **kw)
+
+    monkeypatch.setattr(type(algo), "losses", fail_later)
+    with pytest.raises(RuntimeError, match="boom"):
+        algo.update(b)
+    _assert_same_state(algo, before)
+
+
+@pytest.mark.parametrize("name", ["sl", "dagger"])
+def test_imitation_update_that_overflows_rolls_back(name: str) -> None:
+    cfg = _cfg(dagger_aggregate_frames=10, sl_epochs=1)
+    algo = make_algorithm(name, SMALL, cfg, seed=1)
+    algo.update(Batch.from_chunks(_chunks(4), cfg))
+    before = _state_copy(algo)
+    parts = list(getattr(algo, "parts", []))
+    b = Batch.from_chunks(_chunks(4, seed=2), cfg)
+    b.a_ref[:] = 1e30  # finite, past validation; squared it is inf in float32
+    stats = algo.update(b)
+    assert stats["trained"] == 0.0 and stats["rejected"] == 1.0
+    _assert_same_state(algo, before)
+    if name == "dagger":
+        assert algo.parts == parts  # the poisoned batch did not join the aggregate
