@@ -217,6 +217,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="learner sequence mode (bench learner)",
     )
     p.add_argument("--device", default="cpu", help="torch device for bench learner (default: cpu)")
+    p.add_argument("--actors", type=int, default=2, help="actors of bench cluster (default: 2)")
+    p.add_argument(
+        "--preset", default="quick", help="preset whose sizes bench cluster trains with (default: quick)"
+    )
     p.add_argument("--gate", help="gate model file (bench sim; default: the cached default)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(_handler=_bench)

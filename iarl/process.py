@@ -17,10 +17,12 @@ def die_with_parent() -> None:
 
 
 def learner_threads(actors: int, cores: int | None = None) -> int:
-    """Torch threads for the learner: the cores the actors and the evaluator leave free, at least 1.
+    """Torch threads for the learner: every core, up to 8 (more stop paying for this model).
 
-    On 2 cores a 2-thread learner next to busy actors is several times slower than a 1-thread one:
-    its threads meet at every op's barrier, and one of them is always waiting for a core.
+    With flow control (iarl.flow) the actors are idle while the learner updates, so the update may use the
+    whole machine; `actors` is kept for callers that size it per cluster. The evaluator runs at a lower
+    priority (its share is a stated choice: docs/architecture.md, "Cores").
     """
+    del actors
     cores = cores or os.cpu_count() or 1
-    return max(1, min(8, cores - actors - 1))
+    return max(1, min(8, cores))

@@ -103,6 +103,12 @@ class ChunkRecorder:
         if len(rows["reward"]) == SEQ_LEN or terminated or truncated:
             self._flush(next_obs)
 
+    def cut(self, obs: dict) -> None:
+        """End the current chunk here (its value bootstraps from `obs`), e.g. before the actor pauses for a
+        grant or changes weights, so every chunk is flown by one weights version."""
+        if self._rows and self._rows["reward"]:
+            self._flush(obs)
+
     def _flush(self, next_obs: dict) -> None:
         r = self._rows
         chunk = Chunk(
@@ -142,14 +148,20 @@ def run_episode(
     recorder: ChunkRecorder | None = None,
     should_stop: Callable[[], bool] | None = None,
     on_step: Callable[[int, Decision | None], None] | None = None,
+    before_step: Callable[[dict], None] | None = None,
 ) -> EpisodeStats:
-    """Fly one episode; `expert=None` is the Normal Test / pure RL, otherwise Algorithm 1's blend."""
+    """Fly one episode; `expert=None` is the Normal Test / pure RL, otherwise Algorithm 1's blend.
+
+    `before_step(obs)` runs before every step, before the expert is asked: the actor waits there for a grant
+    of frames (iarl.flow) and swaps weights; it may raise InterruptedError to abandon the episode."""
     obs, info = env.reset(
         seed=int(rng.integers(2**31)), options={"scene": scene} if scene is not None else None
     )
     runner.reset()
     stats = EpisodeStats(scenario=info["scenario"])
     while True:
+        if before_step is not None:
+            before_step(obs)
         decision = expert(env.privileged()) if expert is not None else None
         if recorder is not None:
             recorder.before_step(runner, obs)

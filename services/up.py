@@ -57,6 +57,11 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         default=10,
         help="test scenes the evaluator flies per version (default: all 10, as the paper averages)",
     )
+    p.add_argument(
+        "--eval-every",
+        type=int,
+        help="evaluate every k-th weights version, and the final one (default: every 10,000 frames trained)",
+    )
     p.add_argument("--run", help="run name (default: <algo>-<preset>-<time>)")
     p.add_argument("--runs-dir", default="runs", help="parent of the run folder (default: runs)")
     p.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1 (default: 7447)")
@@ -199,6 +204,8 @@ def service_commands(
                 args.seq_mode,
                 "--seed",
                 str(args.seed),
+                "--every",
+                str(eval_every(args)),
             ]
             + common
             + metrics(1),
@@ -206,6 +213,17 @@ def service_commands(
         )
     )
     return cmds
+
+
+def eval_every(args: argparse.Namespace) -> int:
+    """Evaluate every k-th version so the tests come every 10,000 frames trained, as the paper's do (one
+    after each 10,000-frame iteration); `--eval-every` overrides it."""
+    if getattr(args, "eval_every", None):
+        return int(args.eval_every)
+    from iarl.config import preset
+
+    frames = args.iteration_frames or preset(args.preset).algo.iteration_frames
+    return max(1, round(10_000 / frames))
 
 
 class Status:

@@ -17,11 +17,22 @@ from iarl.process import learner_threads
 from services.up import build_parser, service_commands
 
 
-def test_learner_threads_leave_a_core_per_actor_and_the_evaluator() -> None:
-    assert learner_threads(actors=2, cores=2) == 1  # 2 cores: oversubscribed threads only wait
-    assert learner_threads(actors=1, cores=2) == 1
-    assert learner_threads(actors=2, cores=8) == 5
+def test_learner_threads_take_every_core_because_actors_idle_during_updates() -> None:
+    # flow control (iarl.flow): no actor flies while the learner updates, so the update gets the machine
+    assert learner_threads(actors=2, cores=2) == 2
+    assert learner_threads(actors=1, cores=1) == 1
+    assert learner_threads(actors=2, cores=8) == 8
     assert learner_threads(actors=2, cores=64) == 8  # more threads stop paying for this model
+
+
+def test_evaluator_tests_every_10000_frames_as_the_paper_and_runs_below_training(tmp_path) -> None:
+    args = build_parser().parse_args(["--preset", "quick"])  # 2,000-frame iterations
+    cmds = {name: argv for name, argv, _ in service_commands(args, "r", tmp_path, "tcp/127.0.0.1:7447")}
+    ev = cmds["evaluator"]
+    assert ev[ev.index("--every") + 1] == "5"
+    args = build_parser().parse_args(["--preset", "quick", "--eval-every", "2"])
+    cmds = {name: argv for name, argv, _ in service_commands(args, "r", tmp_path, "tcp/127.0.0.1:7447")}
+    assert cmds["evaluator"][cmds["evaluator"].index("--every") + 1] == "2"
 
 
 def test_the_learner_gets_its_thread_count(tmp_path) -> None:

@@ -1,12 +1,27 @@
-"""`iarl bench cluster`: end-to-end frames/s of the real cluster (router, learner, N actors with their
-experts as processes over loopback) with 1 and 2 actors, and the learner's share of wall time.
+"""`iarl bench cluster`: frames/s the real cluster trains, against the bound for that configuration measured in
+the same run.
 
-Frames/s is counted where it matters, at the learner (frames in accepted chunks), over a fixed window after
-warm-up. The learner's share is the time it spent in updates over the same window. No evaluator runs.
+Three measurements, one after the other on the same machine (so each has it to itself):
+
+1. **Update alone.** `IARL.update` in this process, on synthetic chunks of one iteration's size, with the
+   learner's threads and the preset's epochs and minibatch: U samples/s, i.e. U / epochs frames/s.
+2. **Collection alone.** The real router, N actors and their experts, and a learner that grants frames but
+   never updates (an iteration larger than the window): C frames/s arriving at the learner.
+3. **The cluster.** The same services with a learner that trains: T frames/s trained, counted between the
+   first and the last weights version inside the window (the trained-frames gauge moves in steps).
+
+With flow control (iarl.flow) collection and update run in turn, each with the whole machine, so the bound is
+the sequential one: 1 / (1/C + epochs/U). (If they overlapped without slowing each other it would be
+min(C, U/epochs); that is reported too, as `overlap_bound`.) ratio = T / sequential bound.
+
+The fraction of collected frames trained on compares what the learner trained with what the actors flew, in
+the same window. IARL drops collided episodes by rule (the paper's choice), so that share is reported apart.
+No evaluator runs.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import socket
@@ -27,88 +42,114 @@ def _free_port() -> int:
 
 
 def _metric(port: int, name: str) -> float | None:
+    """A metric's value (the sum over its label sets) from one /metrics page; None if unreachable."""
     try:
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=2) as r:
             text = r.read().decode()
     except OSError:
         return None
+    total, seen = 0.0, False
     for line in text.splitlines():
         if line.startswith(name + " ") or line.startswith(name + "{"):
-            return float(line.rsplit(" ", 1)[1])
-    return None
+            total += float(line.rsplit(" ", 1)[1])
+            seen = True
+    return total if seen else None
 
 
-def _measure(n_actors: int, seconds: float, iteration_frames: int, epochs: int, log_dir: Path) -> dict:
-    port, mport = _free_port(), _free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    run = f"bench{n_actors}"
-    common = ["--run", run, "--connect", endpoint]
-    env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
-    procs: list[subprocess.Popen] = []
+def _update_alone(preset_name: str, threads: int, iteration_frames: int) -> dict:
+    """Isolated update throughput: samples/s of IARL.update on one iteration of synthetic chunks."""
+    import torch
 
-    def spawn(name: str, argv: list[str]) -> None:
-        f = (log_dir / f"{run}-{name}.log").open("ab")
-        procs.append(
-            subprocess.Popen(
-                [sys.executable, "-m", "iarl.cli", *argv],
-                stdout=f,
-                stderr=subprocess.STDOUT,
-                stdin=subprocess.DEVNULL,
-                env=env,
-                start_new_session=True,
-                preexec_fn=die_with_parent,
-            )
-        )
+    from iarl.algos.batch import Batch, synthetic_chunks
+    from iarl.algos.iarl import IARL
+    from iarl.config import SEQ_LEN, ModelConfig, preset
 
-    try:
+    torch.set_num_threads(threads)
+    cfg = preset(preset_name).algo
+    model_cfg = ModelConfig()
+    chunks = synthetic_chunks(
+        iteration_frames // SEQ_LEN, cfg, model_cfg.lstm_hidden, episode_len=400, actors=2, g_frac=0.05
+    )
+    batch = Batch.from_chunks(chunks, cfg)
+    algo = IARL(model_cfg, dataclasses.replace(cfg, epochs=1), seed=0)
+    algo.update(batch)  # warm-up: oneDNN picks its kernels on first use
+    algo = IARL(model_cfg, cfg, seed=0)
+    rates = [algo.update(batch)["samples_per_s"] for _ in range(2)]
+    return {"samples_per_s": max(rates), "epochs": cfg.epochs, "frames": batch.n_steps}
+
+
+class _Cluster:
+    """Router, learner, N actors with their experts as processes over loopback; metrics on free ports."""
+
+    def __init__(self, n_actors: int, learner_args: list[str], log_dir: Path, tag: str) -> None:
+        self.port = _free_port()
+        self.learner_mport = _free_port()
+        self.actor_mports = [_free_port() for _ in range(n_actors)]
+        endpoint = f"tcp/127.0.0.1:{self.port}"
+        run = f"bench-{tag}"
+        common = ["--run", run, "--connect", endpoint]
+        env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
+        self.procs: list[subprocess.Popen] = []
+
+        def spawn(name: str, argv: list[str]) -> None:
+            with (log_dir / f"{run}-{name}.log").open("ab") as f:
+                self.procs.append(
+                    subprocess.Popen(
+                        [sys.executable, "-m", "iarl.cli", *argv],
+                        stdout=f,
+                        stderr=subprocess.STDOUT,
+                        stdin=subprocess.DEVNULL,
+                        env=env,
+                        start_new_session=True,
+                        preexec_fn=die_with_parent,
+                    )
+                )
+
         spawn("router", ["router", "--listen", endpoint])
         end = time.monotonic() + 20
         while time.monotonic() < end:
             with socket.socket() as s:
-                if s.connect_ex(("127.0.0.1", port)) == 0:
+                if s.connect_ex(("127.0.0.1", self.port)) == 0:
                     break
             time.sleep(0.1)
-        learner = [
+        spawn(
             "learner",
-            "--iteration-frames",
-            str(iteration_frames),
-            "--epochs",
-            str(epochs),
-            "--total-frames",
-            "100000000",
-            "--threads",
-            str(learner_threads(n_actors)),  # laid out as `iarl up` lays it out
-        ]
-        spawn("learner", learner + ["--run-dir", str(log_dir / run), "--metrics-port", str(mport), *common])
-        for i in range(n_actors):
+            [
+                "learner",
+                *learner_args,
+                "--run-dir",
+                str(log_dir / run),
+                "--metrics-port",
+                str(self.learner_mport),
+            ]
+            + common,
+        )
+        for i, mport in enumerate(self.actor_mports):
             spawn(f"expert{i}", ["expert", "serve", "--actor", f"a{i}", *common])
-            spawn(f"actor{i}", ["actor", "--actor", f"a{i}", "--seed", str(i), *common])
-        # warm-up: until the first frames arrive (processes import torch, build their scenes)
-        end = time.monotonic() + 180
-        while time.monotonic() < end and not (_metric(mport, "iarl_learner_frames_received_total") or 0) > 0:
+            spawn(
+                f"actor{i}",
+                ["actor", "--actor", f"a{i}", "--seed", str(i), "--metrics-port", str(mport)] + common,
+            )
+
+    def learner(self, name: str) -> float:
+        return _metric(self.learner_mport, name) or 0.0
+
+    def flown(self) -> float:
+        return sum(_metric(p, "iarl_actor_frames_total") or 0.0 for p in self.actor_mports)
+
+    def dropped_collided(self) -> float:
+        return sum(_metric(p, "iarl_actor_frames_dropped_collided_total") or 0.0 for p in self.actor_mports)
+
+    def wait_for_frames(self, deadline_s: float = 240.0) -> None:
+        end = time.monotonic() + deadline_s
+        while time.monotonic() < end and self.learner("iarl_learner_frames_received_total") <= 0:
             time.sleep(0.5)
-        f0, u0, t0 = (
-            _metric(mport, "iarl_learner_frames_received_total") or 0.0,
-            _metric(mport, "iarl_learner_update_seconds_total") or 0.0,
-            time.monotonic(),
-        )
-        time.sleep(seconds)
-        f1, u1, t1 = (
-            _metric(mport, "iarl_learner_frames_received_total") or 0.0,
-            _metric(mport, "iarl_learner_update_seconds_total") or 0.0,
-            time.monotonic(),
-        )
-        return {
-            "actors": n_actors,
-            "frames_per_s": (f1 - f0) / (t1 - t0),
-            "learner_update_share": (u1 - u0) / (t1 - t0),
-            "window_s": t1 - t0,
-        }
-    finally:
-        for p in reversed(procs):
+
+    def stop(self) -> None:
+        for p in reversed(self.procs):
             if p.poll() is None:
                 p.send_signal(signal.SIGTERM)
-        for p in reversed(procs):
+        for p in reversed(self.procs):
             try:
                 p.wait(timeout=15)
             except subprocess.TimeoutExpired:
@@ -116,14 +157,115 @@ def _measure(n_actors: int, seconds: float, iteration_frames: int, epochs: int, 
                 p.wait(timeout=5)
 
 
+def _collection_alone(n_actors: int, seconds: float, log_dir: Path) -> dict:
+    cluster = _Cluster(
+        n_actors,
+        ["--iteration-frames", str(10**9), "--total-frames", str(10**10)],
+        log_dir,
+        f"collect{n_actors}",
+    )
+    try:
+        cluster.wait_for_frames()
+        time.sleep(5.0)  # past the first episodes' start-up
+        f0, t0 = cluster.learner("iarl_learner_frames_received_total"), time.monotonic()
+        time.sleep(seconds)
+        f1, t1 = cluster.learner("iarl_learner_frames_received_total"), time.monotonic()
+        return {"frames_per_s": (f1 - f0) / (t1 - t0), "window_s": t1 - t0}
+    finally:
+        cluster.stop()
+
+
+def _training(n_actors: int, seconds: float, preset_name: str, threads: int, log_dir: Path) -> dict:
+    cluster = _Cluster(
+        n_actors,
+        ["--preset", preset_name, "--total-frames", str(10**10), "--threads", str(threads)],
+        log_dir,
+        f"train{n_actors}",
+    )
+    try:
+        cluster.wait_for_frames()
+
+        # the window runs from one version change to the last one before its end: trained frames move in steps
+        def wait_version_change(after: float, deadline: float) -> tuple[float, float] | None:
+            while time.monotonic() < deadline:
+                v = cluster.learner("iarl_learner_version")
+                if v > after:
+                    return v, time.monotonic()
+                time.sleep(0.05)
+            return None
+
+        first = wait_version_change(cluster.learner("iarl_learner_version"), time.monotonic() + 240)
+        if first is None:
+            raise RuntimeError("the learner trained no version within 240 s; see its log")
+        v0, t0 = first
+        frames0 = cluster.learner("iarl_learner_frames")
+        upd0 = cluster.learner("iarl_learner_update_seconds_total")
+        flown0, dropped0 = cluster.flown(), cluster.dropped_collided()
+        last = (v0, t0, frames0, upd0, flown0, dropped0)
+        end = t0 + seconds
+        while True:
+            nxt = wait_version_change(last[0], end)
+            if nxt is None:
+                break
+            last = (
+                nxt[0],
+                nxt[1],
+                cluster.learner("iarl_learner_frames"),
+                cluster.learner("iarl_learner_update_seconds_total"),
+                cluster.flown(),
+                cluster.dropped_collided(),
+            )
+        v1, t1, frames1, upd1, flown1, dropped1 = last
+        if v1 == v0:
+            raise RuntimeError("only one version was trained in the window: give it more --seconds")
+        trained = frames1 - frames0
+        flown = flown1 - flown0
+        dropped = dropped1 - dropped0
+        return {
+            "trained_frames_per_s": trained / (t1 - t0),
+            "versions": int(v1 - v0),
+            "window_s": t1 - t0,
+            "frames_trained": trained,
+            "frames_flown": flown,
+            "frames_dropped_collided": dropped,
+            "trained_fraction": trained / max(flown, 1.0),
+            "trained_fraction_of_kept": trained / max(flown - dropped, 1.0),
+            "learner_update_share": (upd1 - upd0) / (t1 - t0),
+            "stale_frames": cluster.learner("iarl_learner_frames_dropped_total"),
+            "queue_drops": cluster.learner("iarl_learner_queue_dropped_total"),
+        }
+    finally:
+        cluster.stop()
+
+
 def run(args) -> dict:
-    seconds = max(float(getattr(args, "seconds", 60.0)), 30.0)
+    from iarl.config import preset
+
+    seconds = max(float(getattr(args, "seconds", 120.0)), 30.0)
+    n_actors = int(getattr(args, "actors", None) or 2)
+    preset_name = getattr(args, "preset", None) or "quick"
+    threads = learner_threads(n_actors)
+    cfg = preset(preset_name).algo
+    update = _update_alone(preset_name, threads, cfg.iteration_frames)
     with tempfile.TemporaryDirectory(prefix="iarl-bench-cluster-") as tmp:
-        rows = [_measure(n, seconds, iteration_frames=2000, epochs=4, log_dir=Path(tmp)) for n in (1, 2)]
+        collect = _collection_alone(n_actors, min(seconds, 40.0), Path(tmp))
+        train = _training(n_actors, seconds, preset_name, threads, Path(tmp))
+    c = collect["frames_per_s"]
+    u = update["samples_per_s"] / update["epochs"]  # frames/s the update alone trains
+    sequential = 1.0 / (1.0 / c + 1.0 / u)
     return {
-        "window_s": seconds,
-        "iteration_frames": 2000,
-        "epochs": 4,
-        "results": rows,
-        "scaling_2_over_1": rows[1]["frames_per_s"] / max(rows[0]["frames_per_s"], 1e-9),
+        "preset": preset_name,
+        "actors": n_actors,
+        "learner_threads": threads,
+        "cores": os.cpu_count(),
+        "iteration_frames": cfg.iteration_frames,
+        "epochs": cfg.epochs,
+        "update_alone_samples_per_s": update["samples_per_s"],
+        "update_alone_frames_per_s": u,
+        "collection_alone_frames_per_s": c,
+        "sequential_bound_frames_per_s": sequential,
+        "overlap_bound_frames_per_s": min(c, u),
+        "trained_frames_per_s": train["trained_frames_per_s"],
+        "ratio_to_bound": train["trained_frames_per_s"] / sequential,
+        **{k: v for k, v in train.items() if k != "trained_frames_per_s"},
     }

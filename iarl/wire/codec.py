@@ -56,6 +56,8 @@ SCHEMA_VERSIONS: dict[str, int] = {
     "expert_reply": 1,
     "eval": 1,
     "ack": 1,
+    "grant_request": 1,
+    "grant": 1,
 }
 
 # Whole-message byte limits. A chunk is ~0.3 MB (25 depth frames + 24 frames of window context); weights of the
@@ -68,6 +70,8 @@ MAX_BYTES: dict[str, int] = {
     "expert_reply": 4096,
     "eval": 1 * MiB,
     "ack": 256 * 1024,
+    "grant_request": 1024,
+    "grant": 1024,
 }
 
 # Per-schema msgpack container limits: (max_str_len, max_array_len, max_map_len).
@@ -78,6 +82,8 @@ _CONTAINER_LIMITS: dict[str, tuple[int, int, int]] = {
     "expert_reply": (256, 16, 32),
     "eval": (256, 100_000, 64),
     "ack": (256, 20_000, 16),
+    "grant_request": (256, 4, 16),
+    "grant": (256, 4, 16),
 }
 
 # The fields of each schema besides "schema" and "v": name -> "scalar" (a number or a string: a map or an array
@@ -763,3 +769,57 @@ def _merge(ranges: list[tuple[int, int]]) -> list[tuple[int, int]]:
         else:
             out.append((lo, hi))
     return out
+
+
+# --- grant_request / grant (flow control, iarl.flow) ---------------------------------------------------------
+
+GRANT_STATES = ("open", "wait")
+
+
+@dataclass(frozen=True)
+class GrantRequest:
+    actor: str
+    epoch: int  # the collection epoch the actor's count refers to (0 before its first grant)
+    flown: int  # frames flown under this epoch's grants so far
+
+
+@dataclass(frozen=True)
+class Grant:
+    epoch: int  # collection epoch: one per iteration of the learner
+    version: int  # the weights version the granted frames must be flown with
+    limit: int  # frames the actor may have flown in this epoch in all (a cumulative credit)
+    state: str  # open: fly up to `limit`; wait: the learner wants no frames now, ask again shortly
+
+
+def encode_grant_request(r: GrantRequest) -> bytes:
+    if NAME_RE.fullmatch(r.actor) is None:
+        raise ValueError(f"actor name {r.actor!r} is not valid")
+    return _pack("grant_request", {"actor": r.actor, "epoch": int(r.epoch), "flown": int(r.flown)})
+
+
+def decode_grant_request(data: Any) -> GrantRequest:
+    msg = _unpack(data, "grant_request")
+    return GrantRequest(
+        actor=_name(msg, "actor"), epoch=_int(msg, "epoch"), flown=_int(msg, "flown", 0, 2**40)
+    )
+
+
+def encode_grant(g: Grant) -> bytes:
+    if g.state not in GRANT_STATES:
+        raise ValueError(f"grant state {g.state!r} is not one of {GRANT_STATES}")
+    return _pack(
+        "grant", {"epoch": int(g.epoch), "version": int(g.version), "limit": int(g.limit), "state": g.state}
+    )
+
+
+def decode_grant(data: Any) -> Grant:
+    msg = _unpack(data, "grant")
+    state = _get(msg, "state")
+    if state not in GRANT_STATES:
+        raise WireError("bad_value", f"grant state {str(state)[:20]!r} is not one of {GRANT_STATES}")
+    return Grant(
+        epoch=_int(msg, "epoch"),
+        version=_int(msg, "version"),
+        limit=_int(msg, "limit", 0, 2**40),
+        state=state,
+    )

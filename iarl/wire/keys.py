@@ -9,6 +9,7 @@ Everything of a run lives under `iarl/<run>/`, so two runs sharing a router neve
     iarl/<run>/eval                    evaluation results, put by the evaluator
     iarl/<run>/ack/<actor>             which chunk sequence numbers the learner took, put by the learner
     iarl/<run>/status/<role>           small progress messages of a service
+    iarl/<run>/grant                   queryable served by the learner: frames an actor may fly (iarl.flow)
     iarl/<run>/alive/<role>/<name>     liveliness tokens: a dead peer is seen, not waited on
 
 Names are validated here, once, because a name with `/`, `*`, `$` or `?` would silently widen a key expression
@@ -61,6 +62,11 @@ def weights_latest(run: str) -> str:
 
 def expert(run: str, actor: str) -> str:
     return f"{run_prefix(run)}/expert/{check_name(actor, 'actor name')}"
+
+
+def grant(run: str) -> str:
+    """The learner's flow-control queryable: an actor asks here before it flies more frames."""
+    return f"{run_prefix(run)}/grant"
 
 
 def eval_results(run: str) -> str:

@@ -16,6 +16,7 @@ import threading
 import time
 import zlib
 
+from services.actor.credit import CreditClient
 from services.common import (
     ServiceError,
     add_standard_args,
@@ -266,6 +267,23 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         ).labels(actor=args.actor),
         "expert_rejects": metrics.Rejections("expert_reply", log),
     }
+    m |= {
+        "granted": metrics.counter(
+            "iarl_actor_frames_granted_total", "frames the learner granted (flow control)", ["actor"]
+        ).labels(actor=args.actor),
+        "credit_wait": metrics.counter(
+            "iarl_actor_credit_wait_seconds_total", "seconds spent waiting for a grant", ["actor"]
+        ).labels(actor=args.actor),
+        "grant_timeouts": metrics.counter(
+            "iarl_actor_grant_timeouts_total", "grant requests the learner did not answer in time", ["actor"]
+        ).labels(actor=args.actor),
+        "dropped_collided_frames": metrics.counter(
+            "iarl_actor_frames_dropped_collided_total",
+            "frames of collided IARL episodes not published",
+            ["actor"],
+        ).labels(actor=args.actor),
+        "grant_rejects": metrics.Rejections("grant", log),
+    }
     algo_cfg = AlgoConfig(seq_mode=args.seq_mode)
     runner = PolicyRunner(ModelConfig(), args.seq_mode)
     shapes = {k: v.shape for k, v in runner.export_weights().items()}
@@ -290,9 +308,18 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         if NEEDS_EXPERT[args.algo]
         else None
     )
-    drop_collided = (
+    credit = CreditClient(session, args.run, args.actor, stop, m)
+    # IARL drops collided episodes (the paper's ~5%), so its chunks wait for the episode's end; the others
+    # publish each chunk as soon as it is cut, so what the learner granted reaches it before the actor asks
+    # for more.
+    hold_episodes = (
         args.algo in ("iarl", "iarl-noim") and not args.keep_collided and algo_cfg.drop_collided_iarl_episodes
     )
+
+    def publish(chunk) -> None:
+        publisher.put(codec.encode_chunk(chunk))
+        m["chunks"].inc()
+
     # Sequence numbers and episode ids start from the wall clock (ms) so a restarted actor never reuses one.
     seq = episode_id = int(time.time() * 1000) * 1000
     try:
@@ -301,43 +328,82 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         if w is None:
             return 0
         runner.load_weights(w.tensors)
-        version = w.version
-        m["version"].set(version)
-        log.info("flying with weights version %d (fetched in %.2fs)", version, time.monotonic() - fetch_start)
+        state = {"version": w.version}
+        m["version"].set(w.version)
+        log.info(
+            "flying with weights version %d (fetched in %.2fs)", w.version, time.monotonic() - fetch_start
+        )
+
+        def use_weights(version: int) -> None:
+            """Load weights of at least `version` (the broadcast, or weights/latest if it is late)."""
+            deadline = time.monotonic() + 2.0
+            while state["version"] < version and not stop.is_set():
+                nw = watcher.take_newer(state["version"])
+                if nw is None and time.monotonic() > deadline:
+                    nw = _fetch_weights(session, args.run, runner, args.weights_wait, stop, m["rejects"])
+                    deadline = time.monotonic() + 2.0
+                if nw is None:
+                    stop.wait(0.01)
+                    continue
+                if nw.version > state["version"]:
+                    runner.load_weights(nw.tensors)
+                    state["version"] = nw.version
+                    m["version"].set(nw.version)
+
         episodes = 0
         while not stop.is_set() and (args.max_episodes == 0 or episodes < args.max_episodes):
-            # pick up the newest valid broadcast between episodes
-            nw = watcher.take_newer(version)
-            if nw is not None:
-                runner.load_weights(nw.tensors)
-                version = nw.version
-                m["version"].set(version)
             held: list = []
-            recorder = ChunkRecorder(args.actor, episode_id, version, -1, held.append, seq_start=seq)
+            recorder = ChunkRecorder(
+                args.actor,
+                episode_id,
+                state["version"],
+                -1,
+                held.append if hold_episodes else publish,
+                seq_start=seq,
+            )
+
+            def before_step(obs, recorder=recorder) -> None:
+                if credit.remaining <= 0:
+                    recorder.cut(obs)  # what was flown under the spent grant goes out before we ask
+                    version = credit.acquire()
+                    if version is None:
+                        raise InterruptedError
+                    if version > state["version"]:
+                        use_weights(version)
+                        recorder.version = state["version"]
+                credit.spend()
+                m["frames"].inc()
+
             scene = scenes[int(rng.integers(len(scenes)))]
             recorder.scenario = scene.index
             t0 = time.perf_counter()
             try:
                 stats = run_episode(
-                    env, runner, expert, rng, scene=scene, recorder=recorder, should_stop=stop.is_set
+                    env,
+                    runner,
+                    expert,
+                    rng,
+                    scene=scene,
+                    recorder=recorder,
+                    should_stop=stop.is_set,
+                    before_step=before_step,
                 )
             except InterruptedError:
                 break
             seq += recorder.chunks
             episode_id += 1
             episodes += 1
-            m["frames"].inc(stats.steps)
             m["episodes"].inc()
             m["interventions"].inc(stats.interventions)
             m["fps"].set(stats.steps / max(time.perf_counter() - t0, 1e-9))
             if stats.collision:
                 m["collisions"].inc()
-            if stats.collision and drop_collided:
+            if stats.collision and hold_episodes:
                 m["dropped_collided"].inc(len(held))
+                m["dropped_collided_frames"].inc(sum(len(c) for c in held))
                 continue
             for chunk in held:
-                publisher.put(codec.encode_chunk(chunk))
-                m["chunks"].inc()
+                publish(chunk)
             log.debug(
                 "episode %d: %d steps, IR %.2f, collision %s",
                 episode_id,

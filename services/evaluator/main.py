@@ -1,8 +1,11 @@
 """`iarl evaluator`: the paper's Normal Test and Intervention Aided Test of each new weights version on the 10
 test scenes. Results go to `iarl/<run>/eval`, to a JSON-lines file, and to Prometheus gauges.
 
-A version that arrives while another is being evaluated waits; when several wait, only the newest is kept
-(`--every k` evaluates only versions divisible by k, and always the last one seen when the learner ends).
+`--every k` evaluates versions divisible by k (in order; up to 4 wait, older ones are dropped and counted) and
+always the learner's final version, which it announces on its status key. The evaluator's share of the cores
+is a stated choice (docs/architecture.md, "Cores"): it runs at `--nice 10`, below the actors and the learner, so
+it uses the time they leave and never slows training; `iarl up` picks k so it tests every 10,000 frames, the
+paper's cadence (one test after each 10,000-frame training iteration).
 """
 
 from __future__ import annotations
@@ -30,6 +33,12 @@ log = logging.getLogger("evaluator")
 def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     p = p or argparse.ArgumentParser(prog="iarl evaluator", description=__doc__)
     p.add_argument("--every", type=int, default=1, help="evaluate every k-th weights version (default: 1)")
+    p.add_argument(
+        "--nice",
+        type=int,
+        default=10,
+        help="scheduling niceness added to this process: it runs below training (default: 10)",
+    )
     p.add_argument(
         "--out",
         default="runs/default/eval.jsonl",
@@ -76,6 +85,8 @@ def main(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     limit_threads(1)
+    if args.nice:
+        os.nice(args.nice)
     from iarl import metrics
     from iarl.config import ModelConfig
     from iarl.evaluation import evaluate
@@ -117,7 +128,19 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
 
     session = open_zenoh(args)
     token = declare_alive(session, args.run, "evaluator", "evaluator")
-    q = BoundedQueue(1, "drop_oldest", on_drop=skipped.inc)
+    q = BoundedQueue(4, "drop_oldest", on_drop=skipped.inc)
+    final = {"version": -1}
+
+    def on_status(sample) -> None:
+        # the learner says "done" with its last version: that one is evaluated even if k does not divide it
+        try:
+            data = json.loads(sample.payload.to_bytes()[:4096])
+            if data.get("state") == "done" and isinstance(data.get("version"), int):
+                final["version"] = data["version"]
+        except (ValueError, TypeError, AttributeError):
+            pass
+
+    status_sub = session.declare_subscriber(keys.status(args.run, "learner"), on_status)
     sub = subscribe_to_queue(
         session, keys.weights(args.run), q, max_bytes=codec.MAX_BYTES["weights"], on_reject=rejects.reject
     )
@@ -137,13 +160,17 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
                 try:
                     payload = q.get(timeout=0.2).payload
                 except Exception:
-                    continue
+                    payload = None
+                    if final["version"] > last_version:
+                        payload = query(session, keys.weights_latest(args.run), timeout_s=1.0)
+                    if payload is None:
+                        continue
             try:
                 w = codec.decode_weights(payload, expected_shapes=shapes)
             except codec.WireError as e:
                 rejects.reject(e.reason, e.detail)
                 continue
-            if w.version <= last_version or w.version % args.every:
+            if w.version <= last_version or (w.version % args.every and w.version != final["version"]):
                 continue
             runner.load_weights(w.tensors)
             t0 = time.perf_counter()
@@ -185,6 +212,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             )
     finally:
         sub.undeclare()
+        status_sub.undeclare()
         pub.undeclare()
         token.undeclare()
         session.close()

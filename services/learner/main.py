@@ -71,6 +71,18 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     p.add_argument("--max-lag", type=int, help="drop chunks more than this many versions old (default: 2)")
     p.add_argument("--queue", type=int, default=512, help="bounded ingest queue, in chunks (default: 512)")
     p.add_argument(
+        "--grant-frames",
+        type=int,
+        default=100,
+        help="frames an actor may fly per grant of flow control (default: 100)",
+    )
+    p.add_argument(
+        "--grant-lease",
+        type=float,
+        default=10.0,
+        help="seconds after which an actor that has not come back for a new grant is written off (default: 10)",
+    )
+    p.add_argument(
         "--run-dir",
         default="runs/default",
         help="checkpoints go to <run-dir>/checkpoints (default: runs/default)",
@@ -109,6 +121,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     from iarl import metrics
     from iarl.algos import Batch, load_checkpoint, make_algorithm, save_checkpoint
     from iarl.config import ModelConfig
+    from iarl.flow import GrantLedger
     from iarl.wire import codec, keys
     from iarl.wire.session import (
         BoundedQueue,
@@ -167,12 +180,40 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         "iarl_learner_policy_lag_versions", "version lag of accepted chunks", buckets=(0, 1, 2, 3, 5, 10)
     )
     rejects = metrics.Rejections("traj", log)
+    grant_rejects = metrics.Rejections("grant_request", log)
+    frames_dropped = metrics.counter(
+        "iarl_learner_frames_dropped_total",
+        "frames received and not trained on, by reason (stale: past --max-lag; duplicate)",
+        ["reason"],
+    )
+    frames_granted = metrics.counter("iarl_learner_frames_granted_total", "frames granted to actors")
+    frames_written_off = metrics.counter(
+        "iarl_learner_frames_written_off_total", "granted frames of actors that went silent (lease expired)"
+    )
+    grant_wait = metrics.counter(
+        "iarl_learner_collect_seconds_total", "seconds the learner waited for granted frames to arrive"
+    )
 
     session = open_zenoh(args)
     token = declare_alive(session, args.run, "learner", "learner")
     current = {"bytes": codec.encode_weights(version, algo.export_weights())}
     latest_q = serve_bytes(session, keys.weights_latest(args.run), lambda: current["bytes"])
     weights_pub = declare_publisher(session, keys.weights(args.run))
+    ledger = GrantLedger(slice_frames=args.grant_frames, lease_s=args.grant_lease)
+    ledger.open(version, algo_cfg.iteration_frames)
+
+    def on_grant_request(query) -> None:
+        # Zenoh's thread: decode, ask the ledger (a lock and some arithmetic), reply
+        try:
+            payload = query.payload
+            req = codec.decode_grant_request(payload.to_bytes() if payload is not None else b"")
+            query.reply(query.key_expr, codec.encode_grant(ledger.request(req)))
+        except codec.WireError as e:
+            grant_rejects.reject(e.reason, e.detail)
+        finally:
+            query.drop()
+
+    grant_q = session.declare_queryable(keys.grant(args.run), on_grant_request)
     status_key = keys.status(args.run, "learner")
     q = BoundedQueue(args.queue, "drop_oldest", on_drop=queue_drops.inc)
     sub = subscribe_to_queue(
@@ -190,7 +231,10 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     to_ack: dict[str, list[int]] = {}
     pending: list = []
     pending_frames = 0
-    last_ack = last_status = time.monotonic()
+    last_ack = last_status = last_chunk_at = time.monotonic()
+    complete_since: float | None = None
+    synced: dict = {}  # ledger totals already added to their counters
+    collect_start = time.monotonic()
     ingest_start, ingested = time.monotonic(), 0
     done = frames_total >= total_frames
     log.info(
@@ -237,6 +281,8 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
                             "stale", f"chunk from version {chunk.version}, learner at {version}"
                         )
                 except (codec.WireError, ValueError) as e:
+                    if isinstance(e, codec.WireError) and e.reason == "stale":
+                        frames_dropped.labels(reason="stale").inc(len(chunk))
                     if isinstance(e, codec.WireError):
                         rejects.reject(e.reason, e.detail)
                     else:
@@ -245,6 +291,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
                     seqs = seen.setdefault(chunk.actor, set())
                     if chunk.seq in seqs:
                         duplicates.inc()
+                        frames_dropped.labels(reason="duplicate").inc(len(chunk))
                         # ack again: the first ack can be lost (the actor restarted meanwhile), and a spooling
                         # actor resends until it hears one
                         to_ack.setdefault(chunk.actor, []).append(chunk.seq)
@@ -258,6 +305,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
                         chunks_in.labels(chunk.actor).inc()
                         g["policy_lag"].set(lag)
                         lag_hist.observe(lag)
+                        last_chunk_at = time.monotonic()
             now = time.monotonic()
             if now - last_ack >= ACK_EVERY_S and to_ack:
                 for actor, seqs in to_ack.items():
@@ -269,9 +317,30 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
                 g["pending_frames"].set(pending_frames)
                 publish_status("collecting")
                 last_status = now
+            for counter, total in (
+                (frames_granted, ledger.frames_granted),
+                (frames_written_off, ledger.frames_written_off),
+            ):
+                if total > synced.get(counter, 0):
+                    counter.inc(total - synced.get(counter, 0))
+                    synced[counter] = total
             if pending_frames < algo_cfg.iteration_frames:
-                continue
+                if not ledger.complete():
+                    complete_since = None
+                    continue
+                # every granted frame is flown: wait a moment for the last chunks in flight, then train
+                complete_since = complete_since or now
+                settled = q.qsize() == 0 and now - last_chunk_at >= 0.1
+                if not settled and now - complete_since < 1.0:
+                    continue
+                if pending_frames < algo_cfg.iteration_frames // 2:
+                    # held episodes and dropped collisions left the iteration short: grant the rest
+                    ledger.extend(algo_cfg.iteration_frames - pending_frames)
+                    complete_since = None
+                    continue
             # --- one iteration -----------------------------------------------------------------------------
+            ledger.close()
+            grant_wait.inc(time.monotonic() - collect_start)
             publish_status("updating")
             t0 = time.perf_counter()
             batch = Batch.from_chunks(pending, algo_cfg, run_cfg.sim.intervention_penalty)
@@ -315,6 +384,9 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
                 ", ".join(f"{k} {float(v):.4g}" for k, v in stats.items() if isinstance(v, int | float)),
             )
             done = frames_total >= total_frames
+            if not done:
+                ledger.open(version, algo_cfg.iteration_frames)
+            complete_since, collect_start = None, time.monotonic()
         publish_status("done" if done else "stopped")
         if done and current.get("bytes") is not None:
             # A put leaves asynchronously and closing the session can drop it: without this the final
@@ -324,6 +396,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             stop.wait(args.linger)
     finally:
         sub.undeclare()
+        grant_q.undeclare()
         latest_q.undeclare()
         weights_pub.undeclare()
         token.undeclare()
