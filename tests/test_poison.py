@@ -299,10 +299,15 @@ def _assert_same_state(algo, before: dict) -> None:
     assert algo.iterations == before["iterations"]
 
 
-@pytest.mark.parametrize("name", ["iarl", "ppo"])
-def test_update_that_produces_nan_rolls_back(name: str, monkeypatch, caplog) -> None:
+CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+
+
+@pytest.mark.parametrize(
+    "name, device", [("iarl", "cpu"), ("ppo", "cpu"), pytest.param("iarl", "cuda", marks=CUDA)]
+)
+def test_update_that_produces_nan_rolls_back(name: str, device: str, monkeypatch, caplog) -> None:
     b = _batch()
-    algo = make_algorithm(name, SMALL, _cfg(), seed=1)
+    algo = make_algorithm(name, SMALL, _cfg(device=device), seed=1)
     assert algo.update(b)["trained"] == 1.0  # optimizer moments and value statistics now exist
     algo.beta = 0.25
     before = _state_copy(algo)
