@@ -686,7 +686,8 @@ def test_fresh_actor_next_to_an_armed_vehicle_in_hold_waits_for_the_pilots_handb
     assert sp and not [e for e in sp if e["t"] < handover["t"]]
     assert not [e for e in commands(rec, 176) if e["t"] < handover["t"]]  # no mode change either
     assert mode_events(rec)[0]["from"] == "HOLD" and mode_events(rec)[0]["by"] == "command"
-    assert sp[0]["t"] < mode_events(rec)[0]["t"] < sp[0]["t"] + 0.5  # a setpoint first, then OFFBOARD
+    assert rec.index(sp[0]) < rec.index(mode_events(rec)[0])  # a setpoint first, then OFFBOARD
+    assert mode_events(rec)[0]["t"] - sp[0]["t"] < 0.5
 
 
 @pytest.mark.slow
@@ -707,15 +708,16 @@ def test_takeover_at_1hz_heartbeat_is_labelled_from_the_switch_within_200ms_and_
     def chunks_through_takeover():
         chunks = cluster["tap"].of("trans")
         g = np.concatenate([c.g for c in chunks]) if chunks else np.zeros(0)
-        return chunks if g.sum() >= 15 and g[-1] == 0 else None
+        return chunks if g.sum() >= 15 and not g[np.argmax(g) :].all() else None
 
     chunks = wait_for(chunks_through_takeover, 30, "trans's chunks", [transitions["actor"]])
     g = np.concatenate([c.g for c in chunks]).astype(bool)
     a_ref = np.concatenate([c.a_ref for c in chunks])
-    ones = np.flatnonzero(g)
+    start = int(np.argmax(g))
+    ones = start + np.flatnonzero(np.cumprod(g[start:]))  # the first take-over's contiguous run
     # g = 0 steps only while the policy flew: (switch - first setpoint) / 0.1 s, to within 0.2 s
     assert ones[0] <= round((take["t"] - first) / 0.1) + 2
-    assert 15 <= g.sum() <= 2.0 * 10 + 3
+    assert 15 <= len(ones) <= 2.0 * 10 + 3
     assert np.allclose(a_ref[ones], [0.5, -0.4], atol=3e-3)  # the sticks are a_ref from the first g = 1 step
 
 

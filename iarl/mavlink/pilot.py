@@ -144,10 +144,15 @@ class EmulatedPilot:
         if want and not self.in_control and v.mode == "OFFBOARD":
             self.in_control = True
             v.pilot_switch(self.pilot_mode, now)
-            self.on_event({"type": "takeover", "t": now, "mode": self.pilot_mode})
+            self.on_event({"type": "takeover", "t": now, "mode": v.mode})
         if not self.in_control:
             return
-        if v.mode != self.pilot_mode:  # someone else changed the mode meanwhile: let go, hand nothing back
+        if v.mode not in (
+            "ALTCTL",
+            "POSCTL",
+            "STABILIZED",
+            "MANUAL",
+        ):  # someone else changed the mode: let go
             self.in_control = False
             v.set_sticks(None)
             return

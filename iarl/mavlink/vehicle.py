@@ -247,8 +247,13 @@ class EmulatedVehicle:
     def pilot_switch(self, name: str, now: float) -> None:
         """The pilot moves the mode switch to `name`'s slot: RC_CHANNELS shows it at once, the mode follows
         (as PX4 switches on a change of slot)."""
-        if self.mode_switch.channel and name in self.mode_switch.slots:
-            self.rc[self.mode_switch.channel] = self.mode_switch.pwm_for(name)
+        sw = self.mode_switch
+        if sw.channel and name in sw.slots:
+            if sw.selected(self.rc) == name and self.mode != name:
+                # PX4 changes mode only on a change of slot: a pilot whose switch already sits there flicks
+                # it to another of the pilot's modes
+                name = next(m for m in sw.slots if m in px4.PILOT_MODES and m != name)
+            self.rc[sw.channel] = sw.pwm_for(name)
             self._next["rc"] = now
         self.set_mode(name, now, "pilot")
 

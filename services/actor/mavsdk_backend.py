@@ -942,7 +942,7 @@ class MavsdkActor:
         )  # the switch's position at entry: any move to a pilot mode from here is a take-over
         self._level()  # PX4 needs a setpoint before it enters offboard
         self.vehicle.set_mode("OFFBOARD")
-        self.enter_sent_t = now
+        self.enter_sent_t, self.hb_confirmed = now, False  # heartbeats from before this entry say nothing
         self.state = State.ENTERING
         self.wait_notice.clear()
         log.info("%s: entering offboard", why)
@@ -951,7 +951,7 @@ class MavsdkActor:
         if edge:
             self._try_entry(now, rc, "the pilot's hand-back")
             return
-        refusal = self._gate(now)
+        refusal = self._gate(now) if self.vehicle.tel.hb_t > -math.inf else "no heartbeat yet"
         text = f"not fit to fly: {refusal}" if refusal else "waiting for the pilot's hand-back"
         self.wait_notice.say(reason_key(text), "%s (vehicle in %s)", text, mode)
 
