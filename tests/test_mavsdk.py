@@ -351,7 +351,9 @@ def flight(cluster):
     def handed_back_and_flying():
         check_alive(f["sitl"], f["actor"])
         rec = read_record(f["record"])
+        take = [e for e in mode_events(rec) if e["by"] == "pilot" and e["to"] == "ALTCTL"]
         back = [e for e in mode_events(rec) if e["by"] == "pilot" and e["to"] == "OFFBOARD"]
+        back = [e for e in back if take and e["t"] > take[0]["t"]]  # not the hand-over at the start
         return back and any(e["t"] > back[0]["t"] + 2.0 for e in setpoints(rec))
 
     wait_for(handed_back_and_flying, 150, "the pilot's take-over and hand-back, then 2 s of flight", procs)
@@ -371,7 +373,7 @@ def test_end_to_end_arms_flies_offboard_and_records_the_pilots_takeover_as_g1_wi
     assert not [e for e in setpoints(rec) if e["t"] < entry["t"]]  # nothing sent before the hand-back
     entry = {"t": setpoints(rec)[0]["t"]}  # the first flown OFFBOARD (the take-over windows count from it)
     take = next(e for e in modes if e["by"] == "pilot" and e["to"] == "ALTCTL")
-    back = next(e for e in modes if e["by"] == "pilot" and e["to"] == "OFFBOARD")
+    back = next(e for e in modes if e["by"] == "pilot" and e["to"] == "OFFBOARD" and e["t"] > take["t"])
     assert take["t"] - entry["t"] == pytest.approx(TAKEOVER_AT, abs=0.3)
     # the actor stops sending once it sees the pilot's mode, and resumes after the hand-back
     assert not [e for e in setpoints(rec) if take["t"] + 1.0 < e["t"] < back["t"]]
