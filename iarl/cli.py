@@ -114,6 +114,32 @@ def _expert_check(args: argparse.Namespace) -> int:
     return 0
 
 
+def _report(args: argparse.Namespace) -> int:
+    from iarl.report import write_report
+
+    root = Path(args.study)
+    if not root.is_dir():
+        print(
+            f"iarl report: error: no study folder {root}: pass results/NAME of an `iarl study` run",
+            file=sys.stderr,
+        )
+        return 2
+    out = Path(args.out) if args.out else Path("docs/results") / root.name
+    try:
+        write_report(
+            root,
+            out,
+            args.gate,
+            trajectories=not args.no_trajectories,
+            log=lambda m: print(m, file=sys.stderr),
+        )
+    except FileNotFoundError as e:
+        print(f"iarl report: error: {e}", file=sys.stderr)
+        return 2
+    print(f"report written to {out / 'report.md'}")
+    return 0
+
+
 def _bench(args: argparse.Namespace) -> int:
     if args.what == "sim":
         from iarl.bench import sim
@@ -163,6 +189,10 @@ SERVICES = {
     ),
     "up": ("services.up", "the whole cluster on this machine as local processes over loopback"),
     "eval": ("services.evaluator.offline", "evaluate a checkpoint offline on the test scenes"),
+    "study": (
+        "services.study",
+        "the paper's comparison: every (algorithm, seed) pair as a cluster run, resumable",
+    ),
 }
 
 
@@ -206,6 +236,13 @@ def build_parser() -> argparse.ArgumentParser:
     module, help_text = SERVICES["expert"]
     p = expert_verbs.add_parser("serve", help=help_text)
     _mount_service(p, module)
+
+    p = verbs.add_parser("report", help="the paper's table and figures from a study's results")
+    p.add_argument("study", help="the study folder, e.g. results/NAME")
+    p.add_argument("--out", help="where report.md, summary.json and the PNGs go (default: docs/results/NAME)")
+    p.add_argument("--gate", help="gate model for the flown figures (default: the cached default)")
+    p.add_argument("--no-trajectories", action="store_true", help="skip Figure 4 (it flies three policies)")
+    p.set_defaults(_handler=_report)
 
     p = verbs.add_parser("bench", help="benchmarks: sim, learner, transport, cluster")
     p.add_argument("what", choices=("sim", "learner", "transport", "cluster"), help="what to measure")

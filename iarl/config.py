@@ -128,7 +128,12 @@ class AlgoConfig:
     seq_mode: str = "chunk"  # chunk | window
     seq_len: int = SEQ_LEN
     sl_epochs: int = 50
-    dagger_aggregate_frames: int = 50_000
+    dagger_aggregate_frames: int = 50_000  # the paper's period; the learner sets total_frames / dagger_refits
+    dagger_refits: int = 20  # aggregation periods over a run: 1M / 50,000 in the paper
+    # Refit on the aggregate with epochs * new / aggregate epochs (at least 1), so each refit does as many
+    # gradient samples as the other methods' iterations on the same new frames: an equal compute budget. The
+    # paper's 20 full epochs over a growing aggregate cost ~10x IARL's update at 20 refits (`paper` keeps it).
+    dagger_equal_budget: bool = False
     dagger_max_frames: int = 500_000  # aggregate cap (float16 frames, about 1.4 GB in chunk mode)
     max_policy_lag: int = 2  # chunks older than this many versions are dropped
     drop_collided_iarl_episodes: bool = True  # the paper dropped the ~5% collided IARL episodes
@@ -164,10 +169,30 @@ def preset(name: str) -> RunConfig:
         return _with(
             base,
             total_frames=100_000,
-            algo=_with(base.algo, iteration_frames=2_000, epochs=10, minibatch=8, lr_policy=3e-4),
+            algo=_with(
+                base.algo,
+                iteration_frames=2_000,
+                epochs=10,
+                minibatch=8,
+                lr_policy=3e-4,
+                sl_epochs=10,  # SL trains each iteration's pi_ref frames as often as IARL trains its own
+                dagger_refits=10,
+                dagger_equal_budget=True,
+            ),
         )
     if name == "smoke":
-        return _with(base, total_frames=3_000, algo=_with(base.algo, iteration_frames=1_000, epochs=1))
+        return _with(
+            base,
+            total_frames=3_000,
+            algo=_with(
+                base.algo,
+                iteration_frames=1_000,
+                epochs=1,
+                sl_epochs=1,
+                dagger_refits=3,
+                dagger_equal_budget=True,
+            ),
+        )
     raise ValueError(f"unknown preset {name!r}: choose smoke, quick or paper")
 
 

@@ -237,6 +237,7 @@ class Status:
         self.lock = threading.Lock()
         self.start = time.monotonic()
         self._last_print = 0.0
+        self.prefix = None  # a callable whose text leads the line (iarl study: the study's own progress)
 
     def line(self) -> str:
         with self.lock:
@@ -251,7 +252,8 @@ class Status:
             else "no eval yet"
         )
         eta_text = f"ETA {eta:.0f}s" if eta == eta else "ETA ?"
-        return f"frames {frames}/{self.total} ({rate:.0f}/s) | version {s.get('version', 0)} | {s.get('state', 'starting')} | eval {ev_text} | {eta_text}"
+        lead = self.prefix(frames, rate) + " | " if self.prefix else ""
+        return f"{lead}frames {frames}/{self.total} ({rate:.0f}/s) | version {s.get('version', 0)} | {s.get('state', 'starting')} | eval {ev_text} | {eta_text}"
 
     def show(self, force: bool = False) -> None:
         if self.quiet:
@@ -305,6 +307,7 @@ def _up(args: argparse.Namespace, stop: threading.Event) -> int:
     endpoint = f"tcp/127.0.0.1:{args.port}"
     children: list[Child] = []
     status = Status(total, args.quiet)
+    status.prefix = getattr(args, "status_prefix", None)
     env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
 
     def spawn(name: str, argv: list[str], essential: bool) -> Child:

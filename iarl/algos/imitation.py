@@ -130,8 +130,15 @@ class DAgger(Supervised):
             }
         data = Batch.concat(self.parts)
         self.parts = [data]  # one block from now on: the next concat copies each frame once more only
+        epochs = self.algo_cfg.epochs
+        if self.algo_cfg.dagger_equal_budget:  # as many gradient samples as `epochs` over the new frames
+            epochs = max(1, round(epochs * self.new_frames / max(1, data.n_steps)))
         self.new_frames = 0
-        return self.fit(data, self.algo_cfg.epochs) | stats | {"dataset_frames": float(data.n_steps)}
+        return (
+            self.fit(data, epochs)
+            | stats
+            | {"dataset_frames": float(data.n_steps), "refit_epochs": float(epochs)}
+        )
 
     def extra_state(self) -> dict:
         # the aggregate is part of the state: a resumed DAgger must train on the same data (float16, so

@@ -111,7 +111,12 @@ def algo_config(args: argparse.Namespace):
             changes[field] = getattr(args, flag)
     if args.epochs is not None and args.algo == "sl":
         changes["sl_epochs"] = args.epochs
-    return dataclasses.replace(cfg.algo, **changes), args.total_frames or cfg.total_frames, cfg
+    total = args.total_frames or cfg.total_frames
+    algo_cfg = dataclasses.replace(cfg.algo, **changes)
+    # DAgger's aggregation period scales with the run (the paper: 20 periods of 50,000 in 1M frames), so a
+    # short run trains too; never shorter than an iteration
+    period = max(algo_cfg.iteration_frames, total // max(1, algo_cfg.dagger_refits))
+    return dataclasses.replace(algo_cfg, dagger_aggregate_frames=period), total, cfg
 
 
 def _run(args: argparse.Namespace, stop: threading.Event) -> int:
@@ -120,6 +125,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
 
     from iarl import metrics
     from iarl.algos import Batch, load_checkpoint, make_algorithm, save_checkpoint
+    from iarl.algos.base import CheckpointError
     from iarl.config import ModelConfig
     from iarl.flow import GrantLedger
     from iarl.wire import codec, keys
@@ -137,6 +143,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     model_cfg = ModelConfig()
     algo = make_algorithm(args.algo, model_cfg, algo_cfg, seed=args.seed)
     ckpt_path = Path(args.run_dir) / "checkpoints" / "latest.pt"
+    versions_path = Path(args.run_dir) / "versions.jsonl"
     version, frames_total = 0, 0
     if ckpt_path.is_file():
         try:
@@ -181,6 +188,12 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     )
     rejects = metrics.Rejections("traj", log)
     grant_rejects = metrics.Rejections("grant_request", log)
+    rejected_batches = metrics.counter(
+        "iarl_learner_batches_rejected_total", "updates rolled back because they made a non-finite state"
+    )
+    checkpoint_failures = metrics.counter(
+        "iarl_learner_checkpoint_failures_total", "checkpoint saves that failed"
+    )
     frames_dropped = metrics.counter(
         "iarl_learner_frames_dropped_total",
         "frames received and not trained on, by reason (stale: past --max-lag; duplicate)",
@@ -351,14 +364,31 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             trained = bool(stats.get("trained", True))
             if trained:
                 version += 1
-            save_checkpoint(
-                ckpt_path,
-                algo,
-                extra={"version": version, "frames_total": frames_total, "algo": args.algo, "run": args.run},
-            )
+            if stats.get("rejected"):
+                rejected_batches.inc()
+            try:
+                save_checkpoint(
+                    ckpt_path,
+                    algo,
+                    extra={
+                        "version": version,
+                        "frames_total": frames_total,
+                        "algo": args.algo,
+                        "run": args.run,
+                    },
+                )
+            except CheckpointError as e:
+                # e.g. a full disk: the previous checkpoint is intact; keep training and try again next time
+                checkpoint_failures.inc()
+                log.error("%s; retrying at the next iteration", e)
             if trained:
                 current["bytes"] = codec.encode_weights(version, algo.export_weights())
                 weights_pub.put(current["bytes"])
+                # frames trained at each version: what a report's x-axis needs (eval lines carry versions)
+                with versions_path.open("a") as f:
+                    f.write(
+                        json.dumps({"version": version, "frames": frames_total, "time": time.time()}) + "\n"
+                    )
             g["iteration"].set(algo.iterations)
             g["version"].set(version)
             g["frames"].set(frames_total)

@@ -1,0 +1,467 @@
+"""`iarl report`: the paper's comparison from a study's results (docs/architecture.md, "Studies").
+
+A study folder holds one folder per (algorithm, seed) pair, `<algo>-s<seed>/`, each with the evaluator's
+`eval.jsonl` (one line per evaluated weights version), the learner's `versions.jsonl` (frames trained at each
+version) and, once the pair is finished, `done.json` and `final_weights.npz`. From them this module computes
+the paper's table (Normal-Test collision averaged over the last five evaluations, mean and min-max over seeds,
+beside the final IR, R_NT and R_IAT), Figure 3 (R_NT, R_IAT and IR against frames trained, a band over seeds)
+and Figure 4 (top-down trajectories of RL, IARL and DAgger on three test scenes, the expert's steps in
+another colour). Pure file reading and plotting; the flights of Figure 4 and of the two reference figures
+(the untrained policy's IR on five seeds, pi_ref's own IR through G) run here, in this process.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+# the paper's Table 1 (Normal-Test collision over the last five evaluations), in its column order
+PAPER_ORDER = ("sl", "dagger", "ppo", "iarl-noim", "iarl")
+PAPER_LABELS = {
+    "sl": "SL",
+    "dagger": "DAgger",
+    "ppo": "RL",
+    "iarl-noim": "IARL (No Imitation)",
+    "iarl": "IARL (Imitation)",
+}
+PAPER_NT_COLLISION = {"sl": 0.40, "dagger": 0.24, "ppo": 0.225, "iarl-noim": 0.42, "iarl": 0.0}
+LAST = 5  # evaluations averaged, as the paper does
+METRICS = {  # summary name -> eval.jsonl field
+    "nt_collision_last5": "collision_rate_nt",
+    "iat_collision_last5": "collision_rate_iat",
+    "ir_last5": "ir",
+    "r_nt_last5": "r_nt",
+    "r_iat_last5": "r_iat",
+    "nt_success_last5": "success_rate_nt",
+}
+
+
+@dataclass
+class Pair:
+    algo: str
+    seed: int
+    path: Path
+    evals: list[dict]  # one per version, sorted by version, the last line kept where a version repeats
+    frames_at: dict[int, int] = field(default_factory=dict)  # version -> frames trained
+    done: dict | None = None
+
+    def frames(self, version: int) -> int | None:
+        return self.frames_at.get(version)
+
+    def last(self, n: int = LAST) -> list[dict]:
+        return self.evals[-n:]
+
+
+def _jsonl(path: Path) -> list[dict]:
+    rows = []
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            try:
+                rows.append(json.loads(line))
+            except ValueError:
+                continue  # a line cut by a kill mid-write
+    return rows
+
+
+def parse_pair_name(name: str) -> tuple[str, int] | None:
+    """`iarl-noim-s2` -> ("iarl-noim", 2); None for a folder of another shape."""
+    algo, sep, seed = name.rpartition("-s")
+    if not sep or not seed.isdigit() or not algo:
+        return None
+    return algo, int(seed)
+
+
+def load_pair(path: Path) -> Pair | None:
+    parsed = parse_pair_name(path.name)
+    if parsed is None:
+        return None
+    by_version: dict[int, dict] = {}
+    for row in _jsonl(path / "eval.jsonl"):
+        if isinstance(row.get("version"), int):
+            by_version[row["version"]] = row
+    frames_at = {0: 0}
+    for row in _jsonl(path / "versions.jsonl"):
+        if isinstance(row.get("version"), int) and isinstance(row.get("frames"), int):
+            frames_at[row["version"]] = row["frames"]
+    done_path = path / "done.json"
+    done = json.loads(done_path.read_text()) if done_path.is_file() else None
+    return Pair(parsed[0], parsed[1], path, [by_version[v] for v in sorted(by_version)], frames_at, done)
+
+
+def load_study(root: Path) -> list[Pair]:
+    pairs = [p for d in sorted(Path(root).iterdir()) if d.is_dir() and (p := load_pair(d)) is not None]
+    return [p for p in pairs if p.evals]
+
+
+def _stats(values: Sequence[float]) -> dict:
+    v = np.asarray(values, float)
+    return {"mean": float(v.mean()), "min": float(v.min()), "max": float(v.max()), "n": int(v.size)}
+
+
+def summarize(pairs: Sequence[Pair]) -> dict:
+    """Per method: seeds, frames (the smallest final frame count over its seeds) and, for each metric of
+    METRICS, mean/min/max over seeds of the per-seed mean over its last five evaluations."""
+    out: dict[str, dict] = {}
+    for algo in sorted({p.algo for p in pairs}, key=_order):
+        mine = sorted((p for p in pairs if p.algo == algo), key=lambda p: p.seed)
+        entry: dict = {"seeds": [p.seed for p in mine], "finished": [p.done is not None for p in mine]}
+        finals = [p.frames(p.evals[-1]["version"]) for p in mine]
+        entry["frames"] = (
+            min(f for f in finals if f is not None) if any(f is not None for f in finals) else None
+        )
+        entry["evaluations"] = [len(p.evals) for p in mine]
+        for name, key in METRICS.items():
+            per_seed = [
+                float(np.mean([e[key] for e in p.last()])) for p in mine if all(key in e for e in p.last())
+            ]
+            if per_seed:
+                entry[name] = _stats(per_seed)
+        entry["final_version_ir"] = _stats([p.evals[-1]["ir"] for p in mine])
+        out[algo] = entry
+    return out
+
+
+def _order(algo: str) -> tuple[int, str]:
+    return (PAPER_ORDER.index(algo) if algo in PAPER_ORDER else len(PAPER_ORDER), algo)
+
+
+def _fmt(s: dict | None, pct: bool = False, digits: int = 1) -> str:
+    if not s:
+        return "-"
+    f = (lambda x: f"{100 * x:.{digits}f}%") if pct else (lambda x: f"{x:.{digits}f}")
+    return f"{f(s['mean'])} [{f(s['min'])}, {f(s['max'])}]" if s["n"] > 1 else f(s["mean"])
+
+
+def table_markdown(summary: dict) -> str:
+    """The paper's Table 1 layout (methods as columns) with ours under the paper's, then the other figures."""
+    algos = [a for a in PAPER_ORDER if a in summary] + [a for a in summary if a not in PAPER_ORDER]
+    head = "| | " + " | ".join(PAPER_LABELS.get(a, a) for a in algos) + " |"
+    sep = "|---" * (len(algos) + 1) + "|"
+    rows = [
+        "| Average collision (NT), paper | "
+        + " | ".join(f"{100 * PAPER_NT_COLLISION[a]:g}%" if a in PAPER_NT_COLLISION else "-" for a in algos)
+        + " |",
+        "| Average collision (NT), ours | "
+        + " | ".join(_fmt(summary[a].get("nt_collision_last5"), pct=True, digits=0) for a in algos)
+        + " |",
+        "| Collision (IAT), ours | "
+        + " | ".join(_fmt(summary[a].get("iat_collision_last5"), pct=True, digits=0) for a in algos)
+        + " |",
+        "| IR, ours | " + " | ".join(_fmt(summary[a].get("ir_last5"), pct=True) for a in algos) + " |",
+        "| R_NT, ours | " + " | ".join(_fmt(summary[a].get("r_nt_last5"), digits=0) for a in algos) + " |",
+        "| R_IAT, ours | " + " | ".join(_fmt(summary[a].get("r_iat_last5"), digits=0) for a in algos) + " |",
+        "| Seeds | " + " | ".join(",".join(map(str, summary[a]["seeds"])) for a in algos) + " |",
+        "| Frames trained | "
+        + " | ".join(f"{summary[a]['frames']:,}" if summary[a]["frames"] else "-" for a in algos)
+        + " |",
+    ]
+    return "\n".join([head, sep, *rows])
+
+
+# --- figures -------------------------------------------------------------------------------------------------
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only, no display
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def figure_curves(pairs: Sequence[Pair], out: Path) -> Path:
+    """Figure 3: R_NT, R_IAT and IR against frames trained; a line per method (mean over seeds, on the
+    versions every seed evaluated at the same frame count or the union interpolated) and a min-max band."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    for algo in sorted({p.algo for p in pairs}, key=_order):
+        mine = [p for p in pairs if p.algo == algo]
+        curves = []
+        for p in mine:
+            xs = [p.frames(e["version"]) for e in p.evals]
+            keep = [i for i, x in enumerate(xs) if x is not None]
+            if len(keep) >= 1:
+                curves.append((np.array([xs[i] for i in keep], float), [p.evals[i] for i in keep]))
+        if not curves:
+            continue
+        grid = np.unique(np.concatenate([c[0] for c in curves]))
+        grid = grid[grid <= min(c[0].max() for c in curves)]  # frames every seed reached
+        for ax, key in zip(axes, ("r_nt", "r_iat", "ir"), strict=True):
+            ys = np.array([np.interp(grid, x, [e[key] for e in rows]) for x, rows in curves])
+            (line,) = ax.plot(grid, ys.mean(0), label=PAPER_LABELS.get(algo, algo))
+            if len(curves) > 1:
+                ax.fill_between(grid, ys.min(0), ys.max(0), color=line.get_color(), alpha=0.2, linewidth=0)
+    for ax, title in zip(axes, ("R_NT (Normal Test)", "R_IAT (Intervention Aided Test)", "IR"), strict=True):
+        ax.set_title(title)
+        ax.set_xlabel("frames trained")
+        ax.grid(alpha=0.3)
+    axes[2].yaxis.set_major_formatter(lambda v, _pos: f"{100 * v:.0f}%")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    path = out / "figure3_curves.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+@dataclass
+class Flight:
+    scene: int
+    xy: np.ndarray  # (T + 1, 2) positions
+    g: np.ndarray  # (T,) 1 where the expert flew the step
+    collision: bool
+    success: bool
+
+
+def fly_trajectories(
+    weights: dict, scene_indices: Sequence[int], gate_path: str, seed: int = 0
+) -> list[Flight]:
+    """Fly `weights` in the Intervention Aided Test (pi_theta sampled, the gated expert may take over) on the
+    given test scenes and record the top-down path and who flew each step."""
+    from iarl.config import ModelConfig
+    from iarl.expert.expert import Expert
+    from iarl.expert.gate import GateModel
+    from iarl.policy.model import PolicyRunner
+    from iarl.rollout import run_episode
+    from iarl.sim import scenarios as scen
+    from iarl.sim.env import NavigationEnv
+
+    scenes = {s.index: s for s in scen.generate()}
+    runner = PolicyRunner(ModelConfig(), "chunk", weights=weights)
+    expert = Expert(gate=GateModel(gate_path), mode="gated", seed=seed)
+    flights = []
+    for index in scene_indices:
+        scene = scenes[index]
+        env = NavigationEnv(scenes=[scene])
+        xy: list[tuple[float, float]] = []
+        gs: list[int] = []
+
+        def before_step(_obs, env=env, xy=xy) -> None:
+            s = env.privileged().state
+            xy.append((s.x, s.y))
+
+        expert.reset(index)
+        stats = run_episode(
+            env,
+            runner,
+            expert.act,
+            np.random.default_rng([seed, index]),
+            scene=scene,
+            before_step=before_step,
+            on_step=lambda g, _d, gs=gs: gs.append(int(g)),
+        )
+        s = env.privileged().state
+        xy.append((s.x, s.y))
+        env.close()
+        flights.append(Flight(index, np.array(xy), np.array(gs), stats.collision, stats.success))
+    return flights
+
+
+def _draw_scene(ax, scene_index: int) -> None:
+    from matplotlib.patches import Circle, Polygon
+
+    from iarl.sim import scenarios as scen
+
+    scene = {s.index: s for s in scen.generate()}[scene_index]
+    geo = scene.geometry()
+    for i in range(len(geo)):
+        if geo.radius[i] > 0:
+            ax.add_patch(Circle((geo.x[i], geo.y[i]), geo.radius[i], color="0.35"))
+        else:
+            c, s = math.cos(geo.yaw[i]), math.sin(geo.yaw[i])
+            corners = [(sx * geo.hx[i], sy * geo.hy[i]) for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
+            pts = [(geo.x[i] + c * u - s * v, geo.y[i] + s * u + c * v) for u, v in corners]
+            ax.add_patch(Polygon(pts, closed=True, color="0.35"))
+
+
+def figure_trajectories(flights_by_algo: dict[str, list[Flight]], out: Path) -> Path:
+    """Figure 4: one panel per scene, each method's path; the steps the expert flew drawn in red."""
+    plt = _plt()
+    scenes = sorted({f.scene for fl in flights_by_algo.values() for f in fl})
+    fig, axes = plt.subplots(1, len(scenes), figsize=(5 * len(scenes), 5.6), squeeze=False)
+    colors = {"ppo": "tab:blue", "iarl": "tab:green", "dagger": "tab:orange"}
+    for ax, scene in zip(axes[0], scenes, strict=True):
+        _draw_scene(ax, scene)
+        for algo, flights in flights_by_algo.items():
+            for f in (f for f in flights if f.scene == scene):
+                color = colors.get(algo, "tab:purple")
+                ax.plot(f.xy[:, 0], f.xy[:, 1], color=color, lw=1.6, label=PAPER_LABELS.get(algo, algo))
+                g = np.flatnonzero(f.g)
+                if g.size:
+                    ax.scatter(f.xy[g, 0], f.xy[g, 1], s=6, color="red", zorder=3)
+                if f.collision:
+                    ax.plot(*f.xy[-1], marker="x", color=color, markersize=10, mew=2.5)
+        ax.scatter([], [], s=6, color="red", label="expert flying (g = 1)")
+        ax.set_xlim(-0.2, 10.2)
+        ax.set_ylim(-1.5, 11.5)
+        ax.set_aspect("equal")
+        ax.set_title(f"test scene {scene}")
+        ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    path = out / "figure4_trajectories.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# --- the two reference figures ---------------------------------------------------------------------------------
+
+
+def untrained_ir(learner_seed: int, gate_path: str, seeds: Sequence[int] = (0, 1, 2, 3, 4)) -> dict:
+    """IR of the untrained policy (version 0 of a learner with `learner_seed`) over five evaluation seeds."""
+    from iarl.algos import make_algorithm
+    from iarl.config import AlgoConfig, ModelConfig
+
+    weights = make_algorithm("iarl", ModelConfig(), AlgoConfig(), seed=learner_seed).export_weights()
+    return _eval_seeds(weights, gate_path, seeds)
+
+
+def _eval_seeds(weights: dict, gate_path: str, seeds: Sequence[int]) -> dict:
+    from iarl.config import ModelConfig
+    from iarl.evaluation import evaluate
+    from iarl.expert.expert import Expert
+    from iarl.expert.gate import GateModel
+    from iarl.policy.model import PolicyRunner
+    from iarl.sim import scenarios as scen
+    from iarl.sim.env import NavigationEnv
+
+    test = scen.split(scen.generate())[1]
+    env = NavigationEnv(scenes=test)
+    runner = PolicyRunner(ModelConfig(), "chunk", weights=weights)
+    irs, cols = [], []
+    for seed in seeds:
+        expert = Expert(gate=GateModel(gate_path), mode="gated", seed=seed)
+        rep = evaluate(runner, 0, env, expert, test, seed=seed)
+        irs.append(rep.ir)
+        cols.append(rep.collision_rate_nt)
+    env.close()
+    return {"ir": _stats(irs), "nt_collision": _stats(cols), "seeds": list(seeds)}
+
+
+def expert_ir(gate_path: str, seed: int = 0) -> dict:
+    """pi_ref flown through G on the 10 test scenes: how often G takes over from the expert's own line."""
+    from iarl.expert.expert import Expert
+    from iarl.expert.gate import GateModel
+    from iarl.sim import scenarios as scen
+    from iarl.sim.env import NavigationEnv
+
+    test = scen.split(scen.generate())[1]
+    expert = Expert(gate=GateModel(gate_path), mode="gated", seed=seed)
+    rates = []
+    for scene in test:
+        env = NavigationEnv(scenes=[scene], render=False)
+        env.reset(seed=seed, options={"scene": scene})
+        expert.reset(scene.index)
+        steps = taken = 0
+        while True:
+            d = expert.act(env.privileged())
+            _obs, _r, terminated, truncated, _info = env.step(np.clip(d.a_ref, -1.0, 1.0))
+            steps, taken = steps + 1, taken + int(d.g)
+            if terminated or truncated:
+                break
+        env.close()
+        rates.append(taken / steps)
+    return {"ir": float(np.mean(rates)), "scenes": len(test)}
+
+
+def load_final_weights(pair: Pair) -> dict | None:
+    path = pair.path / "final_weights.npz"
+    if not path.is_file():
+        return None
+    with np.load(path, allow_pickle=False) as z:  # plain arrays only: nothing is unpickled
+        return {k: z[k].astype(np.float32) for k in z.files}
+
+
+# --- the whole report ------------------------------------------------------------------------------------------
+
+FIG4_ALGOS = ("ppo", "iarl", "dagger")  # the paper's Figure 4
+FIG4_SCENES = (90, 93, 96)  # three of the ten test scenes, fixed before any run was looked at
+
+
+def write_report(
+    root: Path, out: Path, gate_path: str | None = None, trajectories: bool = True, log=print
+) -> dict:
+    """Write report.md, summary.json and the figures of the study in `root` to `out`; returns the summary.
+
+    The reference figures (untrained IR on five seeds, pi_ref's IR through G) are flown once and cached in
+    `root/references.json`; `root/notes.md`, written by a person who looked at the figures, is included."""
+    root, out = Path(root), Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    pairs = load_study(root)
+    if not pairs:
+        raise FileNotFoundError(
+            f"no <algo>-s<seed> folder with eval.jsonl under {root}: run `iarl study` first"
+        )
+    summary = {"methods": summarize(pairs), "last_evaluations": LAST}
+    refs_path = root / "references.json"
+    refs = json.loads(refs_path.read_text()) if refs_path.is_file() else {}
+    if gate_path is None:
+        from iarl.expert.gate import ensure_default_gate
+
+        gate_path = str(ensure_default_gate(log=log))
+    if "untrained_ir" not in refs:
+        log("flying the untrained policy on five seeds (once; cached in references.json)")
+        refs["untrained_ir"] = untrained_ir(0, gate_path)
+    if "expert_ir" not in refs:
+        log("flying pi_ref through G on the test scenes (once)")
+        refs["expert_ir"] = expert_ir(gate_path)
+    refs_path.write_text(json.dumps(refs, indent=2))
+    summary["untrained_ir"] = refs["untrained_ir"]
+    summary["expert_ir"] = refs["expert_ir"]
+    figures = [figure_curves(pairs, out)]
+    if trajectories:
+        flights = {}
+        for algo in FIG4_ALGOS:
+            pair = next((p for p in sorted(pairs, key=lambda p: p.seed) if p.algo == algo and p.done), None)
+            weights = load_final_weights(pair) if pair else None
+            if weights is not None:
+                log(f"flying {algo}-s{pair.seed}'s final weights on test scenes {FIG4_SCENES} for Figure 4")
+                flights[algo] = fly_trajectories(weights, FIG4_SCENES, gate_path)
+        if flights:
+            figures.append(figure_trajectories(flights, out))
+            summary["figure4"] = {
+                a: [{"scene": f.scene, "steps": int(f.g.size), "ir": float(f.g.mean()) if f.g.size else 0.0,
+                     "collision": f.collision, "success": f.success} for f in fl]
+                for a, fl in flights.items()
+            }  # fmt: skip
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    notes_path = root / "notes.md"
+    notes = (
+        notes_path.read_text()
+        if notes_path.is_file()
+        else "_No notes yet: look at the figures, then write notes.md._"
+    )
+    u, e = summary["untrained_ir"]["ir"], summary["expert_ir"]["ir"]
+    lines = [
+        f"# Study `{root.name}`: the paper's comparison",
+        "",
+        f"Generated by `iarl report {root}` from the pairs' `eval.jsonl` files. Each figure is the mean over the "
+        f"last {LAST} evaluations of a run (each evaluation flies the 10 test scenes), then mean [min, max] over "
+        "seeds.",
+        "",
+        table_markdown(summary["methods"]),
+        "",
+        f"Untrained policy (version 0, evaluation seeds 0-4): IR {100 * u['mean']:.1f}% [{100 * u['min']:.1f}%, "
+        f"{100 * u['max']:.1f}%]. pi_ref flown through G: IR {100 * e:.2f}%.",
+        "",
+        "Runs: "
+        + ", ".join(
+            f"{p.algo}-s{p.seed} ({len(p.evals)} evaluations, {'finished' if p.done else 'unfinished'})"
+            for p in sorted(pairs, key=lambda p: (_order(p.algo), p.seed))
+        ),
+        "",
+        *[f"![{f.stem}]({f.name})" for f in figures],
+        "",
+        "## What the figures show",
+        "",
+        notes,
+        "",
+    ]
+    (out / "report.md").write_text("\n".join(lines))
+    return summary

@@ -1,0 +1,174 @@
+"""`iarl study` and `iarl report`: the aggregation against hand-computed numbers, the figures, every algorithm
+training inside the smoke budget, and a real study that skips finished pairs and resumes an interrupted one."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from cluster_util import Proc, free_port, wait_for
+
+from iarl import report
+from services import study
+
+
+def _write_pair(root, name: str, rows: list[dict], frames_per_version: int, done: bool = True) -> None:
+    d = root / name
+    d.mkdir(parents=True)
+    with (d / "eval.jsonl").open("w") as f:
+        for r in rows:
+            f.write(json.dumps(r) + "\n")
+        f.write('{"version": 3, "ir": 0.5')  # a line cut by a kill mid-write is ignored
+    with (d / "versions.jsonl").open("w") as f:
+        for v in range(1, 1 + max(r["version"] for r in rows)):
+            f.write(json.dumps({"version": v, "frames": v * frames_per_version}) + "\n")
+    if done:
+        (d / "done.json").write_text("{}")
+
+
+def _row(version: int, ir: float, col: float, r_nt: float = 100.0, r_iat: float = 90.0) -> dict:
+    return {
+        "version": version, "ir": ir, "collision_rate_nt": col, "collision_rate_iat": col / 2,
+        "r_nt": r_nt, "r_iat": r_iat, "success_rate_nt": 1 - col,
+    }  # fmt: skip
+
+
+def test_report_aggregates_the_last_five_evaluations_then_the_seeds(tmp_path) -> None:
+    # seed 0: 7 evaluations; the last five have collision 0.1, 0.2, 0.0, 0.0, 0.2 -> mean 0.1; IR mean 0.02
+    s0 = [_row(0, 0.9, 0.9), _row(1, 0.8, 0.8)] + [
+        _row(v, ir, c)
+        for v, ir, c in zip(
+            range(2, 7), (0.01, 0.03, 0.02, 0.02, 0.02), (0.1, 0.2, 0.0, 0.0, 0.2), strict=True
+        )
+    ]
+    # seed 1: exactly five; collision mean 0.3, IR mean 0.04; version 2 is logged twice, the last line counts
+    s1 = [_row(v, 0.04, c) for v, c in zip(range(5), (0.3, 0.3, 0.9, 0.3, 0.3), strict=True)]
+    s1.insert(3, _row(2, 0.04, 0.3))
+    _write_pair(tmp_path, "iarl-s0", s0, 1000)
+    _write_pair(tmp_path, "iarl-s1", s1, 1500, done=False)
+    _write_pair(tmp_path, "ppo-s0", [_row(0, 0.2, 0.5), _row(1, 0.1, 0.3)], 2000)
+    (tmp_path / "notes").mkdir()  # a folder of another shape is ignored
+    pairs = report.load_study(tmp_path)
+    assert sorted((p.algo, p.seed) for p in pairs) == [("iarl", 0), ("iarl", 1), ("ppo", 0)]
+    s = report.summarize(pairs)
+    iarl = s["iarl"]
+    assert iarl["seeds"] == [0, 1] and iarl["finished"] == [True, False]
+    assert iarl["nt_collision_last5"]["mean"] == pytest.approx(0.2)  # (0.1 + 0.3) / 2
+    assert iarl["nt_collision_last5"]["min"] == pytest.approx(0.1)
+    assert iarl["nt_collision_last5"]["max"] == pytest.approx(0.3)
+    assert iarl["ir_last5"]["mean"] == pytest.approx(0.03)
+    assert iarl["iat_collision_last5"]["mean"] == pytest.approx(0.1)
+    assert iarl["frames"] == 6000  # min over seeds of the final version's frames (6 x 1000 vs 4 x 1500)
+    assert s["ppo"]["nt_collision_last5"]["mean"] == pytest.approx(0.4)  # fewer than five: all of them
+    table = report.table_markdown(s)
+    assert "IARL (Imitation)" in table and "20% [10%, 30%]" in table and "22.5%" in table
+
+
+def test_figures_are_written_and_not_empty(tmp_path) -> None:
+    _write_pair(tmp_path, "iarl-s0", [_row(v, 0.1 / (v + 1), 0.1) for v in range(6)], 1000)
+    _write_pair(tmp_path, "iarl-s1", [_row(v, 0.2 / (v + 1), 0.2) for v in range(6)], 1000)
+    _write_pair(tmp_path, "ppo-s0", [_row(v, 0.3, 0.3) for v in range(6)], 1000)
+    out = tmp_path / "out"
+    out.mkdir()
+    curves = report.figure_curves(report.load_study(tmp_path), out)
+    xy = np.stack([np.full(50, 5.0), np.linspace(-1, 11, 50)], 1)
+    g = (np.arange(49) % 7 == 0).astype(int)
+    flights = {
+        "iarl": [report.Flight(90, xy, g, False, True)],
+        "ppo": [report.Flight(90, xy + [0.5, 0], g * 0, True, False)],
+    }
+    traj = report.figure_trajectories(flights, out)
+    for path in (curves, traj):
+        assert path.is_file() and path.stat().st_size > 10_000
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("algo", ["iarl", "iarl-noim", "ppo", "sl", "dagger"])
+def test_every_algorithm_trains_within_the_smoke_budget(algo: str) -> None:
+    """The smoke preset's schedule makes each algorithm train (DAgger's period scales with the run)."""
+    from iarl.algos import Batch, make_algorithm
+    from iarl.algos.batch import synthetic_chunks
+    from iarl.config import SEQ_LEN, ModelConfig
+    from services.learner.main import algo_config, build_parser
+
+    args = build_parser().parse_args(["--algo", algo, "--preset", "smoke"])
+    cfg, total, _run = algo_config(args)
+    assert cfg.dagger_aggregate_frames <= total
+    learner = make_algorithm(algo, ModelConfig(), cfg, seed=0)
+    versions, frames = 0, 0
+    while frames < total:
+        chunks = synthetic_chunks(
+            cfg.iteration_frames // SEQ_LEN, cfg, seed=frames, g_frac=1.0 if algo == "sl" else 0.1
+        )
+        stats = learner.update(Batch.from_chunks(chunks, cfg))
+        frames += cfg.iteration_frames
+        versions += int(stats.get("trained", 1.0))
+    assert versions >= 1, f"{algo} trained nothing in the smoke budget of {total} frames"
+
+
+def test_pairs_run_seed_major() -> None:
+    assert study.pair_order(["sl", "iarl"], [0, 1]) == [("sl", 0), ("iarl", 0), ("sl", 1), ("iarl", 1)]
+
+
+def test_study_rejects_an_unknown_algorithm(tmp_path, capsys) -> None:
+    args = study.build_parser().parse_args(["x", "--algos", "iarl,a3c", "--results-dir", str(tmp_path)])
+    assert study.main(args) == 2
+    assert "a3c" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_study_resumes_an_interrupted_pair_and_skips_a_finished_one(tmp_path) -> None:
+    argv = ["study", "t", "--algos", "ppo", "--seeds", "0", "--preset", "smoke", "--total-frames", "1000"]
+    argv += ["--iteration-frames", "500", "--actors", "1", "--eval-scenes", "1", "--quiet"]
+    argv += ["--results-dir", str(tmp_path), "--port", str(free_port())]
+    pair = tmp_path / "t" / "ppo-s0"
+    first = Proc("study1", argv, tmp_path)
+    try:
+        wait_for(lambda: study.pair_frames(pair) >= 500, 240, "the pair's first version", [first])
+        os.kill(first.pid, signal.SIGINT)  # as Ctrl-C: the study stops its cluster
+        assert first.proc.wait(timeout=60) == 130
+    finally:
+        first.stop()
+    assert not (pair / "done.json").exists()
+    assert (pair / "checkpoints" / "latest.pt").is_file()
+    frames_at_stop = study.pair_frames(pair)
+    assert 500 <= frames_at_stop < 1000
+
+    second = subprocess.run(
+        [sys.executable, "-m", "iarl.cli", *argv], capture_output=True, text=True, timeout=300
+    )
+    assert second.returncode == 0, second.stderr[-3000:]
+    assert f"resuming at {frames_at_stop} frames" in second.stderr
+    assert (
+        "resumed from" in (pair / "logs" / "learner.log").read_text()
+    )  # the learner continued its checkpoint
+    done = json.loads((pair / "done.json").read_text())
+    assert done["frames"] >= 1000
+    versions = [json.loads(line)["version"] for line in (pair / "versions.jsonl").read_text().splitlines()]
+    assert versions == sorted(set(versions))  # the version count continued, never restarted
+    with np.load(pair / "final_weights.npz") as z:
+        assert z.files and all(np.isfinite(z[k]).all() for k in z.files)
+
+    t0 = time.monotonic()
+    third = subprocess.run(
+        [sys.executable, "-m", "iarl.cli", *argv], capture_output=True, text=True, timeout=120
+    )
+    assert third.returncode == 0 and "1/1 pairs done" in third.stdout
+    assert "pair 1/1" not in third.stderr  # nothing was started
+    assert time.monotonic() - t0 < 60
+
+
+def test_report_cli_says_what_is_missing(tmp_path) -> None:
+    r = subprocess.run(
+        [sys.executable, "-m", "iarl.cli", "report", str(tmp_path / "nope")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2 and "no study folder" in r.stderr and "Traceback" not in r.stderr
