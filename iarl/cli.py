@@ -1,4 +1,4 @@
-"""`iarl`: one command, one verb per service or tool (DESIGN section 7).
+"""`iarl`: one command, one verb per service or tool (docs/architecture.md, "Roles").
 
 Verbs are registered with the function that builds their parser and the function that runs them; modules
 are imported lazily so `iarl --help` and each service start fast.

@@ -23,7 +23,7 @@ SEQ_LEN = 25  # the LSTM sees the last 25 frames (2.5 s)
 
 @dataclass(frozen=True)
 class SimConfig:
-    """The simulated world of paper section 5.1 and DESIGN section 3."""
+    """The simulated world of paper section 5.1 (docs/architecture.md, "Layout": sim/)."""
 
     dt: float = 0.1  # decisions at 10 Hz
     physics_hz: int = 240  # inner attitude / altitude / yaw loops (paper section 4.1: >= 240 Hz)

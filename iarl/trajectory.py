@@ -1,6 +1,6 @@
 """The trajectory chunk: the unit an actor records and the learner trains on.
 
-A chunk is self-contained (DESIGN section 6): it carries everything the learner needs without looking at any
+A chunk is self-contained (docs/architecture.md, "Wire"): it carries everything the learner needs without looking at any
 other chunk, so a lost or duplicated chunk never corrupts another. Chunks split an episode every `SEQ_LEN`
 steps from its start; the last chunk of an episode may be shorter.
 """

@@ -1,4 +1,4 @@
-"""The expert (DESIGN section 4): cost-to-go planner, MPC, the intervention model G and the Expert interface.
+"""The expert (docs/architecture.md, "Roles": expert): cost-to-go planner, MPC, the intervention model G and the Expert interface.
 
 Expected values are derived by hand or by an independent reference implementation, never copied from a run.
 """

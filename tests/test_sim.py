@@ -1,4 +1,4 @@
-"""The simulated world (DESIGN section 3): dynamics, scenarios, sensors and the Gymnasium env.
+"""The simulated world (docs/architecture.md, "Layout": sim/): dynamics, scenarios, sensors and the Gymnasium env.
 
 Every expected value is derived here from the geometry or the physics, not copied from a run.
 """

@@ -114,6 +114,39 @@ def run_mode(
     }
 
 
+def matmul_flops(device: str = "cpu", n: int = 2048, seconds: float = 3.0) -> float:
+    """FLOP/s of a large float32 matmul on this process's threads: what the same cores do at their best."""
+    dev = torch.device(device)
+    a = torch.randn(n, n, device=dev)
+    b = torch.randn(n, n, device=dev)
+    (a @ b).sum().item()  # warm-up
+    reps, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        c = a @ b
+        reps += 1
+    _sync(dev)
+    c.sum().item()
+    return 2.0 * n**3 * reps / (time.perf_counter() - t0)
+
+
+def update_flops_per_sample(mode: str, device: str = "cpu", sequences: int = 8) -> float:
+    """FLOPs of one training sample (forward + backward of the policy and value nets, per step), counted
+    by torch's FlopCounterMode on one minibatch of the bench's shapes."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    model_cfg = ModelConfig()
+    cfg = AlgoConfig(seq_mode=mode, device=device)
+    batch = Batch.from_chunks(synthetic_chunks(sequences, cfg, model_cfg.lstm_hidden, seed=0), cfg)
+    model = ActorCritic(model_cfg, cfg.sigma2_init).to(torch.device(device))
+    rows = torch.arange(batch.n_rows)
+    inp, step = batch.to(torch.device(device)).inputs(rows)
+    with FlopCounterMode(display=False) as counter:
+        mu, _ = model.policy(inp)
+        loss = mu.pow(2).mean() + model.value(inp).pow(2).mean()
+        loss.backward()
+    return counter.get_total_flops() / max(1, int(step.shape[0]))
+
+
 def run(mode: str = "both", seconds_budget: float = 180.0, device: str = "cpu") -> dict:
     """Measure `mode` ("chunk", "window" or "both", splitting the budget). Prints nothing.
 
@@ -124,7 +157,14 @@ def run(mode: str = "both", seconds_budget: float = 180.0, device: str = "cpu") 
     tune_process()
     modes = ("chunk", "window") if mode == "both" else (check_seq_mode(mode),)
     results = {m: run_mode(m, seconds_budget / len(modes), device) for m in modes}
+    peak = matmul_flops(device)
+    for m, r in results.items():
+        per_sample = update_flops_per_sample(m, device)
+        r["flops_per_sample"] = per_sample
+        r["iarl_flops_per_s"] = r["iarl_samples_per_s"] * per_sample
+        r["fraction_of_matmul_flops"] = r["iarl_flops_per_s"] / peak
     return {
+        "matmul_flops_per_s": peak,
         "device": device,
         "threads": torch.get_num_threads(),
         "malloc_tuned": tune_malloc(),

@@ -6,7 +6,7 @@ concatenated with the 120 binned features and projected to `frame_embed` with Re
 head. The policy head is tanh(linear) for the mean plus one learned log-sigma per action dim; the value
 head is a scalar.
 
-Two sequence modes (DESIGN section 5):
+Two sequence modes (docs/architecture.md, "Wire": chunk and window modes):
 
 * ``window`` (the paper): the output at step t is the LSTM run from a zero state over frames
   max(0, t-24)..t of the same episode. The learner embeds every frame once per minibatch and builds the

@@ -1,4 +1,4 @@
-"""The wire layer (DESIGN section 6): key expressions, the msgpack codec, and Zenoh sessions.
+"""The wire layer (docs/architecture.md, "Wire"): key expressions, the msgpack codec, and Zenoh sessions.
 
     from iarl.wire import codec, keys, session
 

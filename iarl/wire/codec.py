@@ -1,4 +1,4 @@
-"""Messages on the wire: msgpack maps with a schema name, a version and typed fields (DESIGN section 6).
+"""Messages on the wire: msgpack maps with a schema name, a version and typed fields (docs/architecture.md, "Wire").
 
 Every message is `{"schema": <name>, "v": <int>, ...fields}`; a numpy array is `{"dtype", "shape", "data"}`
 with the raw little-endian bytes, and only the dtypes of `DTYPES` are accepted. Nothing is ever unpickled.

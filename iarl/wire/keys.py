@@ -1,4 +1,4 @@
-"""Zenoh key expressions of one run (DESIGN section 6).
+"""Zenoh key expressions of one run (docs/architecture.md, "Wire").
 
 Everything of a run lives under `iarl/<run>/`, so two runs sharing a router never see each other's traffic:
 
