@@ -60,7 +60,7 @@ def _scenarios(args: argparse.Namespace) -> int:
 
 
 def _gate_fit(args: argparse.Namespace) -> int:
-    from iarl.expert import gate
+    from iarl.expert import gate_fit as gate
     from iarl.progress import Progress
 
     out = Path(args.out) if args.out else gate.default_gate_path()
@@ -80,7 +80,7 @@ def _gate_fit(args: argparse.Namespace) -> int:
 
 
 def _resolve_gate(path: str | None, quiet: bool = False) -> Path:
-    from iarl.expert import gate
+    from iarl.expert import gate_fit as gate
 
     if path:
         p = Path(path)

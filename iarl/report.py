@@ -402,7 +402,7 @@ def write_report(
     refs_path = root / "references.json"
     refs = json.loads(refs_path.read_text()) if refs_path.is_file() else {}
     if gate_path is None:
-        from iarl.expert.gate import ensure_default_gate
+        from iarl.expert.gate_fit import ensure_default_gate
 
         gate_path = str(ensure_default_gate(log=log))
     if "untrained_ir" not in refs:

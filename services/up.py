@@ -297,7 +297,7 @@ def _up(args: argparse.Namespace, stop: threading.Event) -> int:
     )
 
     # Fit and cache the gate and the scenes once here, so the children do not race to build them.
-    from iarl.expert.gate import ensure_default_gate
+    from iarl.expert.gate_fit import ensure_default_gate
     from iarl.sim import scenarios
 
     scenarios.generate()

@@ -23,7 +23,7 @@ ITERATION = 150  # frames per learner iteration: small, so versions advance ever
 
 @pytest.fixture(scope="module")
 def gate_path(tmp_path_factory):
-    from iarl.expert import gate
+    from iarl.expert import gate_fit as gate
 
     path = tmp_path_factory.mktemp("gate") / "gate.json"
     gate.fit(gate.collect(2500), path, rounds=60)

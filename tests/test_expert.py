@@ -18,9 +18,10 @@ import numpy as np
 import pytest
 
 from iarl.config import ExpertConfig, ScenarioConfig, SimConfig
-from iarl.expert import gate
+from iarl.expert import gate, gate_fit
 from iarl.expert.expert import Expert
 from iarl.expert.mpc import MPC
+from iarl.expert.pilot import SafetyPilot
 from iarl.expert.planner import NEIGHBOURS, Plan, cost_to_go, plan_for, successors
 from iarl.sim import scenarios as scen
 from iarl.sim.drone import Drone, DroneState
@@ -241,7 +242,7 @@ def test_the_safety_pilot_does_not_take_over_from_the_reference_policy(nav_env, 
     for scene in scen.split(scenes, SCFG)[1][:4]:
         nav_env.reset(seed=0, options={"scene": scene})
         expert.reset(scene.index)
-        pilot = gate.SafetyPilot(SIM, ECFG)
+        pilot = SafetyPilot(SIM, ECFG)
         while True:
             priv = nav_env.privileged()
             taken += pilot.decide(priv.state, nav_env.geometry)
@@ -376,7 +377,7 @@ MARGINAL = state_at(2.3)  # gap 0.46: between the take-over and the hand-back cl
 
 
 def test_safety_pilot_predicted_gap(wall_ahead):
-    pilot = gate.SafetyPilot(SIM, ECFG)
+    pilot = SafetyPilot(SIM, ECFG)
     horizon = ECFG.pilot_lookahead_s
     for y, vy in ((1.5, 1.0), (1.5, 0.0), (2.3, 0.0), (0.5, 0.6), (1.0, -0.5)):
         nearest_y = y + max(vy, 0.0) * horizon  # the closest approach over the horizon
@@ -392,7 +393,7 @@ def test_safety_pilot_predicted_gap(wall_ahead):
 
 
 def test_safety_pilot_takes_over_after_the_reaction_delay_and_holds(wall_ahead):
-    pilot = gate.SafetyPilot(SIM, ECFG)
+    pilot = SafetyPilot(SIM, ECFG)
     delay, hold = ECFG.pilot_reaction_steps, ECFG.pilot_min_hold_steps
     assert delay >= 1 and hold >= 2
     got = [pilot.decide(DANGER, wall_ahead) for _ in range(delay + 1)]
@@ -406,7 +407,7 @@ def test_safety_pilot_takes_over_after_the_reaction_delay_and_holds(wall_ahead):
 
 
 def test_safety_pilot_hysteresis(wall_ahead):
-    pilot = gate.SafetyPilot(SIM, ECFG)
+    pilot = SafetyPilot(SIM, ECFG)
     # a marginal gap never makes it take over
     assert not any(pilot.decide(MARGINAL, wall_ahead) for _ in range(20))
     for _ in range(ECFG.pilot_reaction_steps + 1):
@@ -420,7 +421,7 @@ def test_safety_pilot_hysteresis(wall_ahead):
 
 
 def test_safety_pilot_does_not_take_back_control_right_after_handing_back(wall_ahead):
-    pilot = gate.SafetyPilot(SIM, ECFG)
+    pilot = SafetyPilot(SIM, ECFG)
     for _ in range(ECFG.pilot_min_hold_steps + 3):  # a danger that lasts beyond the minimum hold
         pilot.decide(DANGER, wall_ahead)
     assert pilot.in_control
@@ -440,7 +441,7 @@ def pairwise_auc(y: np.ndarray, p: np.ndarray) -> float:
 def fitted_gate(tmp_path_factory, scenes):
     import xgboost
 
-    data = gate.collect(3000, SIM, ECFG, SCFG)
+    data = gate_fit.collect(3000, SIM, ECFG, SCFG)
     path = tmp_path_factory.mktemp("gate") / "gate.json"
     captured = {}
     real_train = xgboost.train
@@ -452,8 +453,8 @@ def fitted_gate(tmp_path_factory, scenes):
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(xgboost, "train", train)
         # one thread: on a busy 2-core machine XGBoost's two spinning threads run 10-50x slower
-        mp.setattr(gate.os, "cpu_count", lambda: 1)
-        stats = gate.fit(data, path)
+        mp.setattr(gate_fit.os, "cpu_count", lambda: 1)
+        stats = gate_fit.fit(data, path)
     return data, path, stats, captured["booster"]
 
 
@@ -462,7 +463,7 @@ def test_gate_collect_ends_in_a_process_with_a_service_sigterm_handler():
     # forked collection workers must still die when the pool is terminated early, or fitting hangs forever
     code = (
         "import signal; signal.signal(signal.SIGTERM, lambda *a: None)\n"
-        "from iarl.expert.gate import collect\n"
+        "from iarl.expert.gate_fit import collect\n"
         "print(len(collect(1300, workers=2).y))"
     )
     proc = subprocess.Popen(

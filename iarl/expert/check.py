@@ -22,7 +22,8 @@ FLYERS = ("reference", "driver", "driver+expert")
 
 def _fly(args: tuple) -> dict:
     from iarl.expert.expert import Expert
-    from iarl.expert.gate import GateModel, ImperfectDriver
+    from iarl.expert.gate import GateModel
+    from iarl.expert.pilot import ImperfectDriver
     from iarl.sim import scenarios as scen
     from iarl.sim.env import NavigationEnv
 

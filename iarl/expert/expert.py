@@ -13,8 +13,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from iarl.config import ExpertConfig, ScenarioConfig, SimConfig
-from iarl.expert.gate import GateModel, SafetyPilot, gate_features
+from iarl.expert.gate import GateModel, gate_features
 from iarl.expert.mpc import MPC
+from iarl.expert.pilot import SafetyPilot
 from iarl.expert.planner import plan_for
 from iarl.sim import scenarios as scen
 from iarl.sim.env import Privileged

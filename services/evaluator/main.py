@@ -91,7 +91,8 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     from iarl.config import ModelConfig
     from iarl.evaluation import evaluate
     from iarl.expert.expert import Expert
-    from iarl.expert.gate import GateModel, ensure_default_gate
+    from iarl.expert.gate import GateModel
+    from iarl.expert.gate_fit import ensure_default_gate
     from iarl.policy.model import PolicyRunner
     from iarl.sim import scenarios as scen
     from iarl.sim.env import NavigationEnv

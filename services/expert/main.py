@@ -50,7 +50,8 @@ def _serve(args: argparse.Namespace, stop: threading.Event) -> int:
 
     from iarl import metrics
     from iarl.expert.expert import Expert
-    from iarl.expert.gate import GateModel, ensure_default_gate
+    from iarl.expert.gate import GateModel
+    from iarl.expert.gate_fit import ensure_default_gate
     from iarl.sim.drone import DroneState
     from iarl.sim.env import Privileged
     from iarl.wire import codec, keys

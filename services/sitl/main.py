@@ -284,7 +284,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             "iarl sitl needs pymavlink: pip install -c constraints.txt -e '.[drone]'"
         ) from None
     from iarl.config import SimConfig
-    from iarl.expert.gate import SafetyPilot
+    from iarl.expert.pilot import SafetyPilot
     from iarl.mavlink import depth as depth_msg
     from iarl.mavlink.pilot import EmulatedPilot
     from iarl.mavlink.vehicle import EmulatedVehicle
