@@ -18,9 +18,12 @@ import threading
 import time
 from pathlib import Path
 
+from iarl.algorithms import NAMES  # noqa: E402  (torch-free)
 from services.common import ServiceError, run_service
 
-ALGOS = ("sl", "dagger", "ppo", "iarl-noim", "iarl")
+ALGOS = tuple(
+    sorted(NAMES, key=("sl", "dagger", "ppo", "iarl-noim", "iarl").index)
+)  # the paper's column order
 
 
 def _csv(text: str) -> list[str]:

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import importlib
 
+from iarl.algorithms import NAMES, spec
 from iarl.algos.base import (
     Algorithm,
     CheckpointError,
@@ -18,28 +20,22 @@ from iarl.algos.imitation import SL, DAgger
 from iarl.algos.ppo import PPO
 from iarl.config import AlgoConfig, ModelConfig
 
-ALGORITHMS = ("iarl", "iarl-noim", "ppo", "sl", "dagger")
+ALGORITHMS = NAMES
 
 
 def make_algorithm(
     name: str, model_cfg: ModelConfig | None = None, algo_cfg: AlgoConfig | None = None, seed: int = 0
 ) -> Algorithm:
-    """Build an algorithm by name; `algo_cfg.algo` is set to `name` so configs and checkpoints agree."""
+    """Build an algorithm by name from the table (iarl.algorithms); `algo_cfg.algo` is set to `name` so
+    configs and checkpoints agree."""
+    entry = spec(name)
+    module, cls = entry.update.split(":")
+    update_class = getattr(importlib.import_module(module), cls)
     model_cfg = model_cfg or ModelConfig()
     algo_cfg = dataclasses.replace(algo_cfg or AlgoConfig(), algo=name)
-    if name == "iarl":
-        return IARL(model_cfg, algo_cfg, seed=seed)
-    if name == "iarl-noim":
-        algo = IARL(model_cfg, algo_cfg, alpha=0.0, seed=seed)
-        algo.name = "iarl-noim"
-        return algo
-    if name == "ppo":
-        return PPO(model_cfg, algo_cfg, seed=seed)
-    if name == "sl":
-        return SL(model_cfg, algo_cfg, seed=seed)
-    if name == "dagger":
-        return DAgger(model_cfg, algo_cfg, seed=seed)
-    raise ValueError(f"unknown algorithm {name!r}: choose one of {ALGORITHMS}")
+    algo = update_class(model_cfg, algo_cfg, seed=seed, **entry.kwargs)
+    algo.name = name
+    return algo
 
 
 __all__ = [
