@@ -193,6 +193,10 @@ SERVICES = {
         "services.study",
         "the paper's comparison: every (algorithm, seed) pair as a cluster run, resumable",
     ),
+    "console": (
+        "services.console.main",
+        "the pilot console: a web page to watch an actor and take over its drone (extra `console`)",
+    ),
 }
 
 

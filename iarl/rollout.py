@@ -24,6 +24,20 @@ ExpertFn = Callable[[Privileged], Decision]
 _NO_REF = np.zeros(ACTION_DIM, np.float32)
 
 
+@dataclass(frozen=True)
+class StepInfo:
+    """One step as flown, for observers such as the actor's telemetry (`iarl.wire.telemetry`)."""
+
+    index: int  # 0-based step of the episode (the step of the expert query that preceded it)
+    obs: dict  # what the policy saw
+    action: np.ndarray  # the policy's raw sample, flown or not
+    decision: Decision | None  # the expert's answer, None without an expert
+    g: int
+    r: float
+    terminated: bool
+    truncated: bool
+
+
 @dataclass
 class EpisodeStats:
     scenario: int
@@ -149,11 +163,14 @@ def run_episode(
     should_stop: Callable[[], bool] | None = None,
     on_step: Callable[[int, Decision | None], None] | None = None,
     before_step: Callable[[dict], None] | None = None,
+    on_transition: Callable[[StepInfo], None] | None = None,
 ) -> EpisodeStats:
     """Fly one episode; `expert=None` is the Normal Test / pure RL, otherwise Algorithm 1's blend.
 
     `before_step(obs)` runs before every step, before the expert is asked: the actor waits there for a grant
-    of frames (iarl.flow) and swaps weights; it may raise InterruptedError to abandon the episode."""
+    of frames (iarl.flow) and swaps weights; it may raise InterruptedError to abandon the episode.
+    `on_transition(StepInfo)` runs after every step with what `on_step` lacks (the policy's action even where
+    the expert flew, the reward): the actor's telemetry; it must be cheap."""
     obs, info = env.reset(
         seed=int(rng.integers(2**31)), options={"scene": scene} if scene is not None else None
     )
@@ -183,6 +200,8 @@ def run_episode(
             )
         if on_step is not None:
             on_step(g, decision)
+        if on_transition is not None:
+            on_transition(StepInfo(stats.steps - 1, obs, action, decision, g, r, terminated, truncated))
         obs = next_obs
         if terminated or truncated:
             stats.collision, stats.success = bool(info["collision"]), bool(info["success"])

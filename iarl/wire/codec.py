@@ -58,6 +58,7 @@ SCHEMA_VERSIONS: dict[str, int] = {
     "ack": 1,
     "grant_request": 1,
     "grant": 1,
+    "telemetry": 1,  # encoded and checked in iarl.wire.telemetry
 }
 
 # Whole-message byte limits. A chunk is ~0.3 MB (25 depth frames + 24 frames of window context); weights of the
@@ -72,6 +73,7 @@ MAX_BYTES: dict[str, int] = {
     "ack": 256 * 1024,
     "grant_request": 1024,
     "grant": 1024,
+    "telemetry": 16 * 1024,  # one 45 x 30 uint8 depth image and a few numbers: ~1.8 KB
 }
 
 # Per-schema msgpack container limits: (max_str_len, max_array_len, max_map_len).
@@ -84,6 +86,7 @@ _CONTAINER_LIMITS: dict[str, tuple[int, int, int]] = {
     "ack": (256, 20_000, 16),
     "grant_request": (256, 4, 16),
     "grant": (256, 4, 16),
+    "telemetry": (256, 8, 32),
 }
 
 # The fields of each schema besides "schema" and "v": name -> "scalar" (a number or a string: a map or an array
@@ -115,6 +118,11 @@ FIELDS: dict[str, dict[str, str]] = {
     "ack": {"actor": _S, "seqs": _C},
     "grant_request": dict.fromkeys(("actor", "epoch", "flown"), _S),
     "grant": dict.fromkeys(("epoch", "version", "limit", "state"), _S),
+    "telemetry": {
+        **dict.fromkeys(("actor", "backend", "episode", "step", "scenario", "version", "t"), _S),
+        **dict.fromkeys(("g", "p", "reward", "interventions"), _S),
+        **dict.fromkeys(("pos", "vel", "att", "depth", "action", "a_ref"), _C),
+    },
 }
 _ARRAY_KEYS = frozenset(("dtype", "shape", "data"))
 if set(SCHEMA_VERSIONS) - set(
@@ -822,4 +830,95 @@ def decode_grant(data: Any) -> Grant:
         version=_int(msg, "version"),
         limit=_int(msg, "limit", 0, 2**40),
         state=state,
+    )
+
+
+# --- telemetry: what one actor's drone is doing (iarl.wire.telemetry, the pilot console) ---------------------
+
+TELEMETRY_BACKENDS = ("sim", "mavsdk")
+_TEL_BOUNDS = {"pos": 1e4, "vel": 1e3, "att": 100.0}  # m, m/s, rad (yaw is not wrapped): generous physics
+_TEL_MAX_STEP = 10**7
+_TEL_MAX_REWARD = 1e7
+
+
+@dataclass
+class Telemetry:
+    actor: str
+    backend: str  # "sim" or "mavsdk"
+    episode: int
+    step: int  # 0-based step of the episode: the `step` of that step's expert query
+    scenario: int  # scene index of the simulation; -1 for a real drone (no known map)
+    version: int  # weights version flying
+    t: float  # the actor's wall clock when it flew the step (unix seconds)
+    pos: np.ndarray  # float32[3] world metres
+    vel: np.ndarray  # float32[3] world m/s
+    att: np.ndarray  # float32[3] roll, pitch, yaw (rad)
+    depth: np.ndarray  # uint8[DEPTH_H, DEPTH_W]: the policy's depth image, 0..255 for 0..1 of depth_max
+    action: np.ndarray  # float32[2] in [-1, 1]: the policy's action (clipped as the drone would fly it)
+    a_ref: np.ndarray  # float32[2] in [-1, 1]: the expert's action (the person's sticks while a person flies)
+    g: int  # 1: the expert flew this step
+    p: float  # the expert's probability of intervention
+    reward: float  # the episode's reward r so far
+    interventions: int  # steps of this episode the expert flew so far
+
+
+def _tel_vec(a: Any, name: str, bound: float, n: int = 3) -> dict:
+    v = np.asarray(a, dtype=np.float32).reshape(-1)
+    if v.shape != (n,) or not np.isfinite(v).all() or np.abs(v).max(initial=0.0) > bound:
+        raise ValueError(f"{name} must be {n} finite numbers within +-{bound:g}, got {v!r}")
+    return encode_array(v, "float32")
+
+
+def encode_telemetry(m: Telemetry) -> bytes:
+    """A `telemetry` v1 message; raises ValueError for a value every receiver would refuse."""
+    if NAME_RE.fullmatch(m.actor) is None:
+        raise ValueError(f"actor name {m.actor!r} is not valid")
+    if m.backend not in TELEMETRY_BACKENDS:
+        raise ValueError(f"backend {m.backend!r} is not one of {TELEMETRY_BACKENDS}")
+    depth = np.asarray(m.depth)
+    if depth.shape != (DEPTH_H, DEPTH_W) or depth.dtype != np.uint8:
+        raise ValueError(f"depth must be uint8 {DEPTH_H}x{DEPTH_W}, got {depth.dtype} {depth.shape}")
+    if int(m.g) not in (0, 1) or not 0.0 <= float(m.p) <= 1.0:
+        raise ValueError(f"g must be 0 or 1 and p in [0, 1], got g={m.g}, p={m.p}")
+    fields: dict[str, Any] = {"actor": m.actor, "backend": m.backend, "t": float(m.t)}
+    for name in ("episode", "step", "scenario", "version", "g", "interventions"):
+        fields[name] = int(getattr(m, name))
+    fields |= {name: _tel_vec(getattr(m, name), name, bound) for name, bound in _TEL_BOUNDS.items()}
+    fields |= {name: _tel_vec(getattr(m, name), name, 1.0, 2) for name in ("action", "a_ref")}
+    fields |= {"depth": encode_array(depth, "uint8"), "p": float(m.p), "reward": float(m.reward)}
+    return _pack("telemetry", fields)
+
+
+def _tel_array(msg: dict, name: str, bound: float, n: int = 3) -> np.ndarray:
+    a = _array(msg, name, dtype="float32", shape=(n,), finite=True)
+    if np.abs(a).max(initial=0.0) > bound:
+        raise WireError("bad_value", f"{name} {a.tolist()} outside +-{bound:g}")
+    return a
+
+
+def decode_telemetry(data: Any, expect_actor: str | None = None) -> Telemetry:
+    """Decode and check a `telemetry` message. `expect_actor`: the actor the key names; another is `bad_value`."""
+    msg = _unpack(data, "telemetry")
+    actor = _name(msg, "actor")
+    if expect_actor is not None and actor != expect_actor:
+        raise WireError("bad_value", f"telemetry of actor {actor!r} arrived on the key of {expect_actor!r}")
+    backend = _get(msg, "backend")
+    if backend not in TELEMETRY_BACKENDS:
+        raise WireError("bad_value", f"backend {str(backend)[:20]!r} is not one of {TELEMETRY_BACKENDS}")
+    return Telemetry(
+        actor=actor,
+        backend=backend,
+        episode=_int(msg, "episode"),
+        step=_int(msg, "step", 0, _TEL_MAX_STEP),
+        scenario=_int(msg, "scenario", -1, MAX_SCENES),
+        version=_int(msg, "version"),
+        t=_float(msg, "t", 0.0, 1e11),
+        **{name: _tel_array(msg, name, bound) for name, bound in _TEL_BOUNDS.items()},
+        depth=_array(msg, "depth", dtype="uint8", shape=(DEPTH_H, DEPTH_W)),
+        action=_tel_array(msg, "action", 1.0 + 1e-6, 2),
+        a_ref=_tel_array(msg, "a_ref", 1.0 + 1e-6, 2),
+        g=_int(msg, "g", 0, 1),
+        p=_float(msg, "p", 0.0, 1.0),
+        reward=_float(msg, "reward", -_TEL_MAX_REWARD, _TEL_MAX_REWARD),
+        interventions=_int(msg, "interventions", 0, _TEL_MAX_STEP),
     )

@@ -11,6 +11,7 @@ Everything of a run lives under `iarl/<run>/`, so two runs sharing a router neve
     iarl/<run>/status/<role>           small progress messages of a service
     iarl/<run>/grant                   queryable served by the learner: frames an actor may fly (iarl.flow)
     iarl/<run>/alive/<role>/<name>     liveliness tokens: a dead peer is seen, not waited on
+    iarl/<run>/telemetry/<actor>       what one actor's drone is doing, at most ~10 Hz (the pilot console)
 
 Names are validated here, once, because a name with `/`, `*`, `$` or `?` would silently widen a key expression
 (an actor called `*` would subscribe to everyone's trajectories).
@@ -75,6 +76,15 @@ def eval_results(run: str) -> str:
 
 def ack(run: str, actor: str) -> str:
     return f"{run_prefix(run)}/ack/{check_name(actor, 'actor name')}"
+
+
+def telemetry(run: str, actor: str) -> str:
+    """One actor's live telemetry (iarl.wire.telemetry): put best-effort, read by `iarl console`."""
+    return f"{run_prefix(run)}/telemetry/{check_name(actor, 'actor name')}"
+
+
+def actor_of_telemetry_key(run: str, key: str) -> str:
+    return _last(run, key, "telemetry")
 
 
 def status(run: str, role: str) -> str:

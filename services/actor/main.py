@@ -303,6 +303,10 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         on_reject=m["rejects"].reject,
     )
     publisher = declare_publisher(session, keys.traj(args.run, args.actor))  # blocks rather than drops
+    from iarl.wire.telemetry import TelemetryTap
+
+    # the pilot console's view: at most 10 Hz, dropped under congestion, so it never slows the flight
+    telemetry = TelemetryTap(session, args.run, args.actor, env)
     expert = (
         RemoteExpert(session, args.run, args.actor, args.expert_timeout, args.expert_wait, stop, m)
         if NEEDS_EXPERT[args.algo]
@@ -387,6 +391,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
                     recorder=recorder,
                     should_stop=stop.is_set,
                     before_step=before_step,
+                    on_transition=telemetry.hook(recorder),
                 )
             except InterruptedError:
                 break
@@ -413,6 +418,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             )
     finally:
         publisher.undeclare()
+        telemetry.close()
         weights_sub.undeclare()
         token.undeclare()
         session.close()
