@@ -1,68 +1,83 @@
-# syntax=docker/dockerfile:1
 # The iarl image: every iarl service (learner, actor + expert, evaluator, iarl router) and tool, one `iarl` verb
-# per container. Build from the repository root (the compose file does this for you):
+# per container. Build from the repository root with BuildKit (the compose file does this for you):
 #
-#   docker build -f deploy/Dockerfile -t iarl:0.1.0 .
+#   DOCKER_BUILDKIT=1 docker build -f deploy/Dockerfile -t iarl:0.1.0 .
 #
-# CPU torch by default. CUDA variant: point TORCH_INDEX_URL at a CUDA index of PyTorch, e.g.
-#   docker build -f deploy/Dockerfile --build-arg TORCH_INDEX_URL=https://download.pytorch.org/whl/cu128 -t iarl:0.1.0-cuda .
-# (or https://pypi.org/simple, whose Linux torch wheel is a CUDA build); the wheels bring their own CUDA
-# runtime, the host needs only the NVIDIA driver and the container toolkit. See deploy/README.md.
+# Base image (BASE_IMAGE): any Debian 12 image with Python 3.11 and `python3 -m venv`. The default,
+# iarl-base:bookworm, is built locally from Debian's packages by scripts/build_base_images.sh (no image registry
+# needed); python:3.11-slim-bookworm works as well. Pin it by digest in production, e.g.
+#   --build-arg BASE_IMAGE=python:3.11-slim-bookworm@sha256:<digest>   (`docker image inspect --format
+#   '{{index .RepoDigests 0}}' python:3.11-slim-bookworm` after a pull; a local import has its image ID instead:
+#   scripts/build_base_images.sh prints it). deploy/README.md lists the tags and digests in use.
 #
-# The caches the services need at first use (the 100 scenes and the default gate model G) are built here, into
+# Python packages: pip's own configuration (index, proxy) by default. WHEELS_URL points pip at a wheelhouse
+# instead (`pip wheel -c constraints.txt -w DIR '.[drone]' 'setuptools>=68'`, served over HTTP and built with
+# `--network host`: CI does this, scripts/ci_compose.sh). TORCH_INDEX_URL adds an index for torch: constraints.txt
+# pins torch==2.13.0, and where the default index serves a CUDA build of it, set TORCH_INDEX_URL to PyTorch's CPU
+# wheel index for a CPU image, or to one of its CUDA indexes for the GPU image (docker-compose.gpu.yml).
+#
+# Layers: the dependencies (from pyproject.toml, pinned by constraints.txt: torch, numpy, ..., and the `drone`
+# extra, mavsdk + pymavlink, so `--backend mavsdk` works in this image) come first and are rebuilt only when
+# pyproject.toml or constraints.txt change; then the code, installed without dependencies (seconds); then the
+# caches. The caches the services need at first use (the 100 scenes and the default gate model G) are built into
 # IARL_CACHE=/opt/iarl/cache, so that no container fits G at start-up (a minute of CPU each, and N scaled actors
-# would race to write the same file). The cache is part of the image: read-only, the same for every replica.
+# would race to write the same file). deploy/build-caches.sh keeps a copy in a BuildKit cache mount, keyed by the
+# source of every module that shapes them and by GATE_FRAMES: a code change elsewhere reuses it, a change to
+# the simulator, the expert or the configs refits G.
 
-ARG PYTHON_IMAGE=python:3.11.11-slim-bookworm
+ARG BASE_IMAGE=iarl-base:bookworm
 
-# --- build: a virtual environment with iarl and its pinned dependencies -----------------------------------
-FROM ${PYTHON_IMAGE} AS build
-ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
-ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
-# a compiler, in case a pinned package has no wheel for this platform; it stays in this stage only
-RUN apt-get update \
-    && apt-get install -y --no-install-recommends build-essential \
-    && rm -rf /var/lib/apt/lists/*
-RUN python -m venv /opt/venv
-ENV PATH=/opt/venv/bin:$PATH
+# --- deps: a virtual environment with iarl's pinned dependencies, no iarl code ---------------------------------
+FROM ${BASE_IMAGE} AS deps
+ARG WHEELS_URL=""
+ARG TORCH_INDEX_URL=""
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PATH=/opt/venv/bin:$PATH
+RUN python3 -m venv /opt/venv
 WORKDIR /src
-# dependencies first (constraints.txt pins every one, torch==2.13.0 included), so code edits rebuild fast
-COPY constraints.txt pyproject.toml README.md ./
-COPY iarl ./iarl
-COPY services ./services
-RUN pip install -c constraints.txt --extra-index-url "${TORCH_INDEX_URL}" .
+COPY constraints.txt pyproject.toml ./
+# the dependency list of pyproject.toml (the runtime ones and the drone extra), then one pip install under the pins
+RUN python3 -c 'import tomllib; p = tomllib.load(open("pyproject.toml", "rb"))["project"]; print("\n".join(p["dependencies"] + p["optional-dependencies"]["drone"] + ["setuptools>=68"]))' > requirements.txt \
+    && pip install ${WHEELS_URL:+--no-index --find-links "$WHEELS_URL"} \
+        ${TORCH_INDEX_URL:+--extra-index-url "$TORCH_INDEX_URL"} -c constraints.txt -r requirements.txt \
+    && rm -rf /root/.cache
 
-# --- runtime -----------------------------------------------------------------------------------------------
-FROM ${PYTHON_IMAGE}
-ARG GATE_FRAMES=50000
+# --- runtime ---------------------------------------------------------------------------------------------------
+FROM ${BASE_IMAGE}
 LABEL org.opencontainers.image.title="iarl" \
       org.opencontainers.image.description="Intervention Aided Reinforcement Learning over Zenoh" \
       org.opencontainers.image.licenses="Apache-2.0"
-RUN apt-get update \
-    && apt-get install -y --no-install-recommends libgomp1 libstdc++6 \
-    && rm -rf /var/lib/apt/lists/*
-COPY --from=build /opt/venv /opt/venv
-COPY deploy/iarl-actor-pair.sh /usr/local/bin/iarl-actor-pair
-RUN chmod 0755 /usr/local/bin/iarl-actor-pair
+COPY --from=deps /opt/venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
     OMP_NUM_THREADS=1 \
     IARL_CACHE=/opt/iarl/cache
+COPY --chmod=0755 deploy/iarl-actor-pair.sh /usr/local/bin/iarl-actor-pair
+COPY --chmod=0755 deploy/iarl-healthcheck.py /usr/local/bin/iarl-healthcheck
+# the code, without dependencies (they are all in the layer above); the source is bind-mounted, not kept
+RUN --mount=type=bind,target=/src,rw \
+    pip install --no-deps --no-build-isolation --no-index /src \
+    && rm -rf /root/.cache
 
 # the caches: scenes, then G fitted on GATE_FRAMES frames (default 50000, as the paper)
-RUN iarl scenarios \
-    && iarl gate fit --frames "${GATE_FRAMES}" \
-    && chmod -R a+rX /opt/iarl/cache
+ARG GATE_FRAMES=50000
+RUN --mount=type=bind,source=deploy/build-caches.sh,target=/usr/local/bin/iarl-build-caches \
+    --mount=type=cache,target=/var/cache/iarl-build \
+    sh /usr/local/bin/iarl-build-caches /var/cache/iarl-build "${GATE_FRAMES}"
 
-# non-root; /data is where the named volumes mount (a new named volume copies this folder's owner)
+# non-root, numeric (Kubernetes runAsNonRoot can check it); /data is where the named volumes mount (a new named
+# volume copies this folder's owner)
 RUN groupadd --system --gid 10001 iarl \
-    && useradd --system --uid 10001 --gid iarl --home-dir /home/iarl --create-home --shell /usr/sbin/nologin iarl \
-    && mkdir -p /data \
-    && chown iarl:iarl /data
-USER iarl:iarl
+    && useradd --system --uid 10001 --gid 10001 --home-dir /home/iarl --create-home --shell /usr/sbin/nologin iarl \
+    && mkdir -p /data/runs /data/spool \
+    && chown -R 10001:10001 /data
+USER 10001:10001
 WORKDIR /data
-# 7447: `iarl router` (for hosts without the official router image); 9100-9103: the services' /metrics
-EXPOSE 7447 9100 9101 9102 9103
+# every iarl process of the container that serves --metrics-port answers /metrics (the compose file sets the same)
+HEALTHCHECK --interval=15s --timeout=5s --start-period=60s --retries=3 CMD ["iarl-healthcheck"]
+# 7447: `iarl router`; 9100-9104: the services' /metrics (learner, evaluator, actor, expert, router)
+EXPOSE 7447 9100 9101 9102 9103 9104
 ENTRYPOINT ["iarl"]
 CMD ["--help"]

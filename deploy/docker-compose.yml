@@ -15,9 +15,15 @@ x-iarl: &iarl
     context: ..
     dockerfile: deploy/Dockerfile
     args:
-      TORCH_INDEX_URL: ${IARL_TORCH_INDEX_URL:-https://download.pytorch.org/whl/cpu}
+      BASE_IMAGE: ${IARL_BASE_IMAGE:-iarl-base:bookworm}
+      TORCH_INDEX_URL: ${IARL_TORCH_INDEX_URL:-}
+      WHEELS_URL: ${IARL_WHEELS_URL:-}
+      GATE_FRAMES: ${IARL_GATE_FRAMES:-50000}
   restart: on-failure
   init: true
+  logging: &logging
+    driver: json-file
+    options: {max-size: "${IARL_LOG_MAX_SIZE:-10m}", max-file: "${IARL_LOG_MAX_FILES:-5}"}
   depends_on:
     router:
       condition: service_started
@@ -29,22 +35,25 @@ x-iarl: &iarl
 
 services:
   router:
-    # the official router image, pinned to the eclipse-zenoh Python binding of constraints.txt
-    image: eclipse/zenoh:1.10.2
-    command: ["-c", "/etc/zenoh/router.json5"]
+    # `iarl router` from the iarl image (the zenoh runtime of constraints.txt' eclipse-zenoh binding): scraped by
+    # Prometheus on 9104. The official zenohd image instead: docker-compose.zenohd.yml (no /metrics there).
+    image: ${IARL_IMAGE:-iarl:0.1.0}
+    command: [router, --listen, tcp/0.0.0.0:7447, --metrics-port, "9104"]
     restart: unless-stopped
     init: true
-    volumes:
-      - ./zenoh/router.json5:/etc/zenoh/router.json5:ro
+    logging: *logging
+    deploy:
+      resources:
+        limits: {cpus: "${IARL_ROUTER_CPUS:-1}", memory: "${IARL_ROUTER_MEMORY:-512m}"}
     ports:
       # for an actor outside this compose network (a real drone's companion computer, `iarl up` elsewhere):
       # loopback of the host only by default; see deploy/README.md before publishing it wider
       - "127.0.0.1:${IARL_ROUTER_HOST_PORT:-7447}:7447"
     environment:
-      RUST_LOG: ${IARL_ROUTER_LOG:-info}
+      IARL_LOG: ${IARL_LOG:-INFO}
     healthcheck:
-      # the admin space, over the REST plugin that router.json5 binds to the container's loopback
-      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:8000/@/*/router"]
+      # its /metrics answers (iarl-healthcheck finds the --metrics-port of every iarl process in the container)
+      test: ["CMD", "iarl-healthcheck"]
       interval: 10s
       timeout: 5s
       retries: 5
@@ -86,8 +95,11 @@ services:
       - "9100"
     volumes:
       - runs:/data
+    deploy:
+      resources:
+        limits: {cpus: "${IARL_LEARNER_CPUS:-2}", memory: "${IARL_LEARNER_MEMORY:-8g}"}
     healthcheck:
-      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:9100/metrics', timeout=3)"]
+      test: ["CMD", "iarl-healthcheck"]
       interval: 15s
       timeout: 5s
       retries: 3
@@ -133,8 +145,16 @@ services:
       <<: *iarl-env
       # the actor's and its expert's name; empty: the container's hostname (one per replica)
       IARL_ACTOR_NAME: ${IARL_ACTOR_NAME:-}
+      # host networking only (docker-compose.ci.yml): replicas claim port slots, see iarl-actor-pair.sh
+      IARL_ACTOR_SLOTS: ${IARL_ACTOR_SLOTS:-0}
+    volumes:
+      # a MAVSDK actor's spool of unacknowledged chunks (runs/<run>/spool/<actor> under /data)
+      - spool:/data/runs
+    deploy:
+      resources:
+        limits: {cpus: "${IARL_ACTOR_CPUS:-1}", memory: "${IARL_ACTOR_MEMORY:-3g}"}
     healthcheck:
-      test: ["CMD", "python", "-c", "import urllib.request as u; [u.urlopen(f'http://127.0.0.1:{p}/metrics', timeout=3) for p in (9102, 9103)]"]
+      test: ["CMD", "iarl-healthcheck"]
       interval: 15s
       timeout: 5s
       retries: 3
@@ -166,8 +186,11 @@ services:
       - "9101"
     volumes:
       - runs:/data
+    deploy:
+      resources:
+        limits: {cpus: "${IARL_EVALUATOR_CPUS:-1}", memory: "${IARL_EVALUATOR_MEMORY:-3g}"}
     healthcheck:
-      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:9101/metrics', timeout=3)"]
+      test: ["CMD", "iarl-healthcheck"]
       interval: 15s
       timeout: 5s
       retries: 3
@@ -183,7 +206,12 @@ services:
     restart: unless-stopped
     volumes:
       - ./prometheus/prometheus.yml:/etc/prometheus/prometheus.yml:ro
+      - ./prometheus/rules:/etc/prometheus/rules:ro
       - prometheus-data:/prometheus
+    logging: *logging
+    deploy:
+      resources:
+        limits: {cpus: "${IARL_PROMETHEUS_CPUS:-1}", memory: "${IARL_PROMETHEUS_MEMORY:-2g}"}
     ports:
       - "127.0.0.1:${IARL_PROMETHEUS_HOST_PORT:-9090}:9090"
     healthcheck:
@@ -197,6 +225,10 @@ services:
   grafana:
     image: grafana/grafana:11.1.0
     restart: unless-stopped
+    logging: *logging
+    deploy:
+      resources:
+        limits: {cpus: "${IARL_GRAFANA_CPUS:-1}", memory: "${IARL_GRAFANA_MEMORY:-512m}"}
     depends_on:
       prometheus:
         condition: service_started
@@ -229,3 +261,5 @@ volumes:
   runs: {}
   prometheus-data: {}
   grafana-data: {}
+  # MAVSDK actors' spools (runs/<run>/spool/<actor>): chunks not yet acknowledged survive a restart
+  spool: {}

@@ -8,6 +8,12 @@
 # the actor asks exactly its own expert (iarl/<run>/expert/NAME). SIGTERM/SIGINT are passed to both; when
 # either process exits the other is stopped and the container exits with the first one's code, so
 # `restart: on-failure` restarts the pair together.
+#
+# Host networking (`network_mode: host`, deploy/docker-compose.ci.yml): every replica then shares the host's name
+# and ports. With IARL_ACTOR_SLOTS=N the pair claims the first free slot k in 0..N-1 (an abstract unix socket
+# `@iarl-actor-slot-k`, per network namespace, held until the pair exits, so two replicas never get one slot),
+# is named NAME-k, and serves its --metrics-port values plus IARL_ACTOR_SLOT_STRIDE*k (default 10: slot 1 of
+# 9102/9103 is 9112/9113).
 set -uo pipefail
 
 raw="${IARL_ACTOR_NAME:-${HOSTNAME:-}}"
@@ -31,6 +37,52 @@ actor=("$@")
 if [ ${#actor[@]} -eq 0 ]; then
   echo "usage: iarl-actor-pair <expert args...> -- <actor args...>" >&2
   exit 2
+fi
+
+holder_pid=""
+slots="${IARL_ACTOR_SLOTS:-0}"
+if [ "$slots" -gt 0 ] 2>/dev/null; then
+  stride="${IARL_ACTOR_SLOT_STRIDE:-10}"
+  slot=""
+  for ((k = 0; k < slots; k++)); do
+    exec 3< <(exec python3 -c '
+import socket, sys, time
+s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+try:
+    s.bind("\0iarl-actor-slot-" + sys.argv[1])
+except OSError:
+    print("taken", flush=True)
+    sys.exit(1)
+print("held", flush=True)
+while True:
+    time.sleep(3600)
+' "$k")
+    holder_pid=$!
+    read -r answer <&3 || answer=""
+    if [ "$answer" = held ]; then
+      slot=$k
+      break
+    fi
+    wait "$holder_pid" 2>/dev/null
+    holder_pid=""
+  done
+  if [ -z "$slot" ]; then
+    echo "iarl-actor-pair: all $slots slots taken (IARL_ACTOR_SLOTS)" >&2
+    exit 3
+  fi
+  name="${name:0:60}-$slot"
+  shift_ports() { # the named array's --metrics-port values, moved to this slot
+    local -n argv=$1
+    local i
+    for ((i = 0; i + 1 < ${#argv[@]}; i++)); do
+      if [ "${argv[i]}" = --metrics-port ] && [ "${argv[i + 1]}" -gt 0 ] 2>/dev/null; then
+        argv[i + 1]=$((argv[i + 1] + stride * slot))
+      fi
+    done
+  }
+  shift_ports expert
+  shift_ports actor
+  echo "iarl-actor-pair: slot $slot of $slots" >&2
 fi
 
 echo "iarl-actor-pair: actor and expert named $name" >&2
@@ -68,6 +120,10 @@ reap "$actor_pid"
 actor_rc=$reaped
 kill -TERM "$watchdog" 2>/dev/null
 wait "$watchdog" 2>/dev/null
+if [ -n "$holder_pid" ]; then
+  kill -TERM "$holder_pid" 2>/dev/null
+  wait "$holder_pid" 2>/dev/null
+fi
 if [ "$signalled" = 1 ]; then
   exit "$actor_rc" # asked to stop: the actor's own exit code (0 for a clean shutdown)
 fi

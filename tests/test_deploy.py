@@ -1,10 +1,9 @@
 """Deployment (deploy/): the compose file, the Dockerfile, the Zenoh router, Prometheus and Grafana configuration.
 
-There is no Docker engine here, so the compose cluster is exercised by what it is made of: the static checks read
-the files; the slow tests run the compose file's own service commands (after its `${VAR:-default}` substitution,
+scripts/ci_compose.sh runs the compose file for real (a Docker engine, the image built, `--scale actor=2`). Here, without
+an engine, the cluster is exercised by what it is made of: the static checks read the files; the slow tests run the compose file's own service commands (after its `${VAR:-default}` substitution,
 with sizes made small through those variables) as local processes on 127.0.0.1, with compose host names mapped to
-loopback, container ports to free ports and named volumes to temporary folders; the official router container is
-replaced by `iarl router`. A real Prometheus (Debian's `prometheus`, skipped where absent) scrapes that cluster with
+loopback, container ports to free ports and named volumes to temporary folders. A real Prometheus (Debian's `prometheus`, skipped where absent) scrapes that cluster with
 deploy/prometheus/prometheus.yml rewritten the same way.
 
 Every wait is bounded; every process is stopped by its PID in a finally.
@@ -38,6 +37,11 @@ DEPLOY = ROOT / "deploy"
 COMPOSE = DEPLOY / "docker-compose.yml"
 DOCKERFILE = DEPLOY / "Dockerfile"
 PAIR_SCRIPT = DEPLOY / "iarl-actor-pair.sh"
+HEALTHCHECK = DEPLOY / "iarl-healthcheck.py"
+BUILD_CACHES = DEPLOY / "build-caches.sh"
+OVERRIDES = {n: DEPLOY / f"docker-compose.{n}.yml" for n in ("ci", "gpu", "zenohd")}
+PROMETHEUS_CI_YML = DEPLOY / "prometheus" / "prometheus.ci.yml"
+RULES = DEPLOY / "prometheus" / "rules"
 PROMETHEUS_YML = DEPLOY / "prometheus" / "prometheus.yml"
 DASHBOARD = DEPLOY / "grafana" / "dashboards" / "iarl.json"
 DATASOURCES = DEPLOY / "grafana" / "provisioning" / "datasources"
@@ -100,8 +104,12 @@ def variables(doc) -> list[tuple[str, str | None]]:
     return [(m.group(2) or m.group(5), m.group(3)) for m in _VAR.finditer(text) if not m.group(1)]
 
 
-def load_compose(env: dict[str, str] | None = None) -> dict:
-    return interpolate(yaml.safe_load(COMPOSE.read_text()), env or {})
+def load_compose(env: dict[str, str] | None = None, path: Path = COMPOSE) -> dict:
+    """The compose document after substitution; a required variable (`${VAR:?...}`, a secret such as Grafana's
+    admin password) gets a placeholder unless `env` sets it."""
+    raw = yaml.safe_load(path.read_text())
+    required = {n: f"required-{n.lower()}" for n, op in variables(raw) if op in (":?", "?")}
+    return interpolate(raw, {**required, **(env or {})})
 
 
 def iarl_services(compose: dict) -> dict[str, dict]:
@@ -150,7 +158,10 @@ def test_compose_images_are_pinned_and_every_iarl_command_parses():
     raw = yaml.safe_load(COMPOSE.read_text())
     refs = variables(raw)
     assert refs, "the compose file should take its sizes from variables"
-    assert all(op == ":-" for _n, op in refs), f"every variable needs a default: {refs}"
+    # every variable has a default, but a secret (`${VAR:?why}`: compose refuses to start without it)
+    assert all(op in (":-", ":?") for _n, op in refs), (
+        f"every variable needs a default or is required: {refs}"
+    )
     compose = load_compose()
     services = compose["services"]
     assert {"router", "learner", "actor", "evaluator", "prometheus", "grafana"} <= set(services)
@@ -162,15 +173,26 @@ def test_compose_images_are_pinned_and_every_iarl_command_parses():
         assert re.search(r"\d", tag), f"{name}: image {image} needs a concrete version tag"
         assert svc.get("restart") in ("on-failure", "unless-stopped", "always"), f"{name}: no restart policy"
         assert svc.get("healthcheck", {}).get("test"), f"{name}: no healthcheck"
-    assert services["router"]["image"] == f"eclipse/zenoh:{metadata.version('eclipse-zenoh')}", (
-        "the router image must match the eclipse-zenoh binding"
+        # log rotation and CPU/memory limits on every service
+        assert svc.get("logging", {}).get("options", {}).get("max-size"), f"{name}: no log rotation"
+        limits = svc.get("deploy", {}).get("resources", {}).get("limits", {})
+        assert limits.get("cpus") and limits.get("memory"), f"{name}: no CPU or memory limit"
+    zenohd = yaml.safe_load(OVERRIDES["zenohd"].read_text())["services"]["router"]
+    assert zenohd["image"] == f"eclipse/zenoh:{metadata.version('eclipse-zenoh')}", (
+        "the official router image must match the eclipse-zenoh binding"
     )
     parser = build_parser()
     iarl = iarl_services(compose)
-    assert set(iarl) == {"learner", "actor", "evaluator"}
+    assert set(iarl) == {"router", "learner", "actor", "evaluator"}
     seen: dict[str, list[str]] = {}
     for name, svc in iarl.items():
         assert svc["image"] == f"iarl:{version}", f"{name}: the iarl image tag should be the package version"
+        assert svc["healthcheck"]["test"] == ["CMD", "iarl-healthcheck"], f"{name}: the image's healthcheck"
+        if name == "router":
+            assert svc["restart"] == "unless-stopped"
+            args = parser.parse_args([str(a) for a in svc["command"]])
+            assert args.verb == "router" and args.listen == ["tcp/0.0.0.0:7447"] and args.metrics_port > 0
+            continue
         assert svc["build"]["dockerfile"] == "deploy/Dockerfile"
         assert svc["restart"] == "on-failure"
         for role, argv in iarl_commands(name, svc):
@@ -182,8 +204,6 @@ def test_compose_images_are_pinned_and_every_iarl_command_parses():
             assert args.connect == ["tcp/router:7447"], f"{name} ({role}) must name the router explicitly"
             assert args.metrics_port > 0, f"{name} ({role}) needs a --metrics-port"
             seen[role] = argv
-            # its healthcheck fetches its own /metrics port
-            assert str(args.metrics_port) in " ".join(svc["healthcheck"]["test"]), f"{name}: healthcheck port"
     # the parts of the cluster agree on the run, the algorithm and the LSTM sequence mode
     assert len({flag(a, "--run") for a in seen.values()}) == 1
     assert flag(seen["learner"], "--algo") == flag(seen["actor"], "--algo")
@@ -191,8 +211,8 @@ def test_compose_images_are_pinned_and_every_iarl_command_parses():
     assert seen["expert"][:2] == ["expert", "serve"]
     # the router listens where the services connect, and the host port maps onto it
     assert "7447:7447" in " ".join(services["router"]["ports"])
-    assert any("router.json5:/etc/zenoh/router.json5" in v for v in services["router"]["volumes"])
-    assert services["router"]["command"] == ["-c", "/etc/zenoh/router.json5"]
+    assert any("router.json5:/etc/zenoh/router.json5" in v for v in zenohd["volumes"])
+    assert zenohd["command"] == ["-c", "/etc/zenoh/router.json5"]
     # checkpoints and evaluation results live on named volumes
     learner_mounts = named_mounts(iarl["learner"], compose)
     assert any(flag(seen["learner"], "--run-dir").startswith(t + "/") for t in learner_mounts)
@@ -201,6 +221,8 @@ def test_compose_images_are_pinned_and_every_iarl_command_parses():
     )
     for name in ("prometheus", "grafana"):
         assert named_mounts(services[name], compose), f"{name} keeps its data on a named volume"
+    # a MAVSDK actor's spool (runs/<run>/spool/<actor> under the image's WORKDIR /data) is on a named volume
+    assert named_mounts(iarl["actor"], compose).get("/data/runs") == "spool"
     for svc in services.values():  # every bind mount exists in deploy/
         for v in svc.get("volumes", []):
             source = str(v).split(":")[0]
@@ -280,29 +302,47 @@ def dashboard_metric_names() -> set[str]:
     return {n for _title, expr in dashboard_exprs() for n in re.findall(r"\biarl_[a-z0-9_]+", expr)}
 
 
-def test_dockerfile_pins_builds_the_caches_and_runs_iarl_unprivileged():
+def test_dockerfile_layers_builds_the_caches_and_runs_iarl_unprivileged():
     from iarl.cli import build_parser
 
     text = DOCKERFILE.read_text()
     lines = re.sub(r"\\\n", " ", text).splitlines()
     instr = [ln.strip() for ln in lines if ln.strip() and not ln.strip().startswith("#")]
-    base = re.search(r"^ARG PYTHON_IMAGE=(\S+)$", text, re.M).group(1)
-    assert re.fullmatch(r"python:3\.11\.\d+-slim(-\w+)?", base), f"base image {base}: pinned slim Python 3.11"
-    assert re.search(r"^ARG TORCH_INDEX_URL=https://download\.pytorch\.org/whl/cpu$", text, re.M)
+    # the base: a Debian 12 image with Python 3.11, by default the one built from Debian's packages
+    assert re.search(r"^ARG BASE_IMAGE=iarl-base:bookworm$", text, re.M)
+    assert "iarl-base:bookworm" in (ROOT / "scripts" / "build_base_images.sh").read_text()
+    # no package host is named: pip's own configuration, or a wheelhouse / extra index passed as build arguments
+    assert not re.search(r"https?://(?!127\.0\.0\.1)", "\n".join(instr)), "the Dockerfile names a host"
+    assert re.search(r'^ARG TORCH_INDEX_URL=""$', text, re.M) and re.search(
+        r'^ARG WHEELS_URL=""$', text, re.M
+    )
+    # dependencies in their own stage, from pyproject.toml and constraints.txt only, before any code
     pip = [ln for ln in instr if "pip install" in ln]
-    assert any("-c constraints.txt" in ln and '"${TORCH_INDEX_URL}"' in ln for ln in pip)
+    deps_at = next(i for i, ln in enumerate(instr) if "-c constraints.txt -r requirements.txt" in ln)
+    assert '"dependencies"' in instr[deps_at] and '"drone"' in instr[deps_at], (
+        "the drone extra is in the image"
+    )
+    copies = [ln for ln in instr[:deps_at] if ln.startswith("COPY ")]
+    assert copies == ["COPY constraints.txt pyproject.toml ./"], copies
+    code = [ln for ln in pip if "--no-deps" in ln]
+    assert code and "--no-index" in code[0], "the code layer installs no dependency"
+    assert instr.index(next(ln for ln in instr if "--no-deps" in ln)) > deps_at
     users = [ln.split()[1] for ln in instr if ln.startswith("USER ")]
-    assert users and users[-1].split(":")[0] not in ("root", "0"), "the image runs as a non-root user"
+    assert users and re.fullmatch(r"[1-9]\d*:[1-9]\d*", users[-1]), "a numeric non-root user"
+    assert any(ln.startswith("HEALTHCHECK ") and "iarl-healthcheck" in ln for ln in instr)
     assert (
         instr[[i for i, ln in enumerate(instr) if ln.startswith("ENTRYPOINT")][-1]] == 'ENTRYPOINT ["iarl"]'
     )
     assert re.search(r"IARL_CACHE=/opt/iarl/cache", text)
-    assert f"/usr/local/bin/{PAIR_ENTRYPOINT}" in text and "COPY deploy/iarl-actor-pair.sh" in text
+    assert f"/usr/local/bin/{PAIR_ENTRYPOINT}" in text and "deploy/iarl-actor-pair.sh" in text
+    assert "deploy/iarl-healthcheck.py /usr/local/bin/iarl-healthcheck" in text
+    assert any("build-caches.sh" in ln and "type=cache" in ln for ln in instr)
+    assert "mkdir -p /data/runs /data/spool" in text
     cache_cmds = dockerfile_cache_commands()
     verbs = [c[0] if c[0] != "gate" else "gate fit" for c in cache_cmds]
     assert verbs == ["scenarios", "gate fit"], verbs
     for argv in cache_cmds:
-        build_parser().parse_args([a.replace("${GATE_FRAMES}", "1000") for a in argv])
+        build_parser().parse_args([a.replace('"$frames"', "1000") for a in argv])
     ignore = (DEPLOY / "Dockerfile.dockerignore").read_text().split()
     for needed in (
         "pyproject.toml",
@@ -311,20 +351,54 @@ def test_dockerfile_pins_builds_the_caches_and_runs_iarl_unprivileged():
         "iarl/",
         "services/",
         "deploy/iarl-actor-pair.sh",
+        "deploy/iarl-healthcheck.py",
+        "deploy/build-caches.sh",
     ):
         assert f"!{needed}" in ignore, f"the build context must send {needed}"
 
 
 def dockerfile_cache_commands() -> list[list[str]]:
-    """The `iarl ...` commands of the Dockerfile's RUN instruction that builds the caches, in order."""
-    text = re.sub(r"\\\n", " ", DOCKERFILE.read_text())
-    run = next(ln for ln in text.splitlines() if ln.startswith("RUN ") and "iarl scenarios" in ln)
+    """The `iarl ...` commands that deploy/build-caches.sh (the Dockerfile's cache step) runs, in order."""
     cmds = []
-    for part in run[len("RUN ") :].split("&&"):
-        argv = shlex.split(part)
-        if argv and argv[0] == "iarl":
+    for line in BUILD_CACHES.read_text().splitlines():
+        argv = shlex.split(line, posix=False) if line.strip().startswith("iarl ") else []
+        if argv:
             cmds.append(argv[1:])
     return cmds
+
+
+def test_healthcheck_checks_the_metrics_ports_it_is_given(tmp_path):
+    from prometheus_client import start_http_server
+
+    port = free_port()
+    start_http_server(port, addr="127.0.0.1")
+    ok = subprocess.run(
+        [sys.executable, str(HEALTHCHECK), str(port)], capture_output=True, text=True, timeout=30
+    )
+    assert ok.returncode == 0 and f"ok {port}" in ok.stdout, ok.stdout + ok.stderr
+    bad = subprocess.run(
+        [sys.executable, str(HEALTHCHECK), str(free_port())], capture_output=True, text=True, timeout=30
+    )
+    assert bad.returncode == 1, bad.stdout
+
+
+def test_overrides_and_env_example():
+    """The override files change what they say they change; .env.example lists the settings."""
+    # compose's merge tags (!reset, !override) keep their value when read as plain YAML
+    ci = yaml.safe_load(re.sub(r"!(reset|override)\b", "", OVERRIDES["ci"].read_text()))
+    for name, svc in ci["services"].items():
+        assert svc.get("network_mode") == "host", f"{name}: the CI test uses host networking only"
+    assert ci["services"]["grafana"]["profiles"], "Grafana (no local build) is left out of the CI run"
+    assert "stand-in" in OVERRIDES["ci"].read_text().lower()
+    assert any("prometheus.ci.yml" in str(v) for v in ci["services"]["prometheus"]["volumes"])
+    gpu = yaml.safe_load(OVERRIDES["gpu"].read_text())["services"]["learner"]
+    (dev,) = gpu["deploy"]["resources"]["reservations"]["devices"]
+    assert dev["driver"] == "nvidia" and dev["capabilities"] == ["gpu"]
+    example = (DEPLOY / ".env.example").read_text()
+    names = {n for n, _op in variables(yaml.safe_load(COMPOSE.read_text()))}
+    for n in names:
+        assert n in example, f".env.example does not mention {n}"
+    assert "deploy/.env" in (ROOT / ".gitignore").read_text().split()
 
 
 def test_router_config_is_valid_for_zenoh_and_matches_the_python_clients():
@@ -360,10 +434,43 @@ def test_prometheus_config_passes_promtool():
         pytest.skip(
             "promtool (Debian package prometheus) is not installed: scripts/ci_prometheus.sh installs it"
         )
+    for config in (PROMETHEUS_YML, PROMETHEUS_CI_YML):
+        r = subprocess.run(
+            [promtool, "check", "config", str(config)], capture_output=True, text=True, timeout=30
+        )
+        assert r.returncode == 0, r.stdout + r.stderr
+    rules = sorted(RULES.glob("*.yml"))
     r = subprocess.run(
-        [promtool, "check", "config", str(PROMETHEUS_YML)], capture_output=True, text=True, timeout=30
+        [promtool, "check", "rules", *map(str, rules)], capture_output=True, text=True, timeout=30
     )
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_alert_rules_and_the_ci_prometheus_config_match_the_deploy_config():
+    main, ci = (yaml.safe_load(p.read_text()) for p in (PROMETHEUS_YML, PROMETHEUS_CI_YML))
+    assert main["rule_files"] == ci["rule_files"] == ["/etc/prometheus/rules/*.yml"]
+    assert [j["job_name"] for j in main["scrape_configs"]] == [j["job_name"] for j in ci["scrape_configs"]]
+    compose = load_compose()
+    mounts = compose["services"]["prometheus"]["volumes"]
+    assert "./prometheus/rules:/etc/prometheus/rules:ro" in mounts
+    alerts = {
+        r["alert"]: r
+        for f in RULES.glob("*.yml")
+        for g in yaml.safe_load(f.read_text())["groups"]
+        for r in g["rules"]
+    }
+    assert {
+        "IarlLearnerStalled",
+        "IarlActorDown",
+        "IarlInterventionRateRising",
+        "IarlRejectionsRising",
+    } <= set(alerts)
+    jobs = {j["job_name"] for j in main["scrape_configs"]}
+    for name, rule in alerts.items():  # every metric and job a rule names exists
+        for metric in re.findall(r"\biarl_[a-z0-9_]+", rule["expr"]):
+            assert metric in dashboard_metric_names() | {"iarl_learner_version"}, f"{name}: {metric}"
+        for job in re.findall(r'job=~?"([^"]+)"', rule["expr"]):
+            assert set(job.split("|")) <= jobs, f"{name}: job {job}"
 
 
 def write_fake_iarl(bin_dir: Path, log: Path) -> None:
@@ -526,7 +633,7 @@ def deployed(tmp_path_factory):
     for scenes in cache_dir().glob("scenarios-*.json"):
         shutil.copy(scenes, cache / scenes.name)
     for argv in dockerfile_cache_commands():
-        argv = [a.replace("${GATE_FRAMES}", GATE_FRAMES) for a in argv]
+        argv = [a.replace('"$frames"', GATE_FRAMES) for a in argv]
         r = subprocess.run(
             [sys.executable, "-m", "iarl.cli", *argv], env=child_env(image_env, bin_dir), cwd=work,
             capture_output=True, text=True, timeout=240,
@@ -543,9 +650,14 @@ def deployed(tmp_path_factory):
     ports: dict[str, dict[int, int]] = {}
     argvs: dict[str, list[list[str]]] = {}
     try:
+        # the compose file's router command, listening on loopback
+        ports["router"] = {p: free_port() for p in metrics_ports("router", services["router"])}
+        router_cmd = localise(
+            [str(a) for a in services["router"]["command"]], router_port, ports["router"], {}
+        )
+        router_cmd[router_cmd.index("--listen") + 1] = f"tcp/127.0.0.1:{router_port}"
         procs["router"] = Process(
-            "router", [sys.executable, "-m", "iarl.cli", "router", "--listen", f"tcp/127.0.0.1:{router_port}"],
-            logs, child_env(image_env, bin_dir), work,
+            "router", [sys.executable, "-m", "iarl.cli", *router_cmd], logs, child_env(image_env, bin_dir), work,
         )  # fmt: skip
         wait_for(
             lambda: procs["router"].alive() and "listening" in procs["router"].text(), 30, "the router",
@@ -640,18 +752,19 @@ def test_compose_commands_train_and_evaluate_as_local_processes(deployed):
             f"{name}'s expert answered"
         )
     # the compose healthchecks pass against the running services
+    # (on this machine given the local ports: in a container it finds them in the processes' command lines)
     for key, svc_name in [
+        ("router", "router"),
         ("learner", "learner"),
         *((r, "actor") for r in REPLICAS),
         ("evaluator", "evaluator"),
     ]:
-        test = deployed["compose"]["services"][svc_name]["healthcheck"]["test"]
-        assert test[:3] == ["CMD", "python", "-c"], test
-        code = test[3]
-        for container_port, local_port in deployed["ports"][key].items():
-            code = re.sub(rf"\b{container_port}\b", str(local_port), code)
-        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=20)
-        assert r.returncode == 0, f"{key}: healthcheck failed: {r.stderr[-1000:]}"
+        assert deployed["compose"]["services"][svc_name]["healthcheck"]["test"] == ["CMD", "iarl-healthcheck"]
+        local = [str(p) for p in deployed["ports"][key].values()]
+        r = subprocess.run(
+            [sys.executable, str(HEALTHCHECK), *local], capture_output=True, text=True, timeout=20
+        )
+        assert r.returncode == 0, f"{key}: healthcheck failed: {r.stdout[-1000:]}"
     for name, p in deployed["procs"].items():
         assert p.alive(), f"{name} exited:\n{p.text()[-3000:]}"
 
@@ -776,6 +889,7 @@ def test_real_prometheus_scrapes_the_cluster_with_the_deploy_config(deployed):
 
         up = wait_live(all_up, 60, "every target up", procs)
         assert {s["metric"]["job"] for s in up} == {
+            "iarl-router",
             "iarl-learner",
             "iarl-evaluator",
             "iarl-actor",
