@@ -189,6 +189,10 @@ SERVICES = {
     ),
     "up": ("services.up", "the whole cluster on this machine as local processes over loopback"),
     "eval": ("services.evaluator.offline", "evaluate a checkpoint offline on the test scenes"),
+    "secrets": (
+        "services.secrets",
+        "make a cluster's logins, access rules and weights signing key (what iarl up does per run)",
+    ),
     "study": (
         "services.study",
         "the paper's comparison: every (algorithm, seed) pair as a cluster run, resumable",

@@ -58,10 +58,40 @@ def add_standard_args(p: argparse.ArgumentParser, metrics_default: int = 0) -> N
         help="Zenoh password (usrpwd auth; prefer env IARL_ZENOH_PASSWORD over the command line)",
     )
     g.add_argument(
+        "--password-file",
+        metavar="PATH",
+        default=os.environ.get("IARL_ZENOH_PASSWORD_FILE"),
+        help="read the Zenoh password from this file (mode 0600; iarl up writes <run-dir>/secrets/<user>.pw; "
+        "env IARL_ZENOH_PASSWORD_FILE): keeps it off the command line",
+    )
+    g.add_argument(
+        "--tls-ca",
+        metavar="PATH",
+        default=os.environ.get("IARL_TLS_CA"),
+        help="root CA (PEM) that signed the router's certificate, for tls/ endpoints (env IARL_TLS_CA)",
+    )
+    g.add_argument(
+        "--tls-cert",
+        metavar="PATH",
+        default=os.environ.get("IARL_TLS_CERT"),
+        help="this service's client certificate (PEM), for a router that requires mTLS (env IARL_TLS_CERT)",
+    )
+    g.add_argument(
+        "--tls-key",
+        metavar="PATH",
+        default=os.environ.get("IARL_TLS_KEY"),
+        help="private key (PEM) of --tls-cert (env IARL_TLS_KEY)",
+    )
+    g.add_argument(
         "--metrics-port",
         type=int,
         default=metrics_default,
         help=f"Prometheus /metrics port, 0 = off (default: {metrics_default})",
+    )
+    g.add_argument(
+        "--metrics-host",
+        default=os.environ.get("IARL_METRICS_HOST", "0.0.0.0"),
+        help="address /metrics binds (default: 0.0.0.0 for a scraper in another container; iarl up: 127.0.0.1)",
     )
     g.add_argument(
         "--log-level", default=os.environ.get("IARL_LOG", "INFO"), help="logging level (default: INFO)"
@@ -87,24 +117,95 @@ def setup_logging(level: str, name: str) -> logging.Logger:
     return logging.getLogger(name)
 
 
+def read_secret(path: str, what: str) -> str:
+    """The first line of a secret file; a missing or empty one is the user's error, in one line."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            text = f.readline().strip()
+    except OSError as e:
+        raise ServiceError(f"cannot read the {what} file {path} ({e.strerror})") from None
+    if not text:
+        raise ServiceError(f"the {what} file {path} is empty")
+    return text
+
+
+def tls_settings(args: argparse.Namespace) -> dict:
+    """transport/link/tls settings from --tls-ca/--tls-cert/--tls-key; every named file must be readable."""
+    ca, cert, key = (getattr(args, n, None) for n in ("tls_ca", "tls_cert", "tls_key"))
+    for flag, path in (("--tls-ca", ca), ("--tls-cert", cert), ("--tls-key", key)):
+        if path and not os.access(path, os.R_OK):
+            raise ServiceError(f"{flag} {path}: no such readable file")
+    if bool(cert) != bool(key):
+        raise ServiceError("give --tls-cert and --tls-key together (mTLS needs both)")
+    tls: dict = {}
+    if ca:
+        tls["root_ca_certificate"] = os.path.abspath(ca)
+    if cert:
+        tls |= {
+            "connect_certificate": os.path.abspath(cert),
+            "connect_private_key": os.path.abspath(key),
+            "enable_mtls": True,
+        }
+    return tls
+
+
 def open_zenoh(args: argparse.Namespace):
     from iarl.wire.session import SessionError, open_session
 
     connect = args.connect or [DEFAULT_ENDPOINT]
+    password = args.password
+    if getattr(args, "password_file", None):
+        password = read_secret(args.password_file, "password")
+    if any(ep.startswith(("tls/", "quic/")) for ep in connect) and not getattr(args, "tls_ca", None):
+        raise ServiceError(
+            "a tls/ endpoint needs --tls-ca: the CA (PEM) that signed the router's certificate"
+        )
     try:
         return open_session(
-            args.mode, connect, connect_timeout_s=args.connect_timeout, user=args.user, password=args.password
+            args.mode,
+            connect,
+            connect_timeout_s=args.connect_timeout,
+            user=args.user,
+            password=password,
+            tls=tls_settings(args) or None,
         )
     except (SessionError, ValueError) as e:
         raise ServiceError(str(e)) from None
 
 
-def start_metrics(port: int) -> None:
+def weights_client(
+    session, run: str, shapes: dict, rejects, stop: threading.Event, *, learner_key=None, **kw
+):
+    """The one weights client of every follower; a bad --learner-key file is the user's error, in one line."""
+    from iarl.wire.signing import KeyFileError
+    from iarl.wire.weights_client import WeightsClient, load_verifier
+
+    try:
+        verifier = load_verifier(learner_key)
+    except KeyFileError as e:
+        raise ServiceError(str(e)) from None
+    return WeightsClient(session, run, shapes, rejects, stop, verifier=verifier, **kw)
+
+
+def fetch_weights(client, wait_s: float):
+    """`client.fetch(wait_s)`, its WeightsUnavailable turned into the service's one-line error."""
+    from iarl.wire.weights_client import WeightsUnavailable
+
+    try:
+        return client.fetch(wait_s)
+    except WeightsUnavailable as e:
+        raise ServiceError(str(e)) from None
+
+
+def start_metrics(port: int, host: str | None = None) -> None:
+    """Serve /metrics on `host:port` (port 0: off). The host defaults to env IARL_METRICS_HOST, else every
+    interface (a scraper in another container); `iarl up` sets 127.0.0.1 for its children."""
     from iarl.metrics import MetricsPortInUse, start_metrics_server
 
+    host = host or os.environ.get("IARL_METRICS_HOST", "0.0.0.0")
     if port:
         try:
-            start_metrics_server(port)
+            start_metrics_server(port, addr=host)
         except MetricsPortInUse as e:
             raise ServiceError(str(e)) from None
 

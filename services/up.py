@@ -5,6 +5,11 @@ A run folder holds the config, checkpoints, the evaluator's JSON lines and every
 line shows frames, frames/s, version, the latest IR and collision rate, and the ETA. The run ends at its
 frame budget (after the evaluator has scored the final version) or on Ctrl-C; either way every child is
 stopped and none is left behind. A child that dies ends the run with its name and the tail of its log.
+
+Secure by default: every service logs in to the router with its own generated password and may use only its
+own keys (iarl.wire.acl), and the learner signs its weights with a key pair made for the run; all of it lives
+in `<run-dir>/secrets/` (0600) and is reused when the run is resumed. Metrics bind 127.0.0.1. `--insecure`
+starts the cluster with none of this, and its status line says so.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from pathlib import Path
 
 from iarl.process import learner_threads
 from services.common import ServiceError, die_with_parent, run_service
+from services.secrets import ClusterSecrets, ensure_cluster_secrets
 
 FINAL_EVAL_GRACE_S = 180.0
 STOP_GRACE_S = 15.0
@@ -74,6 +80,12 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     p.add_argument("--device", default="cpu", help="learner torch device (default: cpu)")
     p.add_argument("--seed", type=int, default=0, help="base seed")
     p.add_argument("--quiet", action="store_true", help="no live status line")
+    p.add_argument(
+        "--insecure",
+        action="store_true",
+        help="no logins, no access control, unsigned weights: anyone who reaches the router port can fly "
+        "the drones (default: secure, with credentials in <run-dir>/secrets/)",
+    )
     return p
 
 
@@ -115,15 +127,25 @@ def tail(path: Path, lines: int = 8) -> str:
         return "(no log)"
 
 
+def actor_names(args: argparse.Namespace) -> list[str]:
+    return [f"actor{i}" for i in range(args.actors)]
+
+
 def service_commands(
-    args: argparse.Namespace, run: str, run_dir: Path, endpoint: str
+    args: argparse.Namespace, run: str, run_dir: Path, endpoint: str, secrets: ClusterSecrets | None = None
 ) -> list[tuple[str, list[str], bool]]:
-    """(name, iarl arguments, essential) for every service of the cluster."""
+    """(name, iarl arguments, essential) for every service of the cluster; with `secrets`, each one logs in
+    as its own identity, the learner signs and the followers check its signature."""
     common = ["--run", run, "--connect", endpoint]
     mport = args.metrics_port
 
     def metrics(offset: int) -> list[str]:
-        return ["--metrics-port", str(mport + offset)] if mport else []
+        return ["--metrics-port", str(mport + offset), "--metrics-host", "127.0.0.1"] if mport else []
+
+    def login(user: str) -> list[str]:
+        return secrets.login(user) if secrets is not None else []
+
+    key = ["--learner-key", str(secrets.learner_pub)] if secrets is not None else []
 
     learner = [
         "learner",
@@ -149,7 +171,9 @@ def service_commands(
     ):
         if value is not None:
             learner += [flag, str(value)]
-    cmds = [("learner", learner + common + metrics(0), True)]
+    if secrets is not None:
+        learner += ["--signing-key", str(secrets.signing_key)]
+    cmds = [("learner", learner + common + login("learner") + metrics(0), True)]
     expert_mode = {"iarl": "gated", "iarl-noim": "gated", "sl": "always", "dagger": "never"}.get(args.algo)
     for i in range(args.actors):
         actor = f"actor{i}"
@@ -168,6 +192,7 @@ def service_commands(
                         str(args.seed + i),
                     ]
                     + common
+                    + login(f"expert{i}")
                     + metrics(20 + i),
                     True,
                 )
@@ -187,6 +212,8 @@ def service_commands(
                     str(args.seed + i),
                 ]
                 + common
+                + login(actor)
+                + key
                 + metrics(10 + i),
                 True,
             )
@@ -208,6 +235,8 @@ def service_commands(
                 str(eval_every(args)),
             ]
             + common
+            + login("evaluator")
+            + key
             + metrics(1),
             True,
         )
@@ -229,8 +258,8 @@ def eval_every(args: argparse.Namespace) -> int:
 class Status:
     """The live one-line status, fed by the learner's status key and the evaluator's results."""
 
-    def __init__(self, total: int, quiet: bool) -> None:
-        self.total, self.quiet = total, quiet
+    def __init__(self, total: int, quiet: bool, insecure: bool = False) -> None:
+        self.total, self.quiet, self.insecure = total, quiet, insecure
         self.tty = sys.stderr.isatty()
         self.learner: dict = {}
         self.evals: list[dict] = []
@@ -253,6 +282,8 @@ class Status:
         )
         eta_text = f"ETA {eta:.0f}s" if eta == eta else "ETA ?"
         lead = self.prefix(frames, rate) + " | " if self.prefix else ""
+        if self.insecure:
+            lead = "INSECURE (no auth, unsigned weights) | " + lead
         return f"{lead}frames {frames}/{self.total} ({rate:.0f}/s) | version {s.get('version', 0)} | {s.get('state', 'starting')} | eval {ev_text} | {eta_text}"
 
     def show(self, force: bool = False) -> None:
@@ -306,9 +337,12 @@ def _up(args: argparse.Namespace, stop: threading.Event) -> int:
 
     endpoint = f"tcp/127.0.0.1:{args.port}"
     children: list[Child] = []
-    status = Status(total, args.quiet)
+    insecure = bool(getattr(args, "insecure", False))  # iarl study builds its own namespace: secure then
+    secrets = None if insecure else ensure_cluster_secrets(run_dir / "secrets", run, actor_names(args))
+    status = Status(total, args.quiet, insecure)
     status.prefix = getattr(args, "status_prefix", None)
-    env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
+    # metrics of every child on loopback only, including those whose flags do not say (IARL_METRICS_HOST)
+    env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1", IARL_METRICS_HOST="127.0.0.1")
 
     def spawn(name: str, argv: list[str], essential: bool) -> Child:
         log = run_dir / "logs" / f"{name}.log"
@@ -330,20 +364,20 @@ def _up(args: argparse.Namespace, stop: threading.Event) -> int:
     session = None
     exit_code = 0
     try:
-        router = spawn(
-            "router",
-            ["router", "--listen", endpoint]
-            + (["--metrics-port", str(args.metrics_port + 30)] if args.metrics_port else []),
-            True,
-        )
+        router = spawn("router", router_command(args, endpoint, secrets), True)
         if not wait_listening(args.port, 15.0, router.proc):
             raise ServiceError(f"the router did not start on {endpoint}:\n{tail(router.log)}")
-        for name, argv, essential in service_commands(args, run, run_dir, endpoint):
+        for name, argv, essential in service_commands(args, run, run_dir, endpoint, secrets):
             spawn(name, argv, essential)
-        session = _watch(endpoint, run, status)
+        session = _watch(endpoint, run, status, secrets)
         if not args.quiet:
+            security = (
+                "INSECURE: no logins, no access control, unsigned weights"
+                if insecure
+                else f"secure: per-role logins and signed weights, secrets in {secrets.dir}"
+            )
             print(
-                f"iarl up: {args.algo}, preset {args.preset}, {args.actors} actors, run folder {run_dir}",
+                f"iarl up: {args.algo}, preset {args.preset}, {args.actors} actors, run folder {run_dir} ({security})",
                 file=sys.stderr,
             )
         learner = next(c for c in children if c.name == "learner")
@@ -382,12 +416,23 @@ def _up(args: argparse.Namespace, stop: threading.Event) -> int:
     return exit_code
 
 
-def _watch(endpoint: str, run: str, status: Status):
+def router_command(args: argparse.Namespace, endpoint: str, secrets: ClusterSecrets | None) -> list[str]:
+    """The router's arguments: logins and per-role access control unless insecure."""
+    argv = ["router", "--listen", endpoint]
+    if secrets is not None:
+        argv += ["--usrpwd-file", str(secrets.usrpwd), "--acl-file", str(secrets.acl)]
+    if args.metrics_port:
+        argv += ["--metrics-port", str(args.metrics_port + 30), "--metrics-host", "127.0.0.1"]
+    return argv
+
+
+def _watch(endpoint: str, run: str, status: Status, secrets: ClusterSecrets | None = None):
     """A client session feeding the status line; its callbacks only copy small validated values."""
     from iarl.wire import codec, keys
     from iarl.wire.session import open_session
 
-    session = open_session("client", [endpoint], connect_timeout_s=10.0)
+    login = {} if secrets is None else {"user": "watcher", "password": secrets.password("watcher")}
+    session = open_session("client", [endpoint], connect_timeout_s=10.0, **login)
 
     def on_status(sample) -> None:
         try:

@@ -18,7 +18,7 @@ import hashlib
 import math
 import re
 import struct
-from collections.abc import Collection, Iterable, Mapping
+from collections.abc import Callable, Collection, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -28,6 +28,7 @@ import numpy as np
 from iarl.config import DEPTH_H, DEPTH_W, N_FEATURES, SEQ_LEN
 from iarl.trajectory import STEP_ARRAYS, Chunk, ChunkError, ChunkLimits
 from iarl.wire.keys import NAME_RE
+from iarl.wire.keys import check_name as keys_check_name
 
 MiB = 1024 * 1024
 
@@ -47,6 +48,10 @@ REASONS = (
     "unknown_actor",
     "bad_hash",  # weights whose content hash does not match their tensors
     "stale",  # older than the receiver accepts (weights version, policy lag, a reply to another query)
+    "unsigned",  # weights without a signature where the receiver holds the learner's public key
+    "bad_signature",  # weights whose signature does not verify with the learner's public key
+    "wrong_run",  # weights signed for another run
+    "version_jump",  # a weights version too far ahead of the one the receiver holds (iarl.wire.weights_client)
 )
 
 SCHEMA_VERSIONS: dict[str, int] = {
@@ -101,7 +106,8 @@ FIELDS: dict[str, dict[str, str]] = {
         ),
         **dict.fromkeys(("next_depth", "next_features", "state", "context_depth", "context_features"), _C),
     },
-    "weights": {"version": _S, "hash": _S, "tensors": _C},
+    # run and sig: the learner's Ed25519 signature over (run, version, hash), see `weights_signed_bytes`
+    "weights": {"version": _S, "hash": _S, "tensors": _C, "run": _S, "sig": _S},
     "expert_query": {
         **dict.fromkeys(("actor", "query_id", "scenario", "step"), _S),
         "pos": _C,
@@ -146,6 +152,7 @@ MAX_ACK_SEQS = 1_000_000  # an ack may cover at most this many sequence numbers,
 MAX_SCENES = 100_000
 TENSOR_NAME_CHARS = "A-Za-z0-9_.-/"
 _TENSOR_NAME_RE = re.compile(r"[A-Za-z0-9_./-]{1,200}")
+_HEX_RE = re.compile(r"[0-9a-f]{64}")
 
 
 class WireError(ValueError):
@@ -477,6 +484,26 @@ class Weights:
     version: int
     hash: str
     tensors: dict[str, np.ndarray]
+    run: str | None = None  # the run the signature binds (None: unsigned)
+    sig: bytes | None = None
+
+
+WEIGHTS_SIG_CONTEXT = b"iarl-weights-sig-v1\0"
+SIG_BYTES = 64  # Ed25519
+
+
+def weights_signed_bytes(run: str, version: int, digest: str) -> bytes:
+    """What the learner signs: a context string, the run name, the version and the content hash, each of fixed
+    or prefixed length so that no two different triples give the same bytes. The hash covers every tensor
+    (`weights_hash`), so the signature binds the whole message without hashing megabytes twice."""
+    r = run.encode()
+    return (
+        WEIGHTS_SIG_CONTEXT
+        + struct.pack("<Q", len(r))
+        + r
+        + struct.pack("<Q", version)
+        + bytes.fromhex(digest)
+    )
 
 
 def _le_f32(a: Any) -> np.ndarray:
@@ -502,8 +529,17 @@ def weights_hash(tensors: Mapping[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
-def encode_weights(version: int, tensors: Mapping[str, Any]) -> bytes:
+def encode_weights(
+    version: int,
+    tensors: Mapping[str, Any],
+    *,
+    run: str | None = None,
+    sign: Callable[[bytes], bytes] | None = None,
+) -> bytes:
     """A `weights` v1 message; tensors are sent as float32 and hashed with `weights_hash`.
+
+    `sign` (with `run`): a function returning the signature of `weights_signed_bytes(run, version, hash)`, e.g.
+    `iarl.wire.signing.Signer.sign`; the message then carries `run` and `sig`.
 
     Raises ValueError for a non-finite tensor: non-finite weights must never be broadcast (every receiver would
     refuse them anyway, so this fails at the sender, as `_pack` does for size).
@@ -515,14 +551,18 @@ def encode_weights(version: int, tensors: Mapping[str, Any]) -> bytes:
         arrays[name] = _le_f32(t)
         if not np.isfinite(arrays[name]).all():
             raise ValueError(f"tensor {name} has NaN or infinite values: refusing to send non-finite weights")
-    return _pack(
-        "weights",
-        {
-            "version": int(version),
-            "hash": weights_hash(arrays),
-            "tensors": {name: encode_array(a, "float32") for name, a in arrays.items()},
-        },
-    )
+    digest = weights_hash(arrays)
+    fields: dict[str, Any] = {
+        "version": int(version),
+        "hash": digest,
+        "tensors": {name: encode_array(a, "float32") for name, a in arrays.items()},
+    }
+    if sign is not None:
+        if run is None:
+            raise ValueError("signed weights need the run name they are signed for")
+        fields["run"] = keys_check_name(run)
+        fields["sig"] = bytes(sign(weights_signed_bytes(run, int(version), digest)))
+    return _pack("weights", fields)
 
 
 def decode_weights(
@@ -530,18 +570,31 @@ def decode_weights(
     expected_shapes: Mapping[str, tuple[int, ...]] | None = None,
     *,
     min_version: int | None = None,
+    verify: Callable[[Weights], None] | None = None,
 ) -> Weights:
     """Decode a `weights` message, verify its hash and, if given, that names and shapes are the model's.
 
     `min_version`: a version below it is `stale` (an actor passes its current version + 1 to skip repeats).
+    `verify`: called with the header (version, hash, run, sig; no tensors yet) before any tensor is decoded, so a
+    forged message costs a signature check, not megabytes of work; it raises WireError to refuse it.
     """
     msg = _unpack(data, "weights")
     version = _int(msg, "version")
     if min_version is not None and version < min_version:
         raise WireError("stale", f"weights version {version} is older than {min_version}")
     digest = _get(msg, "hash")
-    if not isinstance(digest, str) or len(digest) != 64:
+    if not isinstance(digest, str) or len(digest) != 64 or _HEX_RE.fullmatch(digest) is None:
         raise WireError("bad_value", "hash is not a sha256 hex string")
+    run = msg.get("run")
+    sig = msg.get("sig")
+    if ("run" in msg) != ("sig" in msg):
+        raise WireError("bad_value", "a signed weights message carries both run and sig")
+    if run is not None and (not isinstance(run, str) or NAME_RE.fullmatch(run) is None):
+        raise WireError("bad_value", "run is not a valid name")
+    if sig is not None and (not isinstance(sig, bytes) or len(sig) != SIG_BYTES):
+        raise WireError("bad_signature", f"sig must be {SIG_BYTES} bytes")
+    if verify is not None:
+        verify(Weights(version=version, hash=digest, tensors={}, run=run, sig=sig))
     raw = _get(msg, "tensors")
     if not isinstance(raw, dict) or not raw:
         raise WireError("bad_value", "tensors must be a non-empty map")
@@ -567,7 +620,7 @@ def decode_weights(
         raise WireError(
             "bad_hash", f"content hash {actual[:12]}... does not match the declared {digest[:12]}..."
         )
-    return Weights(version=version, hash=digest, tensors=tensors)
+    return Weights(version=version, hash=digest, tensors=tensors, run=run, sig=sig)
 
 
 # --- expert_query / expert_reply --------------------------------------------------------------------------------

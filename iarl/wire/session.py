@@ -345,41 +345,76 @@ class BoundedQueue(queue.Queue):
     keeps only the latest). "drop_newest": keep what is queued (queries: a dropped query is finalized at once,
     so its caller gets an empty answer rather than waiting out its timeout). `on_drop` is called (no argument,
     outside the lock) for every dropped item, e.g. to increment a metric.
+
+    `max_bytes`: a bound on the sum of `sizeof(item)` (default: `len(item.payload)`, i.e. a `Message`'s bytes)
+    as well as on the count, so a stream of maximum-size messages cannot hold `maxsize` x the largest message
+    in memory. One item larger than `max_bytes` on its own is dropped.
     """
 
     def __init__(
-        self, maxsize: int, policy: str = "drop_oldest", on_drop: Callable[[], Any] | None = None
+        self,
+        maxsize: int,
+        policy: str = "drop_oldest",
+        on_drop: Callable[[], Any] | None = None,
+        *,
+        max_bytes: int | None = None,
+        sizeof: Callable[[Any], int] | None = None,
     ) -> None:
         if maxsize < 1:
             raise ValueError("a bounded queue needs maxsize >= 1")
         if policy not in ("drop_oldest", "drop_newest"):
             raise ValueError(f"invalid policy {policy!r}: choose drop_oldest or drop_newest")
+        if max_bytes is not None and max_bytes < 1:
+            raise ValueError("max_bytes must be positive")
         super().__init__(maxsize)
         self.policy = policy
         self.on_drop = on_drop
         self.offered = 0
         self.dropped = 0
+        self.max_bytes = max_bytes
+        self.sizeof = sizeof or _payload_len
+        self.bytes = 0  # sum of sizeof over the queued items (kept whether or not max_bytes is set)
+
+    # queue.Queue's storage hooks, called under self.mutex: the byte count follows every put and get
+    def _put(self, item: Any) -> None:
+        super()._put(item)
+        self.bytes += self.sizeof(item)
+
+    def _get(self) -> Any:
+        item = super()._get()
+        self.bytes -= self.sizeof(item)
+        return item
 
     def offer(self, item: Any) -> bool:
-        """Enqueue without blocking. Returns False when `item` itself was dropped (drop_newest and full)."""
+        """Enqueue without blocking. Returns False when `item` itself was dropped (drop_newest and full, or
+        larger than max_bytes on its own)."""
+        size = self.sizeof(item) if self.max_bytes is not None else 0
         accepted = True
-        dropped = False
+        n_dropped = 0
         with self.mutex:
             self.offered += 1
-            if self._qsize() >= self.maxsize:
-                self.dropped += 1
-                dropped = True
-                if self.policy == "drop_newest":
-                    accepted = False
-                else:
+            if self.max_bytes is not None and size > self.max_bytes:
+                accepted = False
+                n_dropped = 1
+            else:
+                while self._qsize() and (
+                    self._qsize() >= self.maxsize
+                    or (self.max_bytes is not None and self.bytes + size > self.max_bytes)
+                ):
+                    n_dropped += 1
+                    if self.policy == "drop_newest":
+                        accepted = False
+                        break
                     self._get()  # the oldest goes; unfinished_tasks is unchanged: one out, one in
                     self.unfinished_tasks -= 1
+            self.dropped += n_dropped
             if accepted:
                 self._put(item)
                 self.unfinished_tasks += 1
                 self.not_empty.notify()
-        if dropped and self.on_drop is not None:
-            self.on_drop()
+        if self.on_drop is not None:
+            for _ in range(n_dropped):
+                self.on_drop()
         return accepted
 
     def drain(self, max_items: int | None = None) -> list:
@@ -391,6 +426,11 @@ class BoundedQueue(queue.Queue):
             except queue.Empty:
                 break
         return out
+
+
+def _payload_len(item: Any) -> int:
+    payload = getattr(item, "payload", None)
+    return len(payload) if isinstance(payload, bytes | bytearray | memoryview) else 0
 
 
 @dataclass(frozen=True)

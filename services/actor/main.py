@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import threading
 import time
 import zlib
@@ -21,11 +22,13 @@ from services.common import (
     ServiceError,
     add_standard_args,
     check_name,
+    fetch_weights,
     limit_threads,
     open_zenoh,
     run_service,
     setup_logging,
     start_metrics,
+    weights_client,
 )
 
 log = logging.getLogger("actor")
@@ -74,6 +77,13 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         type=float,
         default=120.0,
         help="seconds to wait for the learner's weights at start (default: 120)",
+    )
+    p.add_argument(
+        "--learner-key",
+        metavar="PATH",
+        default=os.environ.get("IARL_LEARNER_KEY"),
+        help="the learner's Ed25519 public key (PEM): load only weights it signed (iarl up writes "
+        "<run-dir>/secrets/learner.pub; env IARL_LEARNER_KEY; without it weights are loaded unsigned)",
     )
     p.add_argument(
         "--keep-collided",
@@ -157,59 +167,45 @@ class RemoteExpert:
 
 
 class WeightsWatcher:
-    """Validates every weights broadcast as it arrives (off Zenoh's thread) and keeps the newest valid one,
-    so bad messages are counted at once while the flight loop only swaps weights between episodes."""
+    """The MAVSDK actor's weights follower: a thin wrapper of `iarl.wire.weights_client.WeightsClient` fed by a
+    queue the caller subscribed to the weights key. Pass `learner_key` (and `run`) to load only signed weights."""
 
-    def __init__(self, q, shapes: dict, rejects, stop: threading.Event) -> None:
-        self.q, self.shapes, self.rejects, self.stop = q, shapes, rejects, stop
-        self._lock = threading.Lock()
-        self._newest = None
-        threading.Thread(target=self._loop, name="weights-watcher", daemon=True).start()
-
-    def _loop(self) -> None:
-        import queue
-
-        from iarl.wire import codec
-
-        while not self.stop.is_set():
-            try:
-                msg = self.q.get(timeout=0.2)
-            except queue.Empty:
-                continue
-            try:
-                w = codec.decode_weights(msg.payload, expected_shapes=self.shapes)
-            except codec.WireError as e:
-                self.rejects.reject(e.reason, e.detail)
-                continue
-            with self._lock:
-                if self._newest is None or w.version > self._newest.version:
-                    self._newest = w
+    def __init__(
+        self,
+        q,
+        shapes: dict,
+        rejects,
+        stop: threading.Event,
+        *,
+        learner_key: str | None = None,
+        run: str = "default",
+    ) -> None:
+        self.client = weights_client(None, run, shapes, rejects, stop, learner_key=learner_key, source=q)
 
     def take_newer(self, version: int):
-        with self._lock:
-            w, self._newest = self._newest, None
-        return w if w is not None and w.version > version else None
+        return self.client.take_newer(version)
 
 
-def _fetch_weights(session, run: str, runner, wait_s: float, stop: threading.Event, rejects):
-    from iarl.wire import codec, keys
-    from iarl.wire.session import query
+def _fetch_weights(session, run: str, runner, wait_s: float, stop: threading.Event, rejects, *, watcher=None):
+    """The learner's current weights (kept for the MAVSDK actor): through `watcher`'s client when given, so
+    signature checks and version bounds are shared with its broadcast; else an unsigned one-off client."""
+    client = watcher.client if watcher is not None else None
+    if client is None:
+        shapes = {k: v.shape for k, v in runner.export_weights().items()}
+        client = weights_client(session, run, shapes, rejects, stop, source=_NullQueue())
+    if client.session is None:
+        client.session = session
+    return fetch_weights(client, wait_s)
 
-    deadline = time.monotonic() + wait_s
-    shapes = {k: v.shape for k, v in runner.export_weights().items()}
-    while not stop.is_set():
-        data = query(session, keys.weights_latest(run), timeout_s=1.0)
-        if data is not None:
-            try:
-                return codec.decode_weights(data, expected_shapes=shapes)
-            except codec.WireError as e:
-                rejects.reject(e.reason, e.detail)
-        if time.monotonic() > deadline:
-            raise ServiceError(
-                f"no weights from a learner on {keys.weights_latest(run)} within {wait_s:.0f}s: is `iarl learner --run {run}` running?"
-            )
-        stop.wait(0.5)
-    return None
+
+class _NullQueue:
+    """A source that never yields: a one-off fetch needs no broadcast."""
+
+    def get(self, timeout: float):
+        import queue
+
+        time.sleep(timeout)
+        raise queue.Empty
 
 
 def actor_metrics(actor: str) -> dict:
@@ -242,11 +238,11 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     from iarl.sim import scenarios as scen
     from iarl.sim.env import NavigationEnv
     from iarl.wire import codec, keys
-    from iarl.wire.session import BoundedQueue, declare_alive, declare_publisher, subscribe_to_queue
+    from iarl.wire.session import declare_alive, declare_publisher
 
     check_name(args.actor, "actor")
     check_name(args.run, "run")
-    start_metrics(args.metrics_port)
+    start_metrics(args.metrics_port, args.metrics_host)
     m = actor_metrics(args.actor) | {
         "collisions": metrics.counter(
             "iarl_actor_collisions_total", "episodes ended by a collision", ["actor"]
@@ -293,15 +289,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
 
     session = open_zenoh(args)
     token = declare_alive(session, args.run, "actor", args.actor)
-    weights_q = BoundedQueue(8, "drop_oldest")
-    watcher = WeightsWatcher(weights_q, shapes, m["rejects"], stop)
-    weights_sub = subscribe_to_queue(
-        session,
-        keys.weights(args.run),
-        weights_q,
-        max_bytes=codec.MAX_BYTES["weights"],
-        on_reject=m["rejects"].reject,
-    )
+    watcher = weights_client(session, args.run, shapes, m["rejects"], stop, learner_key=args.learner_key)
     publisher = declare_publisher(session, keys.traj(args.run, args.actor))  # blocks rather than drops
     from iarl.wire.telemetry import TelemetryTap
 
@@ -328,7 +316,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     seq = episode_id = int(time.time() * 1000) * 1000
     try:
         fetch_start = time.monotonic()
-        w = _fetch_weights(session, args.run, runner, args.weights_wait, stop, m["rejects"])
+        w = fetch_weights(watcher, args.weights_wait)
         if w is None:
             return 0
         runner.load_weights(w.tensors)
@@ -344,7 +332,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             while state["version"] < version and not stop.is_set():
                 nw = watcher.take_newer(state["version"])
                 if nw is None and time.monotonic() > deadline:
-                    nw = _fetch_weights(session, args.run, runner, args.weights_wait, stop, m["rejects"])
+                    nw = fetch_weights(watcher, args.weights_wait)
                     deadline = time.monotonic() + 2.0
                 if nw is None:
                     stop.wait(0.01)
@@ -419,7 +407,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     finally:
         publisher.undeclare()
         telemetry.close()
-        weights_sub.undeclare()
+        watcher.close()
         token.undeclare()
         session.close()
         env.close()

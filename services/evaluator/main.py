@@ -25,6 +25,7 @@ from services.common import (
     run_service,
     setup_logging,
     start_metrics,
+    weights_client,
 )
 
 log = logging.getLogger("evaluator")
@@ -69,6 +70,13 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         "--seed", type=int, default=0, help="seed of the Bernoulli draws of G and of the policy's samples"
     )
     p.add_argument(
+        "--learner-key",
+        metavar="PATH",
+        default=os.environ.get("IARL_LEARNER_KEY"),
+        help="the learner's Ed25519 public key (PEM): evaluate only weights it signed (env IARL_LEARNER_KEY; "
+        "without it weights are loaded unsigned)",
+    )
+    p.add_argument(
         "--eval-policy",
         choices=("sample", "mean"),
         default="sample",
@@ -97,9 +105,9 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     from iarl.sim import scenarios as scen
     from iarl.sim.env import NavigationEnv
     from iarl.wire import codec, keys
-    from iarl.wire.session import BoundedQueue, declare_alive, declare_publisher, query, subscribe_to_queue
+    from iarl.wire.session import declare_alive, declare_publisher
 
-    start_metrics(args.metrics_port)
+    start_metrics(args.metrics_port, args.metrics_host)
     gauges = {
         name: metrics.gauge(f"iarl_eval_{name}", doc)
         for name, doc in (
@@ -129,7 +137,6 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
 
     session = open_zenoh(args)
     token = declare_alive(session, args.run, "evaluator", "evaluator")
-    q = BoundedQueue(4, "drop_oldest", on_drop=skipped.inc)
     final = {"version": -1}
 
     def on_status(sample) -> None:
@@ -142,35 +149,35 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             pass
 
     status_sub = session.declare_subscriber(keys.status(args.run, "learner"), on_status)
-    sub = subscribe_to_queue(
-        session, keys.weights(args.run), q, max_bytes=codec.MAX_BYTES["weights"], on_reject=rejects.reject
+    # up to 4 validated versions wait, in order; older ones are dropped and counted as skipped
+    client = weights_client(
+        session, args.run, shapes, rejects, stop, learner_key=args.learner_key, keep=4, on_skip=skipped.inc
     )
     pub = declare_publisher(session, keys.eval_results(args.run))
     last_version, n_evals = -1, 0
+    seen = None  # the newest version taken, evaluated or not: the final one may be it
     deadline = time.monotonic() + args.weights_wait
     initial = None
     while initial is None and not stop.is_set() and time.monotonic() < deadline:
-        initial = query(session, keys.weights_latest(args.run), timeout_s=1.0)
+        initial = client.query_latest(timeout_s=1.0) or client.next()
         if initial is None:
             stop.wait(0.5)
     try:
         while not stop.is_set() and (args.max_evals == 0 or n_evals < args.max_evals):
             if initial is not None:
-                payload, initial = initial, None
+                w, initial = initial, None
             else:
-                try:
-                    payload = q.get(timeout=0.2).payload
-                except Exception:
-                    payload = None
+                w = client.next()
+                if w is None:
                     if final["version"] > last_version:
-                        payload = query(session, keys.weights_latest(args.run), timeout_s=1.0)
-                    if payload is None:
+                        if seen is not None and seen.version == final["version"]:
+                            w = seen  # taken before the learner said it was the last: evaluate it now
+                        else:
+                            w = client.query_latest(timeout_s=1.0)
+                    if w is None:
+                        stop.wait(0.2)
                         continue
-            try:
-                w = codec.decode_weights(payload, expected_shapes=shapes)
-            except codec.WireError as e:
-                rejects.reject(e.reason, e.detail)
-                continue
+            seen = w
             if w.version <= last_version or (w.version % args.every and w.version != final["version"]):
                 continue
             runner.load_weights(w.tensors)
@@ -212,7 +219,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
                 elapsed,
             )
     finally:
-        sub.undeclare()
+        client.close()
         status_sub.undeclare()
         pub.undeclare()
         token.undeclare()

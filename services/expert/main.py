@@ -2,6 +2,12 @@
 
 The actor asks with its drone's privileged state every step; the answer is (g, a_ref, p). Zenoh's callback
 only queues the query; this process's worker thread answers, so a slow step never blocks Zenoh.
+
+Under load its own actor comes first. In a cluster with access control (`iarl up`, iarl.wire.acl) only the
+actor's own login may query `expert/<actor>`: a flood from any other identity is refused by the router and
+never reaches this process. Inside the process, a query that waited past `--max-query-age` (the actor's
+deadline) is finalized unanswered, since its caller has given up, and a query naming another actor is
+refused before any work: a backlog can delay an answer by one step's work, not by the backlog's length.
 """
 
 from __future__ import annotations
@@ -36,6 +42,12 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         "never: a_ref only, g = 0 (DAgger labels)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the Bernoulli draws")
+    p.add_argument(
+        "--max-query-age",
+        type=float,
+        default=1.0,
+        help="seconds after which a queued query is dropped unanswered: its actor's deadline (default: 1)",
+    )
     add_standard_args(p)
     return p
 
@@ -55,7 +67,7 @@ def _serve(args: argparse.Namespace, stop: threading.Event) -> int:
     from iarl.sim.drone import DroneState
     from iarl.sim.env import Privileged
     from iarl.wire import codec, keys
-    from iarl.wire.session import BoundedQueue, queryable_to_queue
+    from iarl.wire.session import BoundedQueue
 
     check_name(args.actor, "actor")
     check_name(args.run, "run")
@@ -63,7 +75,7 @@ def _serve(args: argparse.Namespace, stop: threading.Event) -> int:
     if args.expert_mode == "gated":
         gate = GateModel(args.gate) if args.gate else GateModel(ensure_default_gate(log=log.info))
     expert = Expert(gate=gate, mode=args.expert_mode, seed=args.seed)
-    start_metrics(args.metrics_port)
+    start_metrics(args.metrics_port, args.metrics_host)
     queries = metrics.counter("iarl_expert_queries_total", "expert queries answered", ["actor"]).labels(
         args.actor
     )
@@ -79,15 +91,28 @@ def _serve(args: argparse.Namespace, stop: threading.Event) -> int:
     rejects = metrics.Rejections("expert_query", log)
 
     session = open_zenoh(args)
+    stale = metrics.counter(
+        "iarl_expert_queries_expired_total",
+        "queries dropped unanswered: older than --max-query-age",
+        ["actor"],
+    ).labels(args.actor)
     q = BoundedQueue(64, "drop_newest", on_drop=dropped.inc)
-    queryable = queryable_to_queue(session, keys.expert(args.run, args.actor), q)
+    # the callback only stamps and queues (never blocks zenoh's thread); the stamp lets the worker skip the
+    # queries whose caller has already given up
+    queryable = session.declare_queryable(
+        keys.expert(args.run, args.actor), lambda query: q.offer((time.monotonic(), query))
+    )
     token = session.liveliness().declare_token(keys.alive(args.run, "expert", args.actor))
     log.info("serving %s (%s)", keys.expert(args.run, args.actor), args.expert_mode)
     try:
         while not stop.is_set():
             try:
-                query = q.get(timeout=0.2)
+                arrived, query = q.get(timeout=0.2)
             except queue.Empty:
+                continue
+            if time.monotonic() - arrived > args.max_query_age:
+                stale.inc()
+                query.drop()
                 continue
             t0 = time.perf_counter()
             try:

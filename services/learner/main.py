@@ -4,9 +4,15 @@ broadcast the new weights.
 Zenoh's callback only offers chunks to a bounded queue (drops are counted); this thread validates them
 (schema, shapes, finite values, sizes), drops duplicates by (actor, sequence number) and chunks older than
 `--max-lag` weights versions, and forms iterations. After each update the full training state (weights,
-optimizers, beta, version, counters) goes to `<run-dir>/checkpoints/latest.pt` in one atomic write; a
-restarted learner resumes from it and continues the version count. The current weights are also served on
-`iarl/<run>/weights/latest`, so a late-joining actor gets them at once.
+optimizers, beta, version, counters, and the sequence numbers of every chunk trained on) goes to
+`<run-dir>/checkpoints/latest.pt` in one atomic write; a restarted learner resumes from it and continues the
+version count. The current weights are also served on `iarl/<run>/weights/latest`, so a late-joining actor gets
+them at once. With `--signing-key` every weights message is signed (Ed25519 over run, version and hash).
+
+Acknowledgements come after the checkpoint: a chunk's seq is acked on `iarl/<run>/ack/<actor>` only once a
+checkpoint that holds its update is on disk, so an acked chunk survives a learner crash and an unacked one is
+resent by a spooling actor; a duplicate of a checkpointed chunk is acked again at once (the first ack may have
+been lost), a duplicate of one still waiting for its checkpoint is not.
 """
 
 from __future__ import annotations
@@ -15,6 +21,7 @@ import argparse
 import dataclasses
 import json
 import logging
+import os
 import queue
 import threading
 import time
@@ -31,7 +38,10 @@ from services.common import (
 )
 
 log = logging.getLogger("learner")
-ACK_EVERY_S = 0.5
+ACK_EVERY_S = 0.5  # how often re-acks of duplicates go out; first acks go right after their checkpoint
+# 128 MiB: ~400 chunks of the paper's size (0.3 MB), 32 of the largest the codec accepts (4 MiB), so a flood of
+# maximum-size puts during an update costs at most this much beyond the learner's own memory
+DEFAULT_QUEUE_MB = 128.0
 STATUS_EVERY_S = 1.0
 
 
@@ -70,6 +80,20 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     )
     p.add_argument("--max-lag", type=int, help="drop chunks more than this many versions old (default: 2)")
     p.add_argument("--queue", type=int, default=512, help="bounded ingest queue, in chunks (default: 512)")
+    p.add_argument(
+        "--queue-mb",
+        type=float,
+        default=DEFAULT_QUEUE_MB,
+        help="bound of the ingest queue in MiB of payload: the oldest chunks go first past it "
+        f"(default: {DEFAULT_QUEUE_MB:g})",
+    )
+    p.add_argument(
+        "--signing-key",
+        metavar="PATH",
+        default=os.environ.get("IARL_SIGNING_KEY"),
+        help="Ed25519 private key (PEM) to sign every weights message with; followers given its public half "
+        "(--learner-key) load nothing else (iarl up writes <run-dir>/secrets/learner.key; env IARL_SIGNING_KEY)",
+    )
     p.add_argument(
         "--grant-frames",
         type=int,
@@ -119,6 +143,21 @@ def algo_config(args: argparse.Namespace):
     return dataclasses.replace(algo_cfg, dagger_aggregate_frames=period), total, cfg
 
 
+def seqs_to_ranges(seqs: dict[str, set[int]]) -> dict[str, list[list[int]]]:
+    """{actor: [[lo, hi], ...]}: plain values for the checkpoint (weights_only loads them), compact for the
+    consecutive seqs an actor sends."""
+    from iarl.wire import codec
+
+    return {a: [[lo, hi] for lo, hi in codec.seq_ranges(v)] for a, v in sorted(seqs.items()) if v}
+
+
+def ranges_to_seqs(ranges: dict) -> dict[str, set[int]]:
+    out: dict[str, set[int]] = {}
+    for actor, items in ranges.items():
+        out[str(actor)] = {s for lo, hi in items for s in range(int(lo), int(hi) + 1)}
+    return out
+
+
 def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     limit_threads(args.threads)
     import torch
@@ -145,16 +184,19 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     ckpt_path = Path(args.run_dir) / "checkpoints" / "latest.pt"
     versions_path = Path(args.run_dir) / "versions.jsonl"
     version, frames_total = 0, 0
+    # seqs of the chunks whose update is in the checkpoint on disk, per actor: exactly what has been acked
+    consumed: dict[str, set[int]] = {}
     if ckpt_path.is_file():
         try:
             ckpt = load_checkpoint(ckpt_path)
             algo.load_state_dict(ckpt["state"])
-        except (ValueError, RuntimeError, KeyError) as e:
+            consumed = ranges_to_seqs(ckpt["extra"].get("consumed", {}))
+        except (ValueError, RuntimeError, KeyError, TypeError) as e:
             raise ServiceError(f"cannot resume from {ckpt_path}: {e}; move it away to start fresh") from None
         version, frames_total = int(ckpt["extra"]["version"]), int(ckpt["extra"]["frames_total"])
         log.info("resumed from %s: version %d, %d frames trained", ckpt_path, version, frames_total)
 
-    start_metrics(args.metrics_port)
+    start_metrics(args.metrics_port, args.metrics_host)
     g = {
         name: metrics.gauge(f"iarl_learner_{name}", doc)
         for name, doc in (
@@ -207,9 +249,25 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         "iarl_learner_collect_seconds_total", "seconds the learner waited for granted frames to arrive"
     )
 
+    sign = None
+    if args.signing_key:
+        from iarl.wire.signing import KeyFileError, Signer
+
+        try:
+            sign = Signer(args.signing_key).sign
+        except KeyFileError as e:
+            raise ServiceError(str(e)) from None
+    else:
+        log.warning(
+            "weights are broadcast unsigned (no --signing-key): followers cannot tell them from forgeries"
+        )
+
+    def encode(v: int) -> bytes:
+        return codec.encode_weights(v, algo.export_weights(), run=args.run, sign=sign)
+
     session = open_zenoh(args)
     token = declare_alive(session, args.run, "learner", "learner")
-    current = {"bytes": codec.encode_weights(version, algo.export_weights())}
+    current = {"bytes": encode(version)}
     latest_q = serve_bytes(session, keys.weights_latest(args.run), lambda: current["bytes"])
     weights_pub = declare_publisher(session, keys.weights(args.run))
     ledger = GrantLedger(slice_frames=args.grant_frames, lease_s=args.grant_lease)
@@ -228,7 +286,13 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
 
     grant_q = session.declare_queryable(keys.grant(args.run), on_grant_request)
     status_key = keys.status(args.run, "learner")
-    q = BoundedQueue(args.queue, "drop_oldest", on_drop=queue_drops.inc)
+    if args.queue_mb * 1024 * 1024 < codec.MAX_BYTES["traj"]:
+        raise ServiceError(
+            f"--queue-mb must hold at least one chunk of the largest size ({codec.MAX_BYTES['traj'] // 2**20} MiB)"
+        )
+    q = BoundedQueue(
+        args.queue, "drop_oldest", on_drop=queue_drops.inc, max_bytes=int(args.queue_mb * 1024 * 1024)
+    )
     sub = subscribe_to_queue(
         session, keys.traj_all(args.run), q, max_bytes=codec.MAX_BYTES["traj"], on_reject=rejects.reject
     )
@@ -240,7 +304,10 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
 
     hidden = model_cfg.lstm_hidden
     state_rows = 4 if algo_cfg.seq_mode == "chunk" else 0
-    seen: dict[str, set[int]] = {}
+    seen: dict[str, set[int]] = {
+        a: set(v) for a, v in consumed.items()
+    }  # consumed + waiting for a checkpoint
+    trained: dict[str, set[int]] = {}  # trained on, not yet in a checkpoint on disk (a save failed)
     to_ack: dict[str, list[int]] = {}
     pending: list = []
     pending_frames = 0
@@ -258,6 +325,15 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         algo_cfg.epochs,
         total_frames,
     )
+
+    def send_acks() -> None:
+        for actor, seqs in to_ack.items():
+            # MAX_ACK_RANGES bounds one message; a long outage can leave more ranges than that to ack
+            ranges = codec.seq_ranges(seqs)
+            for i in range(0, len(ranges), codec.MAX_ACK_RANGES // 2):
+                part = [s for lo, hi in ranges[i : i + codec.MAX_ACK_RANGES // 2] for s in range(lo, hi + 1)]
+                session.put(keys.ack(args.run, actor), codec.encode_ack(actor, part))
+        to_ack.clear()
 
     def publish_status(state: str) -> None:
         fps = ingested / max(time.monotonic() - ingest_start, 1e-9)
@@ -305,12 +381,13 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
                     if chunk.seq in seqs:
                         duplicates.inc()
                         frames_dropped.labels(reason="duplicate").inc(len(chunk))
-                        # ack again: the first ack can be lost (the actor restarted meanwhile), and a spooling
-                        # actor resends until it hears one
-                        to_ack.setdefault(chunk.actor, []).append(chunk.seq)
+                        if chunk.seq in consumed.get(chunk.actor, ()):
+                            # ack again: the first ack can be lost (the actor restarted meanwhile), and a
+                            # spooling actor resends until it hears one; one still waiting for its checkpoint
+                            # is acked once that is on disk
+                            to_ack.setdefault(chunk.actor, []).append(chunk.seq)
                     else:
                         seqs.add(chunk.seq)
-                        to_ack.setdefault(chunk.actor, []).append(chunk.seq)
                         pending.append(chunk)
                         pending_frames += len(chunk)
                         ingested += len(chunk)
@@ -321,9 +398,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
                         last_chunk_at = time.monotonic()
             now = time.monotonic()
             if now - last_ack >= ACK_EVERY_S and to_ack:
-                for actor, seqs in to_ack.items():
-                    session.put(keys.ack(args.run, actor), codec.encode_ack(actor, seqs))
-                to_ack.clear()
+                send_acks()
                 last_ack = now
             if now - last_status >= STATUS_EVERY_S:
                 g["queue_depth"].set(q.qsize())
@@ -360,12 +435,14 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             stats = algo.update(batch)
             elapsed = time.perf_counter() - t0
             frames_total += pending_frames
+            for c in pending:
+                trained.setdefault(c.actor, set()).add(c.seq)
             pending, pending_frames = [], 0
-            trained = bool(stats.get("trained", True))
-            if trained:
+            if stats.get("trained", True):
                 version += 1
             if stats.get("rejected"):
                 rejected_batches.inc()
+            saved = {a: consumed.get(a, set()) | trained.get(a, set()) for a in {*consumed, *trained}}
             try:
                 save_checkpoint(
                     ckpt_path,
@@ -375,14 +452,22 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
                         "frames_total": frames_total,
                         "algo": args.algo,
                         "run": args.run,
+                        "consumed": seqs_to_ranges(saved),
                     },
                 )
             except CheckpointError as e:
-                # e.g. a full disk: the previous checkpoint is intact; keep training and try again next time
+                # e.g. a full disk: the previous checkpoint is intact; keep training and try again next time.
+                # Nothing of this iteration is acked: a crash now would lose it, so the actors keep it.
                 checkpoint_failures.inc()
                 log.error("%s; retrying at the next iteration", e)
-            if trained:
-                current["bytes"] = codec.encode_weights(version, algo.export_weights())
+            else:
+                for a, seqs in trained.items():
+                    to_ack.setdefault(a, []).extend(seqs)
+                consumed, trained = saved, {}
+                send_acks()  # at once: the actors' spools can let go of what is now on disk
+                last_ack = time.monotonic()
+            if stats.get("trained", True):
+                current["bytes"] = encode(version)
                 weights_pub.put(current["bytes"])
                 # frames trained at each version: what a report's x-axis needs (eval lines carry versions)
                 with versions_path.open("a") as f:
@@ -417,6 +502,8 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             if not done:
                 ledger.open(version, algo_cfg.iteration_frames)
             complete_since, collect_start = None, time.monotonic()
+        if to_ack:
+            send_acks()
         publish_status("done" if done else "stopped")
         if done and current.get("bytes") is not None:
             # A put leaves asynchronously and closing the session can drop it: without this the final

@@ -9,7 +9,9 @@ in use or an unreadable user/password file prints one line and exits 2.
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import logging
+import os
 import signal
 import sys
 import threading
@@ -64,11 +66,32 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     parser.add_argument("--tls-cert", metavar="PATH", help="certificate (PEM) for tls/ listen endpoints")
     parser.add_argument("--tls-key", metavar="PATH", help="private key (PEM) of --tls-cert")
     parser.add_argument(
+        "--tls-ca",
+        metavar="PATH",
+        help="with --mtls: the CA (PEM) whose certificates clients must present",
+    )
+    parser.add_argument(
+        "--mtls",
+        action="store_true",
+        help="require every TLS client to present a certificate signed by --tls-ca (mutual TLS)",
+    )
+    parser.add_argument(
+        "--insecure",
+        action="store_true",
+        help="allow listening on a non-loopback address without --usrpwd-file: anyone who reaches the port may "
+        "then publish weights, answer as an expert and forge chunks",
+    )
+    parser.add_argument(
         "--metrics-port",
         type=int,
         default=0,
         metavar="PORT",
         help="serve Prometheus metrics on this port (0, the default: off)",
+    )
+    parser.add_argument(
+        "--metrics-host",
+        default="0.0.0.0",
+        help="address the metrics endpoint binds (default: 0.0.0.0; iarl up: 127.0.0.1)",
     )
     parser.add_argument(
         "--log-level",
@@ -79,6 +102,19 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     return parser
 
 
+def is_loopback(endpoint: str) -> bool:
+    """Whether a listen endpoint accepts connections from this machine only (127.0.0.0/8, ::1, localhost)."""
+    if endpoint.startswith("unixsock-stream/"):
+        return True
+    host = endpoint.split("/", 1)[1].split("?", 1)[0].split("#", 1)[0].rsplit(":", 1)[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a host name: it may resolve to any interface
+
+
 def _config(args: argparse.Namespace) -> dict:
     """Keyword arguments of wire.open_session from the flags; ValueError with one line when they are wrong."""
     listen = args.listen or [DEFAULT_LISTEN]
@@ -86,6 +122,15 @@ def _config(args: argparse.Namespace) -> dict:
         wire.check_endpoint(ep)
         if ep.rsplit(":", 1)[-1] == "0":
             raise ValueError(f"{ep}: give the router an explicit port, the other services need to know it")
+    exposed = [ep for ep in listen if not is_loopback(ep)]
+    if exposed and not args.usrpwd_file and not args.insecure:
+        raise ValueError(
+            f"refusing to listen on {', '.join(exposed)} without authentication: pass --usrpwd-file (and an "
+            "--acl-file; `iarl up` makes both), or --insecure to accept anyone who reaches the port"
+        )
+    for flag, path in (("--tls-cert", args.tls_cert), ("--tls-key", args.tls_key), ("--tls-ca", args.tls_ca)):
+        if path and not os.access(path, os.R_OK):
+            raise ValueError(f"{flag} {path}: no such readable file")
     kw: dict = {"listen": listen, "connect": list(args.connect)}
     if args.usrpwd_file:
         kw["usrpwd_file"] = args.usrpwd_file
@@ -106,9 +151,18 @@ def _config(args: argparse.Namespace) -> dict:
     if bool(args.tls_cert) != bool(args.tls_key):
         raise ValueError("give --tls-cert and --tls-key together")
     if args.tls_cert:
-        kw["tls"] = {"listen_certificate": args.tls_cert, "listen_private_key": args.tls_key}
+        kw["tls"] = {
+            "listen_certificate": os.path.abspath(args.tls_cert),
+            "listen_private_key": os.path.abspath(args.tls_key),
+        }
+        if args.mtls:
+            if not args.tls_ca:
+                raise ValueError("--mtls needs --tls-ca: the CA that signed the clients' certificates")
+            kw["tls"] |= {"root_ca_certificate": os.path.abspath(args.tls_ca), "enable_mtls": True}
     elif any(ep.startswith(("tls/", "quic/")) for ep in listen):
         raise ValueError("a tls/ or quic/ listen endpoint needs --tls-cert and --tls-key")
+    elif args.mtls:
+        raise ValueError("--mtls needs a tls/ listen endpoint with --tls-cert and --tls-key")
     return kw
 
 
@@ -125,7 +179,7 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     try:
         try:
-            metrics.start_metrics_server(args.metrics_port)
+            metrics.start_metrics_server(args.metrics_port, addr=args.metrics_host)
         except (ValueError, metrics.MetricsPortInUse) as e:
             print(e, file=sys.stderr, flush=True)
             return EXIT_USAGE
@@ -136,7 +190,15 @@ def run(args: argparse.Namespace) -> int:
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: stop.set())
-        print(f"iarl router listening on {', '.join(kw['listen'])} (zenoh id {session.zid()})", flush=True)
+        security = "usrpwd authentication" if args.usrpwd_file else "INSECURE: no authentication"
+        if args.usrpwd_file and "access_control" not in kw:
+            security += ", no access control"
+        if "tls" in kw:
+            security += ", mTLS" if args.mtls else ", TLS"
+        print(
+            f"iarl router listening on {', '.join(kw['listen'])} ({security}; zenoh id {session.zid()})",
+            flush=True,
+        )
         while not stop.wait(1.0):
             counts = {"client": 0, "peer": 0, "router": 0}
             for t in session.info.transports():
