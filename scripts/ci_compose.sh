@@ -124,6 +124,19 @@ for files in "docker-compose.yml" "docker-compose.yml docker-compose.gpu.yml" \
   say "docker compose config -q: $files: ok"
 done
 
+# dclint (npm) where npm is installed: no error-level finding; its style warnings (key order, alphabetical services,
+# port quoting) are kept, see deploy/README.md
+if command -v npm >/dev/null 2>&1; then
+  DCLINT="$ROOT/.cache/dclint/node_modules/.bin/dclint"
+  [ -x "$DCLINT" ] || npm install --silent --no-audit --no-fund --prefix "$ROOT/.cache/dclint" dclint@3.1.0 >/dev/null 2>&1
+  if [ -x "$DCLINT" ]; then
+    "$DCLINT" deploy/docker-compose*.yml >"$WORK/dclint.log" 2>&1 || { cat "$WORK/dclint.log"; fail "dclint found errors"; }
+    say "dclint: $(grep -E 'problems' "$WORK/dclint.log" || echo 'no problems')"
+  else
+    say "dclint could not be installed from npm; docker compose config -q is the compose lint"
+  fi
+fi
+
 # --- the engine -------------------------------------------------------------------------------------------------
 stamp "start dockerd ($(dockerd --version))"
 mkdir -p "$DATA_ROOT" "$WORK/exec"
@@ -210,6 +223,14 @@ wait_until() { # wait_until WHAT COMMAND...: poll every 3 s until COMMAND succee
   local what="$1"
   shift
   until "$@"; do
+    local c broken=""
+    for c in $(compose ps -aq); do # a container that exited with an error, or keeps restarting, fails at once
+      broken+="$($DOCKER inspect --format '{{if or (gt .RestartCount 1) (and (eq .State.Status "exited") (ne .State.ExitCode 0))}}{{.Name}} (exit {{.State.ExitCode}}, {{.RestartCount}} restarts) {{end}}' "$c")"
+    done
+    if [ -n "$broken" ]; then
+      dump
+      fail "while waiting for $what: $broken"
+    fi
     if [ $SECONDS -ge $deadline ]; then
       dump
       fail "timed out waiting for $what"
