@@ -459,3 +459,33 @@ def _raw_ws_take_over(base: str, state, close: bool) -> dict:
     if not close:  # stale STALE_S after the hold message, which went out 0.1 s before "sent"
         assert 1000 * STALE_S - 150 <= result["end_ms"] <= 1000 * STALE_S + 150, result
     return result
+
+
+@pytest.mark.slow
+def test_a_watch_only_console_behind_a_token(cluster) -> None:
+    """A second console on the same actor: `--watch` serves no expert key (so it can watch an actor whose expert
+    runs elsewhere), and with a token nothing is served without it."""
+    from services.console.main import is_loopback, parse_listen
+
+    assert is_loopback("127.0.0.1") and is_loopback("::1") and not is_loopback("0.0.0.0")
+    assert parse_listen("[::1]:8080") == ("::1", 8080)
+    port, token = free_port(), "t" * 8 + "0123456789abcdef"
+    argv = ["console", "--actor", "actor0", "--watch", "--listen", f"127.0.0.1:{port}", "--token", token]
+    argv += ["--run", cluster["run"], "--connect", cluster["procs"]["router"].argv[-1]]
+    proc = Proc("console-watch", argv, cluster["root"])
+    try:
+        wait_port(port, 90, proc)
+        base = f"http://127.0.0.1:{port}"
+        assert _get(base + "/")[0] == 401 and _get(base + "/api/state")[0] == 401
+        assert _get(base + "/api/state?token=" + "x" * len(token))[0] == 401
+        req = urllib.request.Request(base + "/?token=" + token)
+        with urllib.request.urlopen(req, timeout=5) as r:
+            assert r.status == 200 and "iarl pilot console" in r.read().decode()
+            cookie = r.headers["Set-Cookie"].split(";")[0]
+            assert "HttpOnly" in r.headers["Set-Cookie"] and "SameSite=Strict" in r.headers["Set-Cookie"]
+            assert "script-src 'self'" in r.headers["Content-Security-Policy"]
+        state = lambda: json.loads(_get(base + "/api/state", {"Cookie": cookie})[1])  # noqa: E731
+        wait_for(lambda: state()["frames"] > 3, 30, "telemetry at the watching console", [proc])
+        assert state()["watch"] is True and state()["takeovers"] == []
+    finally:
+        proc.stop()
