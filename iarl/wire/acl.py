@@ -10,9 +10,9 @@ included in any of the exact keys allowed below. (A deny-list cannot do this: `*
 Identities and what each may do (R = iarl/<run>):
 
     learner      put weights, status/learner, ack/*; serve weights/latest and grant; receive traj/*
-    actor X      put traj/X; its liveliness token; ask expert/X, weights/latest, grant; receive weights,
+    actor X      put traj/X and telemetry/X; its liveliness token; ask expert/X, weights/latest, grant; receive weights,
                  ack/X, status/learner, depth/X; watch the learner's liveliness
-    expert of X  serve expert/X (and nothing else: it is only asked by actor X, the only one allowed to ask)
+    expert of X  serve expert/X (only actor X may ask it); receive telemetry/X and eval (the pilot console)
     evaluator    put eval; ask weights/latest; receive weights and status/learner
     watcher      receive status/learner and eval (iarl up's status line); watch liveliness
     depth of X   put depth/X (the MAVSDK actor's depth camera bridge)
@@ -79,7 +79,8 @@ _PERMS: dict[str, list[tuple[tuple[str, ...], str, tuple[str, ...]]]] = {
         (("liveliness_token",), _IN, ("alive/learner/learner",)),
     ],
     "actor": [
-        (("put",), _IN, ("traj/{a}",)),
+        (("put",), _IN, ("traj/{a}", "telemetry/{a}")),
+        (("declare_subscriber",), _OUT, ("telemetry/{a}",)),
         # the learner's subscriber is declared on traj/*: the declaration's key must be included in the rule's
         (("declare_subscriber",), _OUT, ("traj/*",)),
         (("declare_subscriber",), _IN, ("weights", "ack/{a}", "status/learner", "depth/{a}")),
@@ -93,6 +94,9 @@ _PERMS: dict[str, list[tuple[tuple[str, ...], str, tuple[str, ...]]]] = {
     ],
     "expert": [
         (("declare_queryable", "reply"), _IN, ("expert/{a}",)),
+        # the pilot console (iarl console) is an actor's expert too: it watches that drone and the results
+        (("declare_subscriber",), _IN, ("telemetry/{a}", "eval")),
+        (("put",), _OUT, ("telemetry/{a}", "eval")),
         (("query",), _OUT, ("expert/{a}",)),
         (("liveliness_token",), _IN, ("alive/expert/{a}",)),
     ],

@@ -266,7 +266,10 @@ def explain(
         if auth:
             hints.append("or it rejected this user/password")
         if any(ep.startswith(("tls/", "quic/")) for ep in connect):
-            hints.append("or its TLS certificate is not signed by root_ca_certificate")
+            hints.append(
+                "or its TLS certificate is not signed by the CA given (--tls-ca), or it refused this "
+                "client's certificate"
+            )
         hint = f" ({'; '.join(hints)})" if hints else ""
         return SessionError(
             "unreachable",

@@ -1,0 +1,704 @@
+"""Security of the cluster (issue 11), tried as an attacker would, with real processes over real Zenoh on
+127.0.0.1 only: every wait bounded, every process stopped by its PID.
+
+- logins: an anonymous client (or a wrong password) cannot connect to a router started as `iarl up` starts it;
+- per-role access: a valid actor login cannot deliver weights (exact key, `**`, `iarl/**`, `iarl/<run>/*`),
+  answer another actor's expert, or publish on another actor's traj or ack;
+- signed weights: unsigned, wrongly signed and far-ahead versions are refused and counted by the actor and the
+  evaluator, and the next real version still loads (no pinning); every service over TLS with mutual
+  certificates from a CA made here, and a client of another CA refused;
+- a live learner fed 3e38-reward / -1e4-logp / unknown-field chunks mixed with good ones keeps training with
+  finite weights, and its memory stays bounded under a flood of 4 MiB puts during an update;
+- an expert flooded with queries by another identity keeps answering its actor within the deadline;
+- exactly once across a learner SIGKILL: acked seqs = seqs in the checkpoint on disk.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import os
+import stat
+import threading
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+from cluster_util import Proc, free_port, sample_value, try_scrape, wait_for, wait_port
+
+from iarl.bench.transport import make_chunk
+from iarl.wire import codec, keys
+from iarl.wire import session as wire
+from iarl.wire.signing import Signer, generate_keypair
+from services.secrets import ensure_cluster_secrets
+from services.up import Status, build_parser, router_command, service_commands
+
+pytestmark = pytest.mark.slow
+
+RUN = "sec"
+
+
+@contextmanager
+def processes():
+    """A list to append Procs to; every one is stopped by PID on the way out."""
+    procs: list[Proc] = []
+    try:
+        yield procs
+    finally:
+        for p in reversed(procs):
+            p.stop(timeout=10)
+
+
+@contextmanager
+def sessions():
+    opened: list = []
+    try:
+        yield opened
+    finally:
+        for s in opened:
+            s.close()
+
+
+def secure_router(tmp: Path, procs: list[Proc], actors: list[str], extra: list[str] | None = None):
+    """A router started exactly as `iarl up` starts it (usrpwd + default-deny ACL), plus `extra` flags."""
+    secrets = ensure_cluster_secrets(tmp / "secrets", RUN, actors)
+    port = free_port()
+    proto = "tls" if extra and "--tls-cert" in extra else "tcp"
+    endpoint = f"{proto}/127.0.0.1:{port}"
+    argv = router_command(argparse.Namespace(metrics_port=0), endpoint, secrets) + (extra or [])
+    procs.append(Proc("router", argv, tmp))
+    wait_port(port, 20, procs[-1])
+    return secrets, endpoint
+
+
+def login(endpoint: str, secrets, user: str, **kw):
+    return wire.open_session(
+        "client", [endpoint], connect_timeout_s=3.0, user=user, password=secrets.password(user), **kw
+    )
+
+
+def metric(port: int, name: str, **labels: str) -> float:
+    return sample_value(try_scrape(port) or {}, name, **labels) or 0.0
+
+
+def chunk(actor: str, seq: int, version: int = 0, seed: int = 0):
+    return dataclasses.replace(make_chunk(seed=seed), actor=actor, seq=seq, episode=seq, version=version)
+
+
+def mutated_chunk(actor: str, seq: int, name: str, value: float) -> bytes:
+    """A chunk message with one value changed after encoding, as an attacker bypassing the codec would."""
+    msg = msgpack.unpackb(codec.encode_chunk(chunk(actor, seq)), raw=False)
+    obj = msg[name]
+    a = np.frombuffer(obj["data"], obj["dtype"]).reshape(obj["shape"]).copy()
+    a.flat[0] = value
+    msg[name] = codec.encode_array(a)
+    return msgpack.packb(msg, use_bin_type=True)
+
+
+def rss_bytes(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) * 1024
+    return 0
+
+
+# --- credentials --------------------------------------------------------------------------------------------
+
+
+def test_iarl_up_makes_private_per_role_credentials_and_resume_reuses_them(tmp_path) -> None:
+    args = build_parser().parse_args(["--preset", "smoke", "--actors", "2"])
+    s1 = ensure_cluster_secrets(tmp_path / "secrets", "r", ["actor0", "actor1"])
+    assert stat.S_IMODE(s1.dir.stat().st_mode) == 0o700
+    users = {i.user for i in s1.identities}
+    assert users == {"learner", "actor0", "actor1", "expert0", "expert1", "evaluator", "watcher"}
+    for path in [s1.usrpwd, s1.signing_key, s1.acl, *(s1.password_file(u) for u in users)]:
+        assert stat.S_IMODE(path.stat().st_mode) == 0o600, path
+    passwords = {u: s1.password(u) for u in users}
+    assert len(set(passwords.values())) == len(users)  # one secret per identity
+    key = s1.signing_key.read_bytes()
+    s2 = ensure_cluster_secrets(tmp_path / "secrets", "r", ["actor0", "actor1"])  # resume
+    assert {u: s2.password(u) for u in users} == passwords and s2.signing_key.read_bytes() == key
+
+    cmds = {n: argv for n, argv, _ in service_commands(args, "r", tmp_path, "tcp/127.0.0.1:7447", s1)}
+    for name, user in (
+        ("learner", "learner"),
+        ("actor0", "actor0"),
+        ("expert1", "expert1"),
+        ("evaluator", "evaluator"),
+    ):
+        argv = cmds[name]
+        assert argv[argv.index("--user") + 1] == user and "--password-file" in argv
+        assert passwords[user] not in " ".join(argv)  # never on a command line (ps shows it)
+    assert "--signing-key" in cmds["learner"]
+    assert all("--learner-key" in cmds[n] for n in ("actor0", "actor1", "evaluator"))
+    router = router_command(args, "tcp/127.0.0.1:7447", s1)
+    assert "--usrpwd-file" in router and "--acl-file" in router
+    # an insecure cluster says so in its status line
+    assert "INSECURE" in Status(100, quiet=True, insecure=True).line()
+    assert "INSECURE" not in Status(100, quiet=True).line()
+
+
+def test_router_refuses_an_exposed_address_without_credentials(tmp_path) -> None:
+    # refused before anything is bound: nothing listens off loopback
+    p = Proc("router", ["router", "--listen", f"tcp/0.0.0.0:{free_port()}"], tmp_path)
+    try:
+        assert p.proc.wait(timeout=60) == 2
+    finally:
+        p.stop()
+    lines = p.text().strip().splitlines()
+    assert len(lines) == 1 and "without authentication" in lines[0] and "--insecure" in lines[0], lines
+
+
+# --- logins and per-role access ---------------------------------------------------------------------------------
+
+
+def test_anonymous_cannot_connect_and_an_actor_login_reaches_only_its_own_keys(tmp_path) -> None:
+    with processes() as procs, sessions() as opened:
+        secrets, ep = secure_router(tmp_path, procs, ["actor0", "actor1"])
+        with pytest.raises(wire.SessionError):
+            wire.open_session("client", [ep], connect_timeout_s=2.0)  # anonymous
+        with pytest.raises(wire.SessionError):
+            wire.open_session("client", [ep], connect_timeout_s=2.0, user="actor1", password="guess")
+        learner, victim, attacker, expert0 = (
+            login(ep, secrets, u) for u in ("learner", "actor0", "actor1", "expert0")
+        )
+        opened += [learner, victim, attacker, expert0]
+        got: dict[str, list] = {"weights": [], "traj": [], "ack": []}
+        victim.declare_subscriber(keys.weights(RUN), lambda s: got["weights"].append(s.payload.to_bytes()))
+        victim.declare_subscriber(keys.ack(RUN, "actor0"), lambda s: got["ack"].append(s.payload.to_bytes()))
+        learner.declare_subscriber(
+            keys.traj_all(RUN), lambda s: got["traj"].append((str(s.key_expr), s.payload.to_bytes()))
+        )
+        learner.declare_queryable(
+            keys.weights_latest(RUN), lambda q: (q.reply(q.key_expr, b"learner"), q.drop())
+        )
+        expert0.declare_queryable(
+            keys.expert(RUN, "actor0"), lambda q: (q.reply(q.key_expr, b"expert0"), q.drop())
+        )
+        # the attacker's own answers, on the keys it would like to answer
+        for key in ("**", keys.weights_latest(RUN), keys.expert(RUN, "actor0"), f"iarl/{RUN}/expert/*"):
+            attacker.declare_queryable(key, lambda q: (q.reply(q.key_expr, b"forged"), q.drop()))
+
+        # positive controls: what the roles may do arrives
+        wait_for(
+            lambda: (wire.put(learner, keys.weights(RUN), b"real"), got["weights"])[1],
+            10,
+            "the learner's weights",
+        )
+        wait_for(
+            lambda: (wire.put(victim, keys.traj(RUN, "actor0"), b"mine"), got["traj"])[1],
+            10,
+            "actor0's own chunk",
+        )
+
+        forged_keys = [
+            keys.weights(RUN),
+            "**",
+            "iarl/**",
+            f"iarl/{RUN}/*",
+            f"iarl/{RUN}/weights/**",
+            "iarl/*/weights",
+        ]
+        for key in forged_keys:
+            wire.put(attacker, key, b"forged weights")
+        wire.put(attacker, keys.traj(RUN, "actor0"), b"forged traj")
+        wire.put(attacker, f"iarl/{RUN}/traj/*", b"forged traj")
+        wire.put(attacker, keys.ack(RUN, "actor0"), b"forged ack")
+        wire.put(
+            learner, keys.weights(RUN), b"real again"
+        )  # sent after the forgeries: once here, they had their chance
+        wait_for(lambda: b"real again" in got["weights"], 10, "the learner's second put")
+        time.sleep(0.5)
+        assert set(got["weights"]) == {b"real", b"real again"}, got["weights"]
+        assert all(payload == b"mine" for _, payload in got["traj"]), got["traj"]
+        assert got["ack"] == []
+
+        # late joiners' weights/latest and the expert are answered by their rightful owners only
+        answers = set()
+        for _ in range(10):
+            for reply in victim.get(keys.weights_latest(RUN), timeout=1.0):
+                answers.add(reply.ok.payload.to_bytes() if reply.ok is not None else b"error")
+            for reply in victim.get(keys.expert(RUN, "actor0"), timeout=1.0):
+                answers.add(reply.ok.payload.to_bytes() if reply.ok is not None else b"error")
+        assert answers == {b"learner", b"expert0"}, answers
+        # and the attacker cannot even ask actor0's expert
+        assert wire.query(attacker, keys.expert(RUN, "actor0"), timeout_s=1.0) in (None, b"forged")
+        assert wire.query(attacker, f"iarl/{RUN}/expert/*", timeout_s=1.0) in (None, b"forged")
+
+
+# --- TLS, mTLS and signed weights -------------------------------------------------------------------------------
+
+
+def make_ca(d: Path, name: str):
+    """A private CA (EC P-256), as the openssl commands of deploy/README.md make one."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    key = ec.generate_private_key(ec.SECP256R1())
+    subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)])
+    now = datetime.datetime.now(datetime.timezone.utc)
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(subject)
+        .issuer_name(subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))
+        .not_valid_after(now + datetime.timedelta(days=1))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+        .add_extension(
+            x509.KeyUsage(True, False, False, False, False, True, True, False, False), critical=True
+        )
+        .sign(key, hashes.SHA256())
+    )
+    path = d / f"{name}.pem"
+    path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    return path, cert, key
+
+
+def issue(d: Path, ca, cn: str) -> tuple[Path, Path]:
+    """A certificate for 127.0.0.1 / localhost signed by `ca` (server and client use)."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    _, ca_cert, ca_key = ca
+    key = ec.generate_private_key(ec.SECP256R1())
+    now = datetime.datetime.now(datetime.timezone.utc)
+    import ipaddress
+
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)]))
+        .issuer_name(ca_cert.subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))
+        .not_valid_after(now + datetime.timedelta(days=1))
+        .add_extension(
+            x509.SubjectAlternativeName(
+                [x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]
+            ),
+            critical=False,
+        )
+        .add_extension(
+            x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
+            critical=False,
+        )
+        .sign(ca_key, hashes.SHA256())
+    )
+    cert_path, key_path = d / f"{cn}.crt", d / f"{cn}.key"
+    cert_path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    key_path.write_bytes(
+        key.private_bytes(
+            serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+        )
+    )
+    os.chmod(key_path, 0o600)
+    return cert_path, key_path
+
+
+def test_every_service_over_mtls_and_only_learner_signed_weights_in_reach_load(tmp_path) -> None:
+    pki = tmp_path / "pki"
+    pki.mkdir()
+    ca = make_ca(pki, "iarl-ca")
+    other = make_ca(pki, "other-ca")
+    router_cert, router_key = issue(pki, ca, "router")
+    client_cert, client_key = issue(pki, ca, "client")
+    rogue_cert, rogue_key = issue(pki, other, "rogue")
+    tls_flags = ["--tls-ca", str(ca[0]), "--tls-cert", str(client_cert), "--tls-key", str(client_key)]
+    tls = {
+        "root_ca_certificate": str(ca[0]),
+        "connect_certificate": str(client_cert),
+        "connect_private_key": str(client_key),
+        "enable_mtls": True,
+    }
+    ports = {n: free_port() for n in ("learner", "actor0", "evaluator", "expert0")}
+    with processes() as procs, sessions() as opened:
+        secrets, ep = secure_router(
+            tmp_path,
+            procs,
+            ["actor0"],
+            ["--tls-cert", str(router_cert), "--tls-key", str(router_key), "--tls-ca", str(ca[0]), "--mtls"],
+        )
+        common = ["--run", RUN, "--connect", ep, *tls_flags]
+        key = ["--learner-key", str(secrets.learner_pub)]
+        procs.append(
+            Proc(
+                "learner",
+                ["learner", "--algo", "ppo", "--preset", "smoke", "--iteration-frames", "100", "--epochs", "1",
+                 "--total-frames", "100000", "--threads", "1", "--run-dir", str(tmp_path / "run"),
+                 "--signing-key", str(secrets.signing_key), "--metrics-port", str(ports["learner"]),
+                 *common, *secrets.login("learner")],
+                tmp_path,
+            )
+        )  # fmt: skip
+        procs.append(
+            Proc(
+                "actor0",
+                ["actor", "--actor", "actor0", "--algo", "ppo", "--metrics-port", str(ports["actor0"]),
+                 *common, *secrets.login("actor0"), *key],
+                tmp_path,
+            )
+        )  # fmt: skip
+        procs.append(
+            Proc(
+                "expert0",
+                ["expert", "serve", "--actor", "actor0", "--metrics-port", str(ports["expert0"]),
+                 *common, *secrets.login("expert0")],
+                tmp_path,
+            )
+        )  # fmt: skip
+        procs.append(
+            Proc(
+                "evaluator",
+                ["evaluator", "--scenes", "1", "--every", "1000", "--out", str(tmp_path / "eval.jsonl"),
+                 "--metrics-port", str(ports["evaluator"]), *common, *secrets.login("evaluator"), *key],
+                tmp_path,
+            )
+        )  # fmt: skip
+        watcher = login(ep, secrets, "watcher", tls=tls)
+        opened.append(watcher)
+
+        def alive() -> bool:
+            return all(wire.alive_names(watcher, RUN, r) for r in ("learner", "actor", "expert", "evaluator"))
+
+        wait_for(alive, 120, "every service's liveliness over mTLS", procs)
+        wait_for(
+            lambda: metric(ports["actor0"], "iarl_actor_frames_total", actor="actor0") > 0,
+            120,
+            "actor0 flying",
+            procs,
+        )
+
+        # a client whose CA is another one cannot verify the router; one with a certificate of another CA is
+        # refused by the router (mTLS), even with a valid login
+        with pytest.raises(wire.SessionError, match="TLS"):
+            login(ep, secrets, "watcher", tls={"root_ca_certificate": str(other[0])})
+        with pytest.raises(wire.SessionError):
+            login(
+                ep,
+                secrets,
+                "watcher",
+                tls=tls | {"connect_certificate": str(rogue_cert), "connect_private_key": str(rogue_key)},
+            )
+        bad = Proc(
+            "bad-ca-actor",
+            ["actor", "--actor", "actor0", "--algo", "ppo", "--run", RUN, "--connect", ep, "--connect-timeout", "2",
+             "--tls-ca", str(other[0]), *secrets.login("actor0")],
+            tmp_path,
+        )  # fmt: skip
+        procs.append(bad)
+        assert bad.proc.wait(timeout=120) == 2
+        errors = [ln for ln in bad.text().splitlines() if "error" in ln.lower()]
+        assert len(errors) == 1 and "TLS" in errors[0], bad.text()[-2000:]
+
+        # A stolen learner login, without the signing key: correctly encoded weights, unsigned, signed by
+        # another key, and signed by the real key with a version far ahead
+        thief = login(ep, secrets, "learner", tls=tls)
+        opened.append(thief)
+        runner_shapes = {}
+        from iarl.config import ModelConfig
+        from iarl.policy.model import PolicyRunner
+
+        tensors = PolicyRunner(ModelConfig(), "chunk").export_weights()
+        runner_shapes = {k: np.full(v.shape, 0.5, np.float32) for k, v in tensors.items()}
+        generate_keypair(tmp_path / "other.key", tmp_path / "other.pub")
+        real = Signer(secrets.signing_key).sign
+        forged = {
+            "unsigned": codec.encode_weights(50, runner_shapes),
+            "bad_signature": codec.encode_weights(
+                50, runner_shapes, run=RUN, sign=Signer(tmp_path / "other.key").sign
+            ),
+            "wrong_run": codec.encode_weights(50, runner_shapes, run="another", sign=real),
+            "version_jump": codec.encode_weights(2**62, runner_shapes, run=RUN, sign=real),
+        }
+
+        def counted(port: int, reason: str) -> float:
+            return metric(port, "iarl_rejected_total", kind="weights", reason=reason)
+
+        def all_counted() -> bool:
+            for payload in forged.values():
+                wire.put(thief, keys.weights(RUN), payload)
+            return all(counted(p, r) >= 1 for p in (ports["actor0"], ports["evaluator"]) for r in forged)
+
+        wait_for(all_counted, 60, "every forgery rejected and counted by the actor and the evaluator", procs)
+        assert metric(ports["actor0"], "iarl_actor_weights_version", actor="actor0") < 50
+        # not pinned: the learner's next real version still loads
+        wait_for(
+            lambda: metric(ports["actor0"], "iarl_actor_weights_version", actor="actor0") >= 1,
+            180,
+            "actor0 loading the learner's version 1 after the forgeries",
+            procs,
+        )
+        assert metric(ports["actor0"], "iarl_actor_weights_version", actor="actor0") < 1000
+        for p in procs[:-1]:
+            assert p.alive(), p.text()[-2000:]
+
+
+# --- a live learner fed poison and floods -----------------------------------------------------------------------
+
+
+def test_poisoned_chunks_and_a_flood_of_4mib_puts_do_not_break_a_live_learner(tmp_path) -> None:
+    mport = free_port()
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    with processes() as procs, sessions() as opened:
+        procs.append(Proc("router", ["router", "--listen", ep], tmp_path))
+        wait_port(port, 20, procs[-1])
+        # 30 epochs on 100 frames: an update of a few seconds, long enough to flood during it
+        learner = Proc(
+            "learner",
+            ["learner", "--algo", "iarl", "--preset", "smoke", "--iteration-frames", "100", "--epochs", "30",
+             "--total-frames", "100000", "--threads", "1", "--max-lag", "100", "--run-dir", str(tmp_path / "run"),
+             "--metrics-port", str(mport), "--run", RUN, "--connect", ep],
+            tmp_path,
+        )  # fmt: skip
+        procs.append(learner)
+        s = wire.open_session("client", [ep], connect_timeout_s=3.0)
+        opened.append(s)
+        states: list[str] = []
+        s.declare_subscriber(
+            keys.status(RUN, "learner"), lambda m: states.append(json.loads(m.payload.to_bytes())["state"])
+        )
+        wait_for(lambda: states, 120, "the learner's status", procs)
+        pub = wire.declare_publisher(s, keys.traj(RUN, "a0"))
+        level = [1] * 15
+        for _ in range(4):
+            level = [level] * 15
+        unknown = msgpack.unpackb(codec.encode_chunk(chunk("a0", 10**6)), raw=False) | {"junk": [level] * 4}
+        poison = {
+            "out_of_range": [
+                mutated_chunk("a0", 10**6 + 1, "reward", 3e38),
+                mutated_chunk("a0", 10**6 + 2, "logp", -1e4),
+            ],
+            "unknown_field": [msgpack.packb(unknown, use_bin_type=True)],
+        }
+        seq = 0
+
+        def version() -> int:
+            return int(metric(mport, "iarl_learner_version"))
+
+        for target in (1, 2):
+            for payloads in poison.values():
+                for p in payloads:
+                    pub.put(p)
+            for _ in range(4):  # 4 good chunks of 25 frames: one iteration
+                pub.put(codec.encode_chunk(chunk("a0", seq, version=version(), seed=seq)))
+                seq += 1
+            wait_for(lambda t=target: version() >= t, 120, f"version {target} despite the poison", procs)
+        for reason, payloads in poison.items():
+            assert metric(mport, "iarl_rejected_total", kind="traj", reason=reason) >= 2 * len(payloads), (
+                reason
+            )
+        w = codec.decode_weights(wire.query(s, keys.weights_latest(RUN), timeout_s=5.0))  # finite=True inside
+        assert w.version >= 2 and all(np.isfinite(t).all() for t in w.tensors.values())
+
+        # 400 puts of 4 MiB (1.6 GB) during an update: the ingest queue keeps at most --queue-mb (128 MiB)
+        base = rss_bytes(learner.pid)
+        states.clear()
+        for _ in range(4):
+            pub.put(codec.encode_chunk(chunk("a0", seq, version=version(), seed=seq)))
+            seq += 1
+        wait_for(lambda: "updating" in states, 60, "the next update", procs)
+        junk = msgpack.packb(b"\0" * (codec.MAX_BYTES["traj"] - 64), use_bin_type=True)
+        assert len(junk) <= codec.MAX_BYTES["traj"]
+        peak = [base]
+        done = threading.Event()
+
+        def sample() -> None:
+            while not done.is_set():
+                peak[0] = max(peak[0], rss_bytes(learner.pid))
+                time.sleep(0.02)
+
+        sampler = threading.Thread(target=sample, daemon=True)
+        sampler.start()
+        t0 = time.monotonic()
+        for _ in range(400):
+            pub.put(junk)
+        wait_for(
+            lambda: metric(mport, "iarl_learner_queue_depth") == 0 and "collecting" in states[-1:],
+            120,
+            "the flood drained",
+            procs,
+        )
+        done.set()
+        sampler.join(timeout=5)
+        growth = peak[0] - base
+        print(f"learner RSS {base / 2**20:.0f} MiB, peak {peak[0] / 2**20:.0f} MiB (+{growth / 2**20:.0f} MiB) "
+              f"under 400 x 4 MiB puts in {time.monotonic() - t0:.1f}s; queue drops "
+              f"{metric(mport, 'iarl_learner_queue_dropped_total'):.0f}")  # fmt: skip
+        assert growth < 256 * 2**20, growth  # the 128 MiB queue plus zenoh's and the allocator's slack
+        assert metric(mport, "iarl_learner_queue_dropped_total") > 0  # the byte bound did the work
+        assert learner.alive()
+        wait_for(lambda: version() >= 3, 120, "training after the flood", procs)
+
+
+# --- the expert under a query flood -----------------------------------------------------------------------------
+
+
+def test_expert_answers_its_actor_within_the_deadline_during_a_flood_from_another_identity(tmp_path) -> None:
+    mport = free_port()
+    with processes() as procs, sessions() as opened:
+        secrets, ep = secure_router(tmp_path, procs, ["actor0", "actor1"])
+        procs.append(
+            Proc(
+                "expert0",
+                ["expert", "serve", "--actor", "actor0", "--metrics-port", str(mport), "--run", RUN,
+                 "--connect", ep, *secrets.login("expert0")],
+                tmp_path,
+            )
+        )  # fmt: skip
+        actor = login(ep, secrets, "actor0")
+        opened.append(actor)
+        flooders = [login(ep, secrets, u) for u in ("actor1", "evaluator", "watcher")]
+        opened += flooders
+
+        def ask(session, qid: int, who: str = "actor0") -> bytes | None:
+            req = codec.ExpertQuery(who, qid, 0, qid, np.array([1.0, 0.0, 1.5]), np.zeros(3), np.zeros(3))
+            return wire.query(
+                session, keys.expert(RUN, "actor0"), timeout_s=1.0, payload=codec.encode_expert_query(req)
+            )
+
+        warmup = [0]
+
+        def first() -> bytes | None:
+            warmup[0] += 1
+            return ask(actor, 0)
+
+        wait_for(first, 120, "the expert's first answer", procs)
+        stop = threading.Event()
+        sent = [0]
+
+        def flood(session) -> None:
+            i = 0
+            while not stop.is_set():
+                i += 1
+                req = codec.encode_expert_query(
+                    codec.ExpertQuery("actor0", 10**9 + i, 0, i, np.zeros(3), np.zeros(3), np.zeros(3))
+                )
+                for key in (keys.expert(RUN, "actor0"), f"iarl/{RUN}/expert/*", "**"):
+                    session.get(key, lambda _r: None, payload=req, timeout=0.5)
+                    sent[0] += 1
+                time.sleep(0.001)  # ~1,000 rounds a second a thread: a flood, without starving this process
+
+        threads = [threading.Thread(target=flood, args=(f,), daemon=True) for f in flooders for _ in range(2)]
+        for t in threads:
+            t.start()
+        latencies, unanswered = [], 0
+        try:
+            end = time.monotonic() + 8.0
+            qid = 1
+            while time.monotonic() < end:
+                t0 = time.perf_counter()
+                data = ask(actor, qid)
+                if data is None:
+                    unanswered += 1
+                else:
+                    assert codec.decode_expert_reply(data, query_id=qid).query_id == qid
+                    latencies.append(time.perf_counter() - t0)
+                qid += 1
+        finally:
+            stop.set()
+            for t in threads:
+                t.join(timeout=5)
+        lat = np.array(latencies)
+        print(f"expert under a flood of {sent[0]} queries from 3 other identities: {len(lat)} answers, "
+              f"{unanswered} unanswered, p50 {np.median(lat) * 1e3:.1f} ms, p99 {np.quantile(lat, 0.99) * 1e3:.1f} ms, "
+              f"max {lat.max() * 1e3:.1f} ms")  # fmt: skip
+        assert sent[0] > 1000 and unanswered == 0 and lat.max() < 1.0
+        # none of the flood reached the expert: it answered exactly the actor's queries
+        answered = metric(mport, "iarl_expert_queries_total", actor="actor0")
+        assert len(lat) <= answered <= len(lat) + warmup[0], (answered, len(lat), warmup[0])
+
+
+# --- exactly once across a learner crash ------------------------------------------------------------------------
+
+
+def test_acked_seqs_are_exactly_the_checkpointed_ones_across_a_learner_sigkill(tmp_path) -> None:
+    from iarl.algos import load_checkpoint
+    from services.learner.main import ranges_to_seqs
+
+    mport = free_port()
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    run_dir = tmp_path / "run"
+    learner_argv = [
+        "learner", "--algo", "ppo", "--preset", "smoke", "--iteration-frames", "200", "--epochs", "1",
+        "--total-frames", "100000", "--threads", "1", "--max-lag", "100", "--run-dir", str(run_dir),
+        "--metrics-port", str(mport), "--run", RUN, "--connect", ep,
+    ]  # fmt: skip
+    ckpt = run_dir / "checkpoints" / "latest.pt"
+
+    def consumed() -> set[int]:
+        return ranges_to_seqs(load_checkpoint(ckpt)["extra"].get("consumed", {})).get("a0", set())
+
+    with processes() as procs, sessions() as opened:
+        procs.append(Proc("router", ["router", "--listen", ep], tmp_path))
+        wait_port(port, 20, procs[-1])
+        s = wire.open_session("client", [ep], connect_timeout_s=3.0)
+        opened.append(s)
+        acked: set[int] = set()  # every seq ever acked
+        recent: set[int] = set()  # acked since the restart
+        lock = threading.Lock()
+
+        def on_ack(sample) -> None:
+            a = codec.decode_ack(sample.payload.to_bytes())
+            with lock:
+                acked.update(a.seqs())
+                recent.update(a.seqs())
+
+        s.declare_subscriber(keys.ack(RUN, "a0"), on_ack)
+        pub = wire.declare_publisher(s, keys.traj(RUN, "a0"))
+
+        def send(seqs) -> None:
+            for q in seqs:
+                pub.put(codec.encode_chunk(chunk("a0", q, seed=q)))
+
+        learner = Proc("learner", learner_argv, tmp_path)
+        procs.append(learner)
+        wait_for(lambda: try_scrape(mport), 120, "the learner's metrics", procs)
+        time.sleep(1.0)  # its subscriber declared
+        send(range(8))  # 200 frames: one iteration
+        wait_for(lambda: len(acked) >= 8, 120, "acks of the first iteration", procs)
+        send([8, 9])  # 50 frames: ingested, not yet trained or checkpointed
+        wait_for(
+            lambda: metric(mport, "iarl_learner_chunks_accepted_total", actor="a0") >= 10,
+            60,
+            "chunks 8 and 9 ingested",
+            procs,
+        )
+        time.sleep(ACK_GRACE_S)
+        learner.kill()  # SIGKILL: no chance to save or ack anything more
+        with lock:
+            before = set(acked)
+        assert before == consumed() == set(range(8)), (sorted(before), sorted(consumed()))
+
+        # restarted, it resumes the consumed set: what the actor resends is taken once, duplicates re-acked
+        learner = Proc("learner-2", learner_argv, tmp_path)
+        procs.append(learner)
+        wait_for(lambda: try_scrape(mport), 120, "the restarted learner's metrics", procs)
+        time.sleep(1.0)
+        with lock:
+            recent.clear()
+        send([0, 1, 2, 3])  # already checkpointed: acked again at once, not trained again
+        wait_for(lambda: {0, 1, 2, 3} <= recent, 30, "re-acks of checkpointed duplicates", procs)
+        assert metric(mport, "iarl_learner_chunks_duplicate_total") >= 4
+        send(range(8, 16))  # the unacked 8, 9 resent, with 6 new: one iteration
+        wait_for(lambda: set(range(8, 16)) <= acked, 120, "acks of the second iteration", procs)
+        time.sleep(ACK_GRACE_S)
+        with lock:
+            assert acked == consumed() == set(range(16)), (sorted(acked), sorted(consumed()))
+        extra = load_checkpoint(ckpt)["extra"]
+        assert extra["frames_total"] == 16 * 25  # every chunk trained exactly once
+
+
+ACK_GRACE_S = 1.0  # longer than the learner's re-ack period: any ack that would come has come
