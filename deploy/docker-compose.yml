@@ -30,6 +30,13 @@ x-iarl: &iarl
   environment: &iarl-env
     IARL_LOG: ${IARL_LOG:-INFO}
     OMP_NUM_THREADS: "1"
+    # TLS towards the router (deploy/README.md, "Across hosts with TLS"): connect to tls/router:7447 with
+    # IARL_ROUTER_ENDPOINT and mount the PEM files (e.g. a ./pki folder); empty: plain TCP
+    IARL_TLS_CA: ${IARL_TLS_CA:-}
+    IARL_TLS_CERT: ${IARL_TLS_CERT:-}
+    IARL_TLS_KEY: ${IARL_TLS_KEY:-}
+    # the learner's Ed25519 public key (`iarl secrets` makes the pair): followers load only weights it signed
+    IARL_LEARNER_KEY: ${IARL_LEARNER_KEY:-}
   stop_grace_period: 30s
   networks: [iarl]
 
@@ -38,7 +45,9 @@ services:
     # `iarl router` from the iarl image (the zenoh runtime of constraints.txt' eclipse-zenoh binding): scraped by
     # Prometheus on 9104. The official zenohd image instead: docker-compose.zenohd.yml (no /metrics there).
     image: ${IARL_IMAGE:-iarl:0.1.0}
-    command: [router, --listen, tcp/0.0.0.0:7447, --metrics-port, "9104"]
+    # --insecure: the compose network is private and the host port is on loopback; for logins, access rules and
+    # TLS set IARL_USRPWD_FILE / IARL_ACL_FILE / IARL_ROUTER_TLS_* (deploy/README.md, "Threat model")
+    command: [router, --listen, "${IARL_ROUTER_LISTEN:-tcp/0.0.0.0:7447}", --insecure, --metrics-port, "9104"]
     restart: unless-stopped
     init: true
     logging: *logging
@@ -51,6 +60,12 @@ services:
       - "127.0.0.1:${IARL_ROUTER_HOST_PORT:-7447}:7447"
     environment:
       IARL_LOG: ${IARL_LOG:-INFO}
+      IARL_USRPWD_FILE: ${IARL_USRPWD_FILE:-}
+      IARL_ACL_FILE: ${IARL_ACL_FILE:-}
+      IARL_ROUTER_TLS_CERT: ${IARL_ROUTER_TLS_CERT:-}
+      IARL_ROUTER_TLS_KEY: ${IARL_ROUTER_TLS_KEY:-}
+      IARL_TLS_CA: ${IARL_TLS_CA:-}
+      IARL_MTLS: ${IARL_MTLS:-0}
     healthcheck:
       # its /metrics answers (iarl-healthcheck finds the --metrics-port of every iarl process in the container)
       test: ["CMD", "iarl-healthcheck"]
@@ -234,7 +249,8 @@ services:
         condition: service_started
     environment:
       GF_SECURITY_ADMIN_USER: ${IARL_GRAFANA_ADMIN_USER:-admin}
-      GF_SECURITY_ADMIN_PASSWORD: ${IARL_GRAFANA_ADMIN_PASSWORD:-admin}
+      # no default: a dashboard reachable with admin/admin is an open door
+      GF_SECURITY_ADMIN_PASSWORD: ${IARL_GRAFANA_ADMIN_PASSWORD:?set IARL_GRAFANA_ADMIN_PASSWORD in deploy/.env}
       GF_AUTH_ANONYMOUS_ENABLED: "true"
       GF_AUTH_ANONYMOUS_ORG_ROLE: Viewer
       GF_USERS_ALLOW_SIGN_UP: "false"

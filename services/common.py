@@ -60,26 +60,26 @@ def add_standard_args(p: argparse.ArgumentParser, metrics_default: int = 0) -> N
     g.add_argument(
         "--password-file",
         metavar="PATH",
-        default=os.environ.get("IARL_ZENOH_PASSWORD_FILE"),
+        default=os.environ.get("IARL_ZENOH_PASSWORD_FILE") or None,
         help="read the Zenoh password from this file (mode 0600; iarl up writes <run-dir>/secrets/<user>.pw; "
         "env IARL_ZENOH_PASSWORD_FILE): keeps it off the command line",
     )
     g.add_argument(
         "--tls-ca",
         metavar="PATH",
-        default=os.environ.get("IARL_TLS_CA"),
+        default=os.environ.get("IARL_TLS_CA") or None,
         help="root CA (PEM) that signed the router's certificate, for tls/ endpoints (env IARL_TLS_CA)",
     )
     g.add_argument(
         "--tls-cert",
         metavar="PATH",
-        default=os.environ.get("IARL_TLS_CERT"),
+        default=os.environ.get("IARL_TLS_CERT") or None,
         help="this service's client certificate (PEM), for a router that requires mTLS (env IARL_TLS_CERT)",
     )
     g.add_argument(
         "--tls-key",
         metavar="PATH",
-        default=os.environ.get("IARL_TLS_KEY"),
+        default=os.environ.get("IARL_TLS_KEY") or None,
         help="private key (PEM) of --tls-cert (env IARL_TLS_KEY)",
     )
     g.add_argument(

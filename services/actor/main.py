@@ -81,7 +81,7 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     p.add_argument(
         "--learner-key",
         metavar="PATH",
-        default=os.environ.get("IARL_LEARNER_KEY"),
+        default=os.environ.get("IARL_LEARNER_KEY") or None,
         help="the learner's Ed25519 public key (PEM): load only weights it signed (iarl up writes "
         "<run-dir>/secrets/learner.pub; env IARL_LEARNER_KEY; without it weights are loaded unsigned)",
     )

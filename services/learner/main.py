@@ -90,7 +90,7 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     p.add_argument(
         "--signing-key",
         metavar="PATH",
-        default=os.environ.get("IARL_SIGNING_KEY"),
+        default=os.environ.get("IARL_SIGNING_KEY") or None,
         help="Ed25519 private key (PEM) to sign every weights message with; followers given its public half "
         "(--learner-key) load nothing else (iarl up writes <run-dir>/secrets/learner.key; env IARL_SIGNING_KEY)",
     )

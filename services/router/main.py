@@ -47,6 +47,7 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     parser.add_argument(
         "--usrpwd-file",
         metavar="PATH",
+        default=os.environ.get("IARL_USRPWD_FILE") or None,
         help="require user/password authentication: a file of user:password lines; sessions then need "
         "--user and --password",
     )
@@ -61,19 +62,33 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     parser.add_argument(
         "--acl-file",
         metavar="PATH",
+        default=os.environ.get("IARL_ACL_FILE") or None,
         help="a JSON5 file holding a zenoh access_control section, for rules beyond --learner-user",
     )
-    parser.add_argument("--tls-cert", metavar="PATH", help="certificate (PEM) for tls/ listen endpoints")
-    parser.add_argument("--tls-key", metavar="PATH", help="private key (PEM) of --tls-cert")
+    # env defaults, so that a compose file can switch these on without changing the command
+    parser.add_argument(
+        "--tls-cert",
+        metavar="PATH",
+        default=os.environ.get("IARL_ROUTER_TLS_CERT") or None,
+        help="certificate (PEM) for tls/ listen endpoints (env IARL_ROUTER_TLS_CERT)",
+    )
+    parser.add_argument(
+        "--tls-key",
+        metavar="PATH",
+        default=os.environ.get("IARL_ROUTER_TLS_KEY") or None,
+        help="private key (PEM) of --tls-cert (env IARL_ROUTER_TLS_KEY)",
+    )
     parser.add_argument(
         "--tls-ca",
         metavar="PATH",
-        help="with --mtls: the CA (PEM) whose certificates clients must present",
+        default=os.environ.get("IARL_TLS_CA") or None,
+        help="with --mtls: the CA (PEM) whose certificates clients must present (env IARL_TLS_CA)",
     )
     parser.add_argument(
         "--mtls",
         action="store_true",
-        help="require every TLS client to present a certificate signed by --tls-ca (mutual TLS)",
+        default=os.environ.get("IARL_MTLS", "") not in ("", "0"),
+        help="require every TLS client to present a certificate signed by --tls-ca (mutual TLS; env IARL_MTLS=1)",
     )
     parser.add_argument(
         "--insecure",
