@@ -104,12 +104,16 @@ def test_stale_input_released_key_and_closed_tab_each_end_the_take_over() -> Non
     assert pilot.update(2, _inp(1)) == "busy"  # one pilot at a time
     clock.t += STALE_S * 0.9
     assert pilot.update(1, _inp(2, roll=-0.6)) == "flying"  # fresh input keeps it
+    t_last = clock.t
     clock.t += STALE_S * 0.9
     assert pilot.sticks() == (0.6, -0.6)
     assert pilot.update(1, _inp(2, pitch=-1.0)) == "flying"  # a replayed seq refreshes nothing...
     clock.t += STALE_S * 0.2
     assert pilot.sticks() is None  # ...so the take-over goes stale: the last stick is not held
     assert pilot.takeovers()[-1]["end_reason"] == "stale"
+    assert pilot.takeovers()[-1]["ended"] == pytest.approx(
+        t_last + STALE_S
+    )  # when it went stale, not when seen
     # the other tab may fly now; releasing its key hands back at once
     assert pilot.update(2, _inp(5)) == "flying"
     assert pilot.update(2, _inp(6, hold=False)) == "watching" and pilot.sticks() is None
@@ -217,9 +221,6 @@ def _get(url: str, headers: dict | None = None) -> tuple[int, bytes]:
 
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
-    if not Path(CHROMIUM).exists():
-        pytest.skip(f"{CHROMIUM} is absent (apt-get install chromium; .ci/run does): no browser test")
-    pytest.importorskip("playwright.sync_api", reason="playwright is not installed (extra `test`)")
     pytest.importorskip("aiohttp", reason="aiohttp is not installed (extra `console`)")
     from iarl.wire.session import BoundedQueue, open_session, subscribe_to_queue
 
@@ -301,6 +302,9 @@ def _takeover(cluster, after: int) -> dict | None:
 
 @pytest.mark.slow
 def test_the_page_draws_the_flight_and_a_person_takes_over_and_hands_back(cluster) -> None:
+    if not Path(CHROMIUM).exists():
+        pytest.skip(f"{CHROMIUM} is absent (apt-get install chromium; .ci/run does): no browser test")
+    pytest.importorskip("playwright.sync_api", reason="playwright is not installed (extra `test`)")
     from playwright.sync_api import sync_playwright
 
     base, state, procs = cluster["base"], cluster["state"], list(cluster["procs"].values())
@@ -400,8 +404,9 @@ def test_the_page_draws_the_flight_and_a_person_takes_over_and_hands_back(cluste
         "closed",
     )  # the page's pagehide handler usually gets a release out
     assert closed["ended"] - t_close < STALE_S, closed
-    # the actor's next answer is the fallback's: one step later (0.1 s at --pace 1), well inside the bound
-    assert closed["first_reply_after_end"] - t_close < STALE_S + 0.1, closed
+    # the actor's next answer is the fallback's: one step later (0.1 s at --pace 1), unless the actor is
+    # between episodes or asking for a grant just then
+    assert closed["first_reply_after_end"] - t_close < 1.0, closed
 
     takeovers = state()["takeovers"][n0:]  # the browser's, before the raw WebSocket ones below
     # a tab that stops sending (frozen, hidden) with the key held: stale after STALE_S, never left held

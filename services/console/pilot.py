@@ -207,8 +207,10 @@ class Pilot:
             return [t.summary() for t in items]
 
     def _expire(self, now: float, wall: float) -> None:
-        if self._conn is not None and now - self._last_input > self.stale_s:
-            self._end(wall, "stale")
+        late = now - (self._last_input + self.stale_s)
+        if self._conn is not None and late > 0:
+            # it ended when its input went stale, whenever that is noticed: no answer after it carried the sticks
+            self._end(wall - late, "stale")
 
     def _end(self, wall: float, reason: str) -> None:
         if self.current is not None:
