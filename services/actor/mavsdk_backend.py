@@ -407,7 +407,14 @@ class MavsdkActor:
         ack_q = BoundedQueue(256, "drop_oldest")
         alive_q = BoundedQueue(64, "drop_oldest")
         status_q = BoundedQueue(4, "drop_oldest")
-        self.watcher = WeightsWatcher(weights_q, shapes, self.m["rejects"], self.stop)
+        self.watcher = WeightsWatcher(
+            weights_q,
+            shapes,
+            self.m["rejects"],
+            self.stop,
+            learner_key=getattr(args, "learner_key", None),
+            run=args.run,
+        )
         subs = [
             subscribe_to_queue(
                 session,
@@ -448,7 +455,13 @@ class MavsdkActor:
         try:
             self._send_spooled()  # what a previous run left goes out first
             w = _fetch_weights(
-                session, args.run, self.runner, args.weights_wait, self.stop, self.m["rejects"]
+                session,
+                args.run,
+                self.runner,
+                args.weights_wait,
+                self.stop,
+                self.m["rejects"],
+                watcher=self.watcher,
             )
             if w is None:
                 return 0
