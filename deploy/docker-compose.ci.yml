@@ -24,7 +24,7 @@ services:
     ports: !reset []
     extra_hosts: *loopback-hosts
     pull_policy: never
-    command: [router, --listen, tcp/127.0.0.1:7447, --metrics-port, "9104"]
+    # the compose file's own router command, listening on loopback (scripts/ci_compose.sh sets IARL_ROUTER_LISTEN)
 
   learner:
     network_mode: host

@@ -205,7 +205,7 @@ done
 compose() { $DOCKER compose -p "$PROJECT" --project-directory "$CTX/deploy" -f "$CTX/deploy/docker-compose.yml" -f "$CTX/deploy/docker-compose.ci.yml" "$@"; }
 # the smoke preset's sizes (1,000-frame iterations, 1 epoch), 6,000 frames so the cluster is still up for the checks
 export IARL_RUN=$RUN_NAME IARL_PRESET=smoke IARL_ITERATION_FRAMES=1000 IARL_EPOCHS=1 IARL_TOTAL_FRAMES=6000 \
-  IARL_LEARNER_THREADS=1 IARL_EVAL_SCENES=1 IARL_EVAL_EVERY=1
+  IARL_LEARNER_THREADS=1 IARL_EVAL_SCENES=1 IARL_EVAL_EVERY=1 IARL_ROUTER_LISTEN=tcp/127.0.0.1:7447
 stamp "docker compose up -d --no-build --scale actor=2"
 compose_started=1
 compose up -d --no-build --scale actor=2 2>&1 | sed 's/^/ci_compose:   /'
