@@ -213,11 +213,14 @@ def test_hostile_messages_are_rejected_counted_and_survived(cluster, client):
     # weights: garbage, the model's names and shapes under a wrong hash, and a consistent message of wrong shapes
     from iarl.policy.model import ActorCritic
 
-    real = msgpack.unpackb(codec.encode_weights(10_000, ActorCritic().export_weights()), raw=False)
+    # version 500: ahead of the actor's, within the weights client's bound (+1000), so the tensors are looked
+    # at; 10,000 is refused on its version alone (version_jump), before any tensor is decoded
+    real = msgpack.unpackb(codec.encode_weights(500, ActorCritic().export_weights()), raw=False)
     for payload in (
         os.urandom(500),
         msgpack.packb({**real, "hash": "0" * 64}),
-        codec.encode_weights(10_000, {"policy.log_std": np.zeros(2, np.float32)}),
+        codec.encode_weights(500, {"policy.log_std": np.zeros(2, np.float32)}),
+        codec.encode_weights(10_000, ActorCritic().export_weights()),
     ):
         client.put(keys.weights(run), payload)
         time.sleep(0.3)  # the actor keeps only the newest broadcast between episodes
@@ -241,7 +244,7 @@ def test_hostile_messages_are_rejected_counted_and_survived(cluster, client):
             return None
         got = {
             r: sample_value(m, "iarl_rejected", kind="weights", reason=r)
-            for r in ("not_msgpack", "bad_hash", "bad_shape")
+            for r in ("not_msgpack", "bad_hash", "bad_shape", "version_jump")
         }
         return got if all(v and v >= 1 for v in got.values()) else None
 
@@ -317,12 +320,12 @@ def test_sigkill_of_an_actor_mid_episode_leaves_the_learner_training(cluster):
 
 
 def test_learner_killed_and_restarted_resumes_at_the_next_version_with_its_optimizer(cluster):
-    import torch
+    from iarl.algos import load_checkpoint
 
     procs = cluster["procs"]
     wait_version(cluster, 2)
     procs["learner"].kill()
-    ckpt = torch.load(cluster["root"] / "checkpoints" / "latest.pt", weights_only=True)
+    ckpt = load_checkpoint(cluster["root"] / "checkpoints" / "latest.pt")  # the file has a sha256 header
     saved_version = ckpt["extra"]["version"]
     adam = ckpt["state"]["optimizers"]
     steps_before = max(float(s["step"]) for opt in adam.values() for s in opt["state"].values())
@@ -338,7 +341,7 @@ def test_learner_killed_and_restarted_resumes_at_the_next_version_with_its_optim
     )
     wait_version(cluster, saved_version + 1)
     assert learner_version(cluster) == pytest.approx(saved_version + 1, abs=1)
-    ckpt2 = torch.load(cluster["root"] / "checkpoints" / "latest.pt", weights_only=True)
+    ckpt2 = load_checkpoint(cluster["root"] / "checkpoints" / "latest.pt")
     assert ckpt2["extra"]["version"] > saved_version
     steps_after = max(
         float(s["step"]) for opt in ckpt2["state"]["optimizers"].values() for s in opt["state"].values()
