@@ -204,7 +204,9 @@ def test_learner_grants_a_late_actor_mid_iteration_and_counts_lag_drops(tmp_path
             return sample_value(m, "iarl_learner_chunks_accepted_total", actor=actor) or 0.0
 
         wait_for(lambda: accepted("a0") > 0, 120, "a0's first chunks", procs)
-        procs.append(Proc("a1", ["actor", "--actor", "a1", "--algo", "ppo", "--seed", "1", *common], tmp_path))
+        procs.append(
+            Proc("a1", ["actor", "--actor", "a1", "--algo", "ppo", "--seed", "1", *common], tmp_path)
+        )
         wait_for(lambda: accepted("a1") > 0, 120, "the late actor's chunks", procs)
         m = try_scrape(lport) or {}
         assert sample_value(m, "iarl_learner_version") == 0  # still inside the first iteration

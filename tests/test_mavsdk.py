@@ -429,7 +429,17 @@ def test_spool_delivers_every_chunk_exactly_once_across_a_learner_outage(cluster
     files = lambda: sorted(p.name for p in spool.glob("*.chunk"))  # noqa: E731
     procs["learner"].kill()  # a crash: no goodbye, no last ack
     down = time.monotonic()
-    wait_for(lambda: len(files()) >= 2, 30, "chunks piling up in the spool", [flight["actor"]])
+    # chunks recorded while no learner runs pile up in the spool (those before the crash may still be there too:
+    # nothing is acked before a checkpoint holds it)
+    recorded_since_crash = lambda: [  # noqa: E731
+        s for (actor, s), t in tap.first_seen.items() if actor == "drone0" and t > down
+    ]
+    wait_for(
+        lambda: len(recorded_since_crash()) >= 2 and len(files()) >= 2,
+        30,
+        "chunks piling up in the spool",
+        [flight["actor"]],
+    )
     procs["learner"] = Proc("learner", cluster["learner_argv"], cluster["logs"])
     up = time.monotonic()
     wait_for(
@@ -438,28 +448,40 @@ def test_spool_delivers_every_chunk_exactly_once_across_a_learner_outage(cluster
         "acks from the restarted learner",
         [procs["learner"]],
     )
-    wait_for(lambda: not files(), 30, "the spool to empty", [flight["actor"]])
-    # a clean stop ends offboard, records the last chunk and waits for its ack
+    during_outage = {s for (actor, s), t in tap.first_seen.items() if actor == "drone0" and down < t < up}
+    # the learner acks a chunk only once the checkpoint holding its update is on disk: wait for the chunks
+    # recorded during the outage to be trained, checkpointed and acknowledged (their files leave the spool)
+    wait_for(
+        lambda: during_outage and during_outage <= {s for t, s in tap.acked("drone0") if t > up},
+        90,
+        "the outage's chunks acknowledged after a checkpoint",
+        [flight["actor"], procs["learner"]],
+    )
+    # a clean stop ends offboard, records the last chunk and waits a moment for acks; chunks of an iteration the
+    # learner has not trained yet stay in the spool, unacknowledged, for the actor's next start
     assert flight["actor"].stop(timeout=20) == 0
-    assert not files(), "the last chunk was not acknowledged before the actor stopped"
+    seq_of = lambda name: int(name.split("-v")[0])  # noqa: E731
+    left = {seq_of(n) for n in files()}
     published = {c.seq for c in tap.of("drone0")}
     acks = tap.acked("drone0")
     first = {s for t, s in acks if t < down}  # acknowledged by the learner that crashed
     second = {s for t, s in acks if t > up}  # by the restarted one
-    assert first | second == published  # every chunk recorded reached a learner
+    assert not left & (first | second), "an acknowledged chunk was kept in the spool"
+    assert first | second | left == published  # every chunk recorded reached a learner or waits in the spool
     assert not first & second  # and once acknowledged, it was never taken again
-    during = {s for (actor, s), t in tap.first_seen.items() if actor == "drone0" and down < t < up}
-    assert during and during <= second  # recorded during the outage, delivered after it
+    assert during_outage <= second  # recorded during the outage, delivered after it
 
     def second_learner_took_each_once():
         m = try_scrape(cluster["ports"]["learner"])
         count = m and sample_value(m, "iarl_learner_chunks_accepted", actor="drone0")
-        return count == len({s for t, s in tap.acked("drone0") if t > up})
+        acked = {s for t, s in tap.acked("drone0") if t > up}
+        # each chunk counted once: every acknowledged one, plus at most the untrained ones left in the spool
+        return count is not None and len(acked) <= count <= len(acked | left)
 
     wait_for(
         second_learner_took_each_once,
         5,
-        "the restarted learner's count to match its acks",
+        "the restarted learner's count to match its acks and the spool",
         [procs["learner"]],
     )
     log = flight["actor"].text()
