@@ -18,7 +18,7 @@ import threading
 import time
 from pathlib import Path
 
-from iarl.algorithms import NAMES  # noqa: E402  (torch-free)
+from iarl.algorithms import NAMES
 from services.common import ServiceError, run_service
 
 ALGOS = tuple(

@@ -26,6 +26,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from iarl import algorithms
 from iarl.process import learner_threads
 from services.common import ServiceError, die_with_parent, run_service
 from services.secrets import ClusterSecrets, ensure_cluster_secrets
@@ -47,7 +48,7 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     )
     p.add_argument(
         "--algo",
-        choices=("iarl", "iarl-noim", "ppo", "sl", "dagger"),
+        choices=algorithms.NAMES,
         default="iarl",
         help="algorithm (default: iarl)",
     )
@@ -174,7 +175,7 @@ def service_commands(
     if secrets is not None:
         learner += ["--signing-key", str(secrets.signing_key)]
     cmds = [("learner", learner + common + login("learner") + metrics(0), True)]
-    expert_mode = {"iarl": "gated", "iarl-noim": "gated", "sl": "always", "dagger": "never"}.get(args.algo)
+    expert_mode = algorithms.spec(args.algo).expert_mode
     for i in range(args.actors):
         actor = f"actor{i}"
         if expert_mode:

@@ -17,7 +17,9 @@ import threading
 import time
 import zlib
 
+from iarl import algorithms
 from services.actor.credit import CreditClient
+from services.actor.shared import actor_metrics
 from services.common import (
     ServiceError,
     add_standard_args,
@@ -33,16 +35,13 @@ from services.common import (
 
 log = logging.getLogger("actor")
 
-# which algorithms need an expert in the loop, and what they use it for
-NEEDS_EXPERT = {"iarl": True, "iarl-noim": True, "sl": True, "dagger": True, "ppo": False}
-
 
 def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     p = p or argparse.ArgumentParser(prog="iarl actor", description=__doc__)
     p.add_argument("--actor", required=True, help="this actor's name (also its expert's key)")
     p.add_argument(
         "--algo",
-        choices=tuple(NEEDS_EXPERT),
+        choices=algorithms.NAMES,
         default="iarl",
         help="algorithm being trained (decides whether an expert is asked)",
     )
@@ -166,67 +165,6 @@ class RemoteExpert:
         raise InterruptedError
 
 
-class WeightsWatcher:
-    """The MAVSDK actor's weights follower: a thin wrapper of `iarl.wire.weights_client.WeightsClient` fed by a
-    queue the caller subscribed to the weights key. Pass `learner_key` (and `run`) to load only signed weights."""
-
-    def __init__(
-        self,
-        q,
-        shapes: dict,
-        rejects,
-        stop: threading.Event,
-        *,
-        learner_key: str | None = None,
-        run: str = "default",
-    ) -> None:
-        self.client = weights_client(None, run, shapes, rejects, stop, learner_key=learner_key, source=q)
-
-    def take_newer(self, version: int):
-        return self.client.take_newer(version)
-
-
-def _fetch_weights(session, run: str, runner, wait_s: float, stop: threading.Event, rejects, *, watcher=None):
-    """The learner's current weights (kept for the MAVSDK actor): through `watcher`'s client when given, so
-    signature checks and version bounds are shared with its broadcast; else an unsigned one-off client."""
-    client = watcher.client if watcher is not None else None
-    if client is None:
-        shapes = {k: v.shape for k, v in runner.export_weights().items()}
-        client = weights_client(session, run, shapes, rejects, stop, source=_NullQueue())
-    if client.session is None:
-        client.session = session
-    return fetch_weights(client, wait_s)
-
-
-class _NullQueue:
-    """A source that never yields: a one-off fetch needs no broadcast."""
-
-    def get(self, timeout: float):
-        import queue
-
-        time.sleep(timeout)
-        raise queue.Empty
-
-
-def actor_metrics(actor: str) -> dict:
-    """The metrics every actor backend (simulated or MAVSDK) serves, labelled with the actor's name."""
-    from iarl import metrics
-
-    def counter(name: str, doc: str):
-        return metrics.counter(name, doc, ["actor"]).labels(actor=actor)
-
-    return {
-        "frames": counter("iarl_actor_frames_total", "frames flown"),
-        "episodes": counter("iarl_actor_episodes_total", "episodes flown"),
-        "interventions": counter("iarl_actor_interventions_total", "frames where the expert had control"),
-        "chunks": counter("iarl_actor_chunks_published_total", "trajectory chunks published"),
-        "version": metrics.gauge("iarl_actor_weights_version", "weights version in use", ["actor"]).labels(
-            actor=actor
-        ),
-        "rejects": metrics.Rejections("weights", log),
-    }
-
-
 def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     limit_threads(1)
     import numpy as np
@@ -297,7 +235,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     telemetry = TelemetryTap(session, args.run, args.actor, env)
     expert = (
         RemoteExpert(session, args.run, args.actor, args.expert_timeout, args.expert_wait, stop, m)
-        if NEEDS_EXPERT[args.algo]
+        if algorithms.spec(args.algo).needs_expert
         else None
     )
     credit = CreditClient(session, args.run, args.actor, stop, m)
@@ -305,7 +243,9 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     # publish each chunk as soon as it is cut, so what the learner granted reaches it before the actor asks
     # for more.
     hold_episodes = (
-        args.algo in ("iarl", "iarl-noim") and not args.keep_collided and algo_cfg.drop_collided_iarl_episodes
+        algorithms.spec(args.algo).drops_collided
+        and not args.keep_collided
+        and algo_cfg.drop_collided_iarl_episodes
     )
 
     def publish(chunk) -> None:

@@ -352,7 +352,7 @@ class MavsdkActor:
         from iarl.sim.sensors import Sensors
         from iarl.wire import codec, keys
         from iarl.wire.session import BoundedQueue, declare_alive, subscribe_to_queue, watch_alive
-        from services.actor.main import WeightsWatcher, _fetch_weights, actor_metrics
+        from services.actor.shared import WeightsWatcher, actor_metrics, fetch_learner_weights
         from services.actor.spool import Spool
 
         args = self.args
@@ -454,7 +454,7 @@ class MavsdkActor:
         self.vehicle: Vehicle | None = None
         try:
             self._send_spooled()  # what a previous run left goes out first
-            w = _fetch_weights(
+            w = fetch_learner_weights(
                 session,
                 args.run,
                 self.runner,

@@ -27,6 +27,7 @@ import threading
 import time
 from pathlib import Path
 
+from iarl import algorithms
 from services.common import (
     ServiceError,
     add_standard_args,
@@ -49,7 +50,7 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     p = p or argparse.ArgumentParser(prog="iarl learner", description=__doc__)
     p.add_argument(
         "--algo",
-        choices=("iarl", "iarl-noim", "ppo", "sl", "dagger"),
+        choices=algorithms.NAMES,
         default="iarl",
         help="algorithm (default: iarl)",
     )
