@@ -175,7 +175,7 @@ def _plt():
     return plt
 
 
-def figure_curves(pairs: Sequence[Pair], out: Path) -> Path:
+def figure_curves(pairs: Sequence[Pair], out: Path, references: dict | None = None) -> Path:
     """Figure 3: R_NT, R_IAT and IR against frames trained; a line per method (mean over seeds, on the
     versions every seed evaluated at the same frame count or the union interpolated) and a min-max band."""
     plt = _plt()
@@ -201,7 +201,21 @@ def figure_curves(pairs: Sequence[Pair], out: Path) -> Path:
         ax.set_title(title)
         ax.set_xlabel("frames trained")
         ax.grid(alpha=0.3)
-    axes[2].yaxis.set_major_formatter(lambda v, _pos: f"{100 * v:.0f}%")
+    if references:  # the two reference levels of IR: where a policy starts, and the expert's own line
+        if "untrained_ir" in references:
+            axes[2].axhline(
+                references["untrained_ir"]["ir"]["mean"],
+                color="0.4",
+                ls="--",
+                lw=1,
+                label="untrained (5 seeds)",
+            )
+        if "expert_ir" in references:
+            axes[2].axhline(
+                references["expert_ir"]["ir"], color="0.4", ls=":", lw=1, label="pi_ref through G"
+            )
+        axes[2].legend(fontsize=8)
+    axes[2].yaxis.set_major_formatter(lambda v, _pos: f"{100 * v:.1f}%")
     axes[0].legend(fontsize=8)
     fig.tight_layout()
     path = out / "figure3_curves.png"
@@ -414,7 +428,7 @@ def write_report(
     refs_path.write_text(json.dumps(refs, indent=2))
     summary["untrained_ir"] = refs["untrained_ir"]
     summary["expert_ir"] = refs["expert_ir"]
-    figures = [figure_curves(pairs, out)]
+    figures = [figure_curves(pairs, out, refs)]
     if trajectories:
         flights = {}
         for algo in FIG4_ALGOS:
