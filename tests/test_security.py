@@ -306,7 +306,9 @@ def issue(d: Path, ca, cn: str) -> tuple[Path, Path]:
     return cert_path, key_path
 
 
-def test_every_service_over_mtls_and_only_learner_signed_weights_in_reach_load(tmp_path) -> None:
+def test_every_service_over_mtls_and_only_learner_signed_weights_in_reach_load(
+    tmp_path, default_gate
+) -> None:
     pki = tmp_path / "pki"
     pki.mkdir()
     ca = make_ca(pki, "iarl-ca")
@@ -413,12 +415,15 @@ def test_every_service_over_mtls_and_only_learner_signed_weights_in_reach_load(t
         runner_shapes = {k: np.full(v.shape, 0.5, np.float32) for k, v in tensors.items()}
         generate_keypair(tmp_path / "other.key", tmp_path / "other.pub")
         real = Signer(secrets.signing_key).sign
+        # ahead of the actor's version, so each forgery reaches its check (an older one is a silent repeat): the
+        # learner may have trained many versions while G was being fitted, and trains ~2 per second here
+        ahead = int(metric(ports["learner"], "iarl_learner_version")) + 500
         forged = {
-            "unsigned": codec.encode_weights(50, runner_shapes),
+            "unsigned": codec.encode_weights(ahead, runner_shapes),
             "bad_signature": codec.encode_weights(
-                50, runner_shapes, run=RUN, sign=Signer(tmp_path / "other.key").sign
+                ahead, runner_shapes, run=RUN, sign=Signer(tmp_path / "other.key").sign
             ),
-            "wrong_run": codec.encode_weights(50, runner_shapes, run="another", sign=real),
+            "wrong_run": codec.encode_weights(ahead, runner_shapes, run="another", sign=real),
             "version_jump": codec.encode_weights(2**62, runner_shapes, run=RUN, sign=real),
         }
 
@@ -431,15 +436,16 @@ def test_every_service_over_mtls_and_only_learner_signed_weights_in_reach_load(t
             return all(counted(p, r) >= 1 for p in (ports["actor0"], ports["evaluator"]) for r in forged)
 
         wait_for(all_counted, 60, "every forgery rejected and counted by the actor and the evaluator", procs)
-        assert metric(ports["actor0"], "iarl_actor_weights_version", actor="actor0") < 50
+        held = metric(ports["actor0"], "iarl_actor_weights_version", actor="actor0")
+        assert held < ahead
         # not pinned: the learner's next real version still loads
         wait_for(
-            lambda: metric(ports["actor0"], "iarl_actor_weights_version", actor="actor0") >= 1,
+            lambda: metric(ports["actor0"], "iarl_actor_weights_version", actor="actor0") >= max(1, held + 1),
             180,
-            "actor0 loading the learner's version 1 after the forgeries",
+            "actor0 loading the learner's next version after the forgeries",
             procs,
         )
-        assert metric(ports["actor0"], "iarl_actor_weights_version", actor="actor0") < 1000
+        assert metric(ports["actor0"], "iarl_actor_weights_version", actor="actor0") < ahead
         for p in procs[:-1]:
             assert p.alive(), p.text()[-2000:]
 
@@ -545,7 +551,9 @@ def test_poisoned_chunks_and_a_flood_of_4mib_puts_do_not_break_a_live_learner(tm
 # --- the expert under a query flood -----------------------------------------------------------------------------
 
 
-def test_expert_answers_its_actor_within_the_deadline_during_a_flood_from_another_identity(tmp_path) -> None:
+def test_expert_answers_its_actor_within_the_deadline_during_a_flood_from_another_identity(
+    tmp_path, default_gate
+) -> None:
     mport = free_port()
     with processes() as procs, sessions() as opened:
         secrets, ep = secure_router(tmp_path, procs, ["actor0", "actor1"])
