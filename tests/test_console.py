@@ -328,9 +328,13 @@ def test_the_page_draws_the_flight_and_a_person_takes_over_and_hands_back(cluste
             # (1) frames are drawn: depth view and map are not blank, and the page changes as the drone flies
             time.sleep(1.0)
             depth1, map1 = page.locator("#depth").screenshot(), page.locator("#map").screenshot()
-            for name, png in (("depth", depth1), ("map", map1)):
+            # blank = one fill colour. A depth frame of open space is a few grey levels (far walls clip at 10 m),
+            # so it needs less variety than the map, which draws obstacles, the drone, its trail and the goal
+            for name, png, min_colours in (("depth", depth1, 4), ("map", map1, 20)):
                 std, colours = _png_stats(png)
-                assert std > 10 and colours > 20, f"{name} view looks blank: std {std:.1f}, {colours} colours"
+                assert std > 10 and colours >= min_colours, (
+                    f"{name} view looks blank: std {std:.1f}, {colours} colours"
+                )
             shot1 = page.screenshot()
             time.sleep(1.5)
             depth2, map2 = page.locator("#depth").screenshot(), page.locator("#map").screenshot()
