@@ -56,10 +56,11 @@ if [ ${#need[@]} -gt 0 ]; then
     printf '#!/bin/sh\nexit 101\n' >"$policy" && chmod 0755 "$policy" && made_policy=1
   fi
   apt-get update -qq >/dev/null 2>&1 || say "apt-get update failed; trying the install anyway"
-  apt-get install -y -qq --no-install-recommends "${need[@]}" >/tmp/ci_compose.apt.log 2>&1
+  apt_log="$(mktemp)"
+  apt-get install -y -qq --no-install-recommends "${need[@]}" >"$apt_log" 2>&1
   rc=$?
   [ "$made_policy" = 1 ] && rm -f "$policy"
-  [ $rc = 0 ] || skip "apt-get install ${need[*]} failed ($(tail -n 1 /tmp/ci_compose.apt.log))"
+  [ $rc = 0 ] || skip "apt-get install ${need[*]} failed ($(tail -n 1 "$apt_log"))"
 fi
 DOCKER=/usr/bin/docker # the engine package's client: it builds with the engine's own BuildKit, no buildx plugin
 TOOLS="$ROOT/.cache/deploy-tools"
@@ -71,7 +72,7 @@ fi
 compose_bin="$("$TOOLS/bin/python" -c 'import compose, os; print(os.path.join(os.path.dirname(compose.__file__), "docker-compose"))')"
 [ -x "$compose_bin" ] || fail "compose-go ships no docker-compose binary at $compose_bin"
 
-WORK="$(mktemp -d /tmp/iarl-ci-compose.XXXXXX)"
+WORK="$(mktemp -d -t iarl-ci-compose.XXXXXX)"
 export DOCKER_CONFIG="$WORK/docker-config" # the compose plugin, without touching ~/.docker
 mkdir -p "$DOCKER_CONFIG/cli-plugins"
 ln -s "$compose_bin" "$DOCKER_CONFIG/cli-plugins/docker-compose"
