@@ -43,7 +43,12 @@ class GrantLedger:
     """
 
     def __init__(
-        self, slice_frames: int = 100, lease_s: float = 10.0, clock: Callable[[], float] = time.monotonic
+        self,
+        slice_frames: int = 100,
+        lease_s: float = 10.0,
+        clock: Callable[[], float] = time.monotonic,
+        on_granted: Callable[[int], None] | None = None,
+        on_written_off: Callable[[int], None] | None = None,
     ) -> None:
         if slice_frames < 1:
             raise ValueError("slice_frames must be at least 1")
@@ -57,6 +62,9 @@ class GrantLedger:
         # counters since start (the learner exports them as metrics)
         self.frames_granted = 0
         self.frames_written_off = 0
+        # told each increment as it happens (the learner's Prometheus counters; cheap, called under the lock)
+        self._on_granted = on_granted or (lambda _n: None)
+        self._on_written_off = on_written_off or (lambda _n: None)
 
     # --- the learner's loop ---------------------------------------------------------------------------------
 
@@ -116,6 +124,7 @@ class GrantLedger:
                 if give > 0:
                     h.granted += give
                     self.frames_granted += give
+                    self._on_granted(give)
             state = "open" if self.is_open and h.granted > h.flown else "wait"
             return Grant(epoch=self.epoch, version=self.version, limit=h.granted, state=state)
 
@@ -135,4 +144,5 @@ class GrantLedger:
                 # the holder went silent: its unflown frames are no longer expected and can be granted again
                 lost = h.granted - h.flown
                 self.frames_written_off += lost
+                self._on_written_off(lost)
                 h.granted = h.flown

@@ -271,7 +271,12 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     current = {"bytes": encode(version)}
     latest_q = serve_bytes(session, keys.weights_latest(args.run), lambda: current["bytes"])
     weights_pub = declare_publisher(session, keys.weights(args.run))
-    ledger = GrantLedger(slice_frames=args.grant_frames, lease_s=args.grant_lease)
+    ledger = GrantLedger(
+        slice_frames=args.grant_frames,
+        lease_s=args.grant_lease,
+        on_granted=frames_granted.inc,
+        on_written_off=frames_written_off.inc,
+    )
     ledger.open(version, algo_cfg.iteration_frames)
 
     def on_grant_request(query) -> None:
@@ -314,7 +319,6 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     pending_frames = 0
     last_ack = last_status = last_chunk_at = time.monotonic()
     complete_since: float | None = None
-    synced: dict = {}  # ledger totals already added to their counters
     collect_start = time.monotonic()
     ingest_start, ingested = time.monotonic(), 0
     done = frames_total >= total_frames
@@ -406,13 +410,6 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
                 g["pending_frames"].set(pending_frames)
                 publish_status("collecting")
                 last_status = now
-            for counter, total in (
-                (frames_granted, ledger.frames_granted),
-                (frames_written_off, ledger.frames_written_off),
-            ):
-                if total > synced.get(counter, 0):
-                    counter.inc(total - synced.get(counter, 0))
-                    synced[counter] = total
             if pending_frames < algo_cfg.iteration_frames:
                 if not ledger.complete():
                     complete_since = None
