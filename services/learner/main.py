@@ -46,6 +46,19 @@ DEFAULT_QUEUE_MB = 128.0
 STATUS_EVERY_S = 1.0
 
 
+# per-iteration statistics kept in versions.jsonl (see the iteration loop)
+VERSION_STATS = (
+    "intervened_frac",
+    "sigma",
+    "kl",
+    "beta",
+    "imitation_loss",
+    "explained_variance",
+    "update_s",
+    "samples_per_s",
+)
+
+
 def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     p = p or argparse.ArgumentParser(prog="iarl learner", description=__doc__)
     p.add_argument(
@@ -467,11 +480,12 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             if stats.get("trained", True):
                 current["bytes"] = encode(version)
                 weights_pub.put(current["bytes"])
-                # frames trained at each version: what a report's x-axis needs (eval lines carry versions)
+                # frames trained at each version: what a report's x-axis needs (eval lines carry versions);
+                # the training statistics beside them give the training-time curves (IR of the trained frames)
+                row = {"version": version, "frames": frames_total, "time": time.time()}
+                row |= {k: float(stats[k]) for k in VERSION_STATS if k in stats}
                 with versions_path.open("a") as f:
-                    f.write(
-                        json.dumps({"version": version, "frames": frames_total, "time": time.time()}) + "\n"
-                    )
+                    f.write(json.dumps(row) + "\n")
             g["iteration"].set(algo.iterations)
             g["version"].set(version)
             g["frames"].set(frames_total)
