@@ -197,6 +197,10 @@ SERVICES = {
         "services.study",
         "the paper's comparison: every (algorithm, seed) pair as a cluster run, resumable",
     ),
+    "ablate": (
+        "iarl.ablation",
+        "train one algorithm in a single process, for before/after comparisons on training statistics",
+    ),
     "console": (
         "services.console.main",
         "the pilot console: a web page to watch an actor and take over its drone (extra `console`)",

@@ -1,0 +1,149 @@
+"""`iarl ablate`: one algorithm trained in a single process, for before/after comparisons of a change.
+
+The same pieces as the cluster (NavigationEnv, the gated Expert, PolicyRunner, ChunkRecorder, Batch and the
+algorithm's update), without Zenoh: collect an iteration of whole episodes with the current weights (policy
+lag 0), update, repeat. IARL drops collided episodes as the actor does. What it is for: judging a change to
+the algorithm on *training* statistics (the intervention rate of the frames flown, collisions while
+training, sigma, KL), at a fraction of a cluster run's cost, so nothing is tuned on the test scenes. It is
+not the system under study: `iarl up` and `iarl study` are (docs/architecture.md, "Studies").
+
+Each iteration writes one JSON line: frames, the behaviour IR of every frame flown (collided episodes
+included), the intervention fraction of the trained frames, episodes and collisions, and the update's stats.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from iarl.config import PRESETS, AlgoConfig, preset
+
+
+def _value(text: str):
+    for cast in (int, float):
+        try:
+            return cast(text)
+        except ValueError:
+            pass
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
+    return text
+
+
+def algo_overrides(pairs: list[str]) -> dict:
+    """`--set alpha=10 --set loss_mean=per_term` -> {"alpha": 10, "loss_mean": "per_term"}, checked against
+    AlgoConfig's fields so a typo is one clear error, not a silent no-op."""
+    fields = {f.name for f in dataclasses.fields(AlgoConfig)}
+    out = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        if not sep or key not in fields:
+            raise SystemExit(
+                f"iarl ablate: --set {pair!r}: expected FIELD=VALUE with FIELD one of AlgoConfig's"
+            )
+        out[key] = _value(text)
+    return out
+
+
+def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    p = p or argparse.ArgumentParser(prog="iarl ablate", description=__doc__)
+    p.add_argument("--algo", default="iarl", help="algorithm (default: iarl)")
+    p.add_argument("--preset", choices=PRESETS, default="quick", help="default: quick")
+    p.add_argument("--total-frames", type=int, default=60_000, help="default: 60,000")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="AlgoConfig override")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default: 1)")
+    p.add_argument("--out", required=True, help="JSON-lines file, one line per iteration")
+    return p
+
+
+def main(args: argparse.Namespace) -> int:
+    import torch
+
+    from iarl.algorithms import spec
+    from iarl.algos import Batch, make_algorithm
+    from iarl.config import ModelConfig
+    from iarl.expert.expert import Expert
+    from iarl.expert.gate import GateModel
+    from iarl.expert.gate_fit import ensure_default_gate
+    from iarl.policy.model import PolicyRunner
+    from iarl.rollout import ChunkRecorder, run_episode
+    from iarl.sim import scenarios as scen
+    from iarl.sim.env import NavigationEnv
+
+    torch.set_num_threads(args.threads)
+    run_cfg = preset(args.preset)
+    algo_cfg = dataclasses.replace(run_cfg.algo, algo=args.algo, **algo_overrides(args.set))
+    entry = spec(args.algo)
+    algo = make_algorithm(args.algo, ModelConfig(), algo_cfg, seed=args.seed)
+    runner = PolicyRunner(ModelConfig(), algo_cfg.seq_mode)
+    runner.load_weights(algo.export_weights())
+    scenes = scen.split(scen.generate())[0]
+    env = NavigationEnv(scenes=scenes)
+    gate = GateModel(ensure_default_gate(log=lambda m: print(m, file=sys.stderr)))
+    expert = Expert(gate=gate, mode=entry.expert_mode or "never", seed=args.seed)
+    rng = np.random.default_rng([args.seed, 1])
+    drop_collided = entry.drops_collided and algo_cfg.drop_collided_iarl_episodes
+    uses_expert = entry.expert_mode not in (None, "never")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("")
+    frames, version, episode, seq, t_start = 0, 0, 0, 0, time.monotonic()
+    while frames < args.total_frames:
+        kept: list = []
+        flown = interventions = episodes = collisions = successes = 0
+        t0 = time.monotonic()
+        while flown < algo_cfg.iteration_frames:
+            held: list = []
+            recorder = ChunkRecorder("local", episode, version, -1, held.append, seq_start=seq)
+            scene = scenes[int(rng.integers(len(scenes)))]
+            recorder.scenario = scene.index
+            stats = run_episode(
+                env, runner, expert.act if uses_expert else None, rng, scene, recorder=recorder
+            )
+            seq += recorder.chunks
+            episode += 1
+            episodes += 1
+            flown += stats.steps
+            interventions += stats.interventions
+            collisions += stats.collision
+            successes += stats.success
+            if not (drop_collided and stats.collision):
+                kept.extend(held)
+        collect_s = time.monotonic() - t0
+        batch = Batch.from_chunks(kept, algo_cfg, run_cfg.sim.intervention_penalty)
+        stats = algo.update(batch) if kept else {"trained": 0.0}
+        if stats.get("trained", True):
+            version += 1
+            runner.load_weights(algo.export_weights())
+        frames += sum(len(c.reward) for c in kept)
+        row = {k: float(v) for k, v in stats.items() if isinstance(v, int | float)} | {
+            "version": version,
+            "frames": frames,
+            "flown": flown,
+            "behaviour_ir": interventions / max(1, flown),
+            "episodes": episodes,
+            "collisions": collisions,
+            "successes": successes,
+            "collect_s": collect_s,
+        }
+        with out.open("a") as f:
+            f.write(json.dumps(row) + "\n")
+        elapsed = time.monotonic() - t_start
+        rate = frames / elapsed if elapsed > 0 else 0.0
+        eta = (args.total_frames - frames) / rate if rate > 0 else float("nan")
+        print(
+            f"iarl ablate: v{version} {frames}/{args.total_frames} frames, IR {row['behaviour_ir']:.3f}, "
+            f"collisions {collisions}/{episodes}, sigma {row.get('sigma', 0):.3f}, {rate:.0f} frames/s, "
+            f"ETA {eta / 60:.0f} min",
+            file=sys.stderr,
+            flush=True,
+        )
+    env.close()
+    return 0
