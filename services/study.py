@@ -69,6 +69,22 @@ def pair_frames(pair_dir: Path) -> int:
     return frames
 
 
+def set_aside_orphans(pair_dir: Path) -> list[Path]:
+    """A pair with results but no checkpoint (a fresh clone: checkpoints stay out of git unless committed by
+    hand) cannot resume; its lines would mix with a fresh learner's. Rename them `*.orphaned.jsonl` so the
+    pair starts again cleanly and the old lines stay readable (the report reads only `eval.jsonl`)."""
+    if (pair_dir / "checkpoints" / "latest.pt").is_file():
+        return []
+    moved = []
+    for name in ("eval.jsonl", "versions.jsonl"):
+        path = pair_dir / name
+        if path.is_file() and path.stat().st_size:
+            target = path.with_suffix(".orphaned.jsonl")
+            path.replace(target)
+            moved.append(target)
+    return moved
+
+
 def export_final_weights(pair_dir: Path, algo: str, seed: int) -> Path:
     """The checkpoint's policy and value weights as a float16 npz (no pickle), small enough to commit."""
     import numpy as np
@@ -119,6 +135,13 @@ def _study(args: argparse.Namespace, stop: threading.Event) -> int:
         pair_dir = root / name
         if (pair_dir / "done.json").is_file():
             continue
+        orphans = set_aside_orphans(pair_dir)
+        if orphans:
+            print(
+                f"iarl study: {name} has results but no checkpoint to resume from; starting it again "
+                f"(old lines kept as {', '.join(p.name for p in orphans)})",
+                file=sys.stderr,
+            )
         done_before = sum((root / f"{a}-s{s}" / "done.json").is_file() for a, s in pairs)
         frames_before = pair_frames(pair_dir)
         remaining_pairs = [(a, s) for a, s in pairs if not (root / f"{a}-s{s}" / "done.json").is_file()]

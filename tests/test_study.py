@@ -172,3 +172,21 @@ def test_report_cli_says_what_is_missing(tmp_path) -> None:
         timeout=60,
     )
     assert r.returncode == 2 and "no study folder" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_pair_with_results_but_no_checkpoint_starts_again_with_its_old_lines_set_aside(tmp_path) -> None:
+    pair = tmp_path / "iarl-s0"
+    pair.mkdir()
+    (pair / "eval.jsonl").write_text('{"version": 0}\n')
+    (pair / "versions.jsonl").write_text('{"version": 1, "frames": 2000}\n')
+    moved = study.set_aside_orphans(pair)
+    assert sorted(p.name for p in moved) == ["eval.orphaned.jsonl", "versions.orphaned.jsonl"]
+    assert study.pair_frames(pair) == 0  # the pair counts as not started
+    assert (pair / "eval.orphaned.jsonl").read_text() == '{"version": 0}\n'
+
+    resumable = tmp_path / "ppo-s0"
+    (resumable / "checkpoints").mkdir(parents=True)
+    (resumable / "checkpoints" / "latest.pt").write_bytes(b"x")
+    (resumable / "eval.jsonl").write_text('{"version": 0}\n')
+    assert study.set_aside_orphans(resumable) == []  # a checkpoint to resume from: nothing moves
+    assert (resumable / "eval.jsonl").is_file()
