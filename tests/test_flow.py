@@ -119,7 +119,7 @@ class FakeLearner:
         self.lock = threading.Lock()
         self._q = [
             self.session.declare_queryable(keys.weights_latest(run), self._on_weights),
-            self.session.declare_queryable(keys.grant(run), self._on_grant),
+            self.session.declare_queryable(keys.grant_all(run), self._on_grant),
         ]
         self._sub = self.session.declare_subscriber(keys.traj_all(run), self._on_chunk)
 

@@ -3,7 +3,8 @@
 
 - logins: an anonymous client (or a wrong password) cannot connect to a router started as `iarl up` starts it;
 - per-role access: a valid actor login cannot deliver weights (exact key, `**`, `iarl/**`, `iarl/<run>/*`),
-  answer another actor's expert, or publish on another actor's traj or ack;
+  answer another actor's expert, publish on another actor's traj or ack, or obtain or spend another actor's
+  grant (flow control);
 - signed weights: unsigned, wrongly signed and far-ahead versions are refused and counted by the actor and the
   evaluator, and the next real version still loads (no pinning); every service over TLS with mutual
   certificates from a CA made here, and a client of another CA refused;
@@ -229,6 +230,70 @@ def test_anonymous_cannot_connect_and_an_actor_login_reaches_only_its_own_keys(t
         # and the attacker cannot even ask actor0's expert
         assert wire.query(attacker, keys.expert(RUN, "actor0"), timeout_s=1.0) in (None, b"forged")
         assert wire.query(attacker, f"iarl/{RUN}/expert/*", timeout_s=1.0) in (None, b"forged")
+
+
+def test_an_actor_login_cannot_obtain_or_spend_another_actors_grant(tmp_path) -> None:
+    lport = free_port()
+    with processes() as procs, sessions() as opened:
+        secrets, ep = secure_router(tmp_path, procs, ["actor0", "actor1"])
+        procs.append(
+            Proc(
+                "learner",
+                ["learner", "--algo", "ppo", "--preset", "smoke", "--iteration-frames", "100000",
+                 "--grant-frames", "100", "--grant-lease", "600", "--threads", "1", "--run-dir", str(tmp_path / "run"),
+                 "--signing-key", str(secrets.signing_key), "--metrics-port", str(lport), "--run", RUN,
+                 "--connect", ep, *secrets.login("learner")],
+                tmp_path,
+            )
+        )  # fmt: skip
+        victim, attacker = login(ep, secrets, "actor0"), login(ep, secrets, "actor1")
+        opened += [victim, attacker]
+
+        def ask(session, key: str, actor: str, epoch: int = 0, flown: int = 0) -> codec.Grant | None:
+            req = codec.encode_grant_request(codec.GrantRequest(actor, epoch, flown))
+            data = wire.query(session, key, timeout_s=1.0, payload=req)
+            return None if data is None else codec.decode_grant(data)
+
+        # positive control: actor0 gets its first slice on its own key
+        mine = wait_for(
+            lambda: ask(victim, keys.grant(RUN, "actor0"), "actor0"), 120, "actor0's grant", procs
+        )
+        assert (mine.limit, mine.state) == (100, "open")
+
+        # actor1's login reports actor0's slice as flown, to take actor0's next slice (or, silent, have it
+        # written off): on actor0's key (the router refuses the query), on wildcards that include it (refused:
+        # not included in grant/actor1), on the old shared key, and on its own key with actor0's name in the
+        # payload (reaches the learner, which believes the key and refuses)
+        spend = {"actor": "actor0", "epoch": mine.epoch, "flown": mine.limit}
+        for key in (
+            keys.grant(RUN, "actor0"),
+            f"iarl/{RUN}/grant/*",
+            f"iarl/{RUN}/grant/**",
+            f"iarl/{RUN}/*/actor0",
+            f"iarl/{RUN}/grant",
+            f"iarl/{RUN}/**",
+            "**",
+            keys.grant(RUN, "actor1"),
+        ):
+            assert ask(attacker, key, **spend) is None, key
+        wait_for(
+            lambda: metric(lport, "iarl_rejected_total", kind="grant_request", reason="wrong_actor") >= 1,
+            10,
+            "the learner counting the request in another actor's name",
+            procs,
+        )
+        # the attacker's own grant still works: the refusals were about the name, not the login
+        own = ask(attacker, keys.grant(RUN, "actor1"), "actor1")
+        assert own is not None and own.limit == 100
+
+        # actor0's ledger is untouched: still 100 frames to fly, no second slice taken in its name
+        again = ask(victim, keys.grant(RUN, "actor0"), "actor0", mine.epoch, 0)
+        assert again is not None and (again.epoch, again.limit, again.state) == (mine.epoch, 100, "open")
+        assert (
+            metric(lport, "iarl_learner_frames_granted_total") == 200
+        )  # one slice each, none to the attacker
+        # only the own-key request reached the learner: every other one the router refused
+        assert metric(lport, "iarl_rejected_total", kind="grant_request", reason="wrong_actor") == 1
 
 
 # --- TLS, mTLS and signed weights -------------------------------------------------------------------------------

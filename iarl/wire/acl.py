@@ -9,8 +9,8 @@ included in any of the exact keys allowed below. (A deny-list cannot do this: `*
 
 Identities and what each may do (R = iarl/<run>):
 
-    learner      put weights, status/learner, ack/*; serve weights/latest and grant; receive traj/*
-    actor X      put traj/X and telemetry/X; its liveliness token; ask expert/X, weights/latest, grant; receive weights,
+    learner      put weights, status/learner, ack/*; serve weights/latest and grant/*; receive traj/*
+    actor X      put traj/X and telemetry/X; its liveliness token; ask expert/X, weights/latest, grant/X; receive weights,
                  ack/X, status/learner, depth/X; watch the learner's liveliness
     expert of X  serve expert/X (only actor X may ask it); receive telemetry/X and eval (the pilot console)
     evaluator    put eval; ask weights/latest; receive weights and status/learner
@@ -72,8 +72,8 @@ _PERMS: dict[str, list[tuple[tuple[str, ...], str, tuple[str, ...]]]] = {
     "learner": [
         (("put",), _IN, ("weights", "status/learner", "ack/*")),
         (("declare_subscriber",), _OUT, ("weights", "status/learner", "ack/*")),
-        (("declare_queryable", "reply"), _IN, ("weights/latest", "grant")),
-        (("query",), _OUT, ("weights/latest", "grant")),
+        (("declare_queryable", "reply"), _IN, ("weights/latest", "grant/*")),
+        (("query",), _OUT, ("weights/latest", "grant/*")),
         (("declare_subscriber",), _IN, ("traj/*",)),
         (("put",), _OUT, ("traj/*",)),
         (("liveliness_token",), _IN, ("alive/learner/learner",)),
@@ -85,9 +85,11 @@ _PERMS: dict[str, list[tuple[tuple[str, ...], str, tuple[str, ...]]]] = {
         (("declare_subscriber",), _OUT, ("traj/*",)),
         (("declare_subscriber",), _IN, ("weights", "ack/{a}", "status/learner", "depth/{a}")),
         (("put",), _OUT, ("weights", "ack/{a}", "status/learner", "depth/{a}")),
-        (("query",), _IN, ("expert/{a}", "weights/latest", "grant")),
-        (("declare_queryable",), _OUT, ("expert/{a}", "weights/latest", "grant")),
-        (("reply",), _OUT, ("expert/{a}", "weights/latest", "grant")),
+        # its own grant key only: a grant request names its actor, and the learner believes the key (iarl.flow)
+        (("query",), _IN, ("expert/{a}", "weights/latest", "grant/{a}")),
+        # the learner's grant queryable is declared on grant/*, included in no narrower rule (as traj/* above)
+        (("declare_queryable",), _OUT, ("expert/{a}", "weights/latest", "grant/*")),
+        (("reply",), _OUT, ("expert/{a}", "weights/latest", "grant/{a}")),
         (("liveliness_token",), _IN, ("alive/actor/{a}",)),
         (("declare_liveliness_subscriber", "liveliness_query"), _IN, ("alive/learner/*",)),
         (("liveliness_token",), _OUT, ("alive/learner/*",)),

@@ -46,6 +46,7 @@ REASONS = (
     "out_of_range",  # a chunk value outside what the environment and policy can produce (ChunkLimits)
     "unknown_field",  # a field (top level, or inside an array object) that the schema does not have
     "unknown_actor",
+    "wrong_actor",  # a request naming another actor than the key it came on (a grant request, iarl.flow)
     "bad_hash",  # weights whose content hash does not match their tensors
     "stale",  # older than the receiver accepts (weights version, policy lag, a reply to another query)
     "unsigned",  # weights without a signature where the receiver holds the learner's public key

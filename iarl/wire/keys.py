@@ -9,7 +9,8 @@ Everything of a run lives under `iarl/<run>/`, so two runs sharing a router neve
     iarl/<run>/eval                    evaluation results, put by the evaluator
     iarl/<run>/ack/<actor>             which chunk sequence numbers the learner took, put by the learner
     iarl/<run>/status/<role>           small progress messages of a service
-    iarl/<run>/grant                   queryable served by the learner: frames an actor may fly (iarl.flow)
+    iarl/<run>/grant/<actor>           queryable served by the learner (on grant/*): frames this actor may fly
+                                       (iarl.flow); per actor so the router's ACL lets X ask for X's grants only
     iarl/<run>/alive/<role>/<name>     liveliness tokens: a dead peer is seen, not waited on
     iarl/<run>/telemetry/<actor>       what one actor's drone is doing, at most ~10 Hz (the pilot console)
 
@@ -65,9 +66,19 @@ def expert(run: str, actor: str) -> str:
     return f"{run_prefix(run)}/expert/{check_name(actor, 'actor name')}"
 
 
-def grant(run: str) -> str:
-    """The learner's flow-control queryable: an actor asks here before it flies more frames."""
-    return f"{run_prefix(run)}/grant"
+def grant(run: str, actor: str) -> str:
+    """Where `actor` asks the learner for frames before it flies more (flow control, iarl.flow).
+
+    One key per actor rather than one `grant` key with the actor's name in the payload: the router's access
+    rules can then allow actor X only `grant/X` (iarl.wire.acl), so a login cannot spend or write off another
+    actor's grant; the learner checks the payload's name against the key (`actor_of_grant_key`).
+    """
+    return f"{run_prefix(run)}/grant/{check_name(actor, 'actor name')}"
+
+
+def grant_all(run: str) -> str:
+    """What the learner's grant queryable is declared on: every actor's grant key."""
+    return f"{run_prefix(run)}/grant/*"
 
 
 def eval_results(run: str) -> str:
@@ -119,6 +130,11 @@ def actor_of_traj_key(run: str, key: str) -> str:
 
 def actor_of_ack_key(run: str, key: str) -> str:
     return _last(run, key, "ack")
+
+
+def actor_of_grant_key(run: str, key: str) -> str:
+    """The actor a grant query's key names; ValueError for a wildcard (`grant/*`) or another shape."""
+    return _last(run, key, "grant")
 
 
 def parse_alive_key(run: str, key: str) -> tuple[str, str]:

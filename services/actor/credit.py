@@ -23,7 +23,7 @@ class CreditClient:
         from iarl.wire import keys
 
         self.session, self.run, self.actor, self.stop, self.m = session, run, actor, stop, m
-        self.key = keys.grant(run)
+        self.key = keys.grant(run, actor)  # its own key: the router lets this login ask no other
         self.ask_timeout_s = ask_timeout_s
         self.epoch, self.flown, self.limit, self.version = 0, 0, 0, -1
 

@@ -297,13 +297,21 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         try:
             payload = query.payload
             req = codec.decode_grant_request(payload.to_bytes() if payload is not None else b"")
+            # the router lets a login ask only its own grant/<actor> key (iarl.wire.acl), so the key, not the
+            # payload, says who asks: a request naming another actor would spend or write off that one's grant
+            try:
+                keyed = keys.actor_of_grant_key(args.run, str(query.key_expr))
+            except ValueError as e:
+                raise codec.WireError("wrong_actor", str(e)) from None
+            if keyed != req.actor:
+                raise codec.WireError("wrong_actor", f"grant request for {req.actor} on {query.key_expr}")
             query.reply(query.key_expr, codec.encode_grant(ledger.request(req)))
         except codec.WireError as e:
             grant_rejects.reject(e.reason, e.detail)
         finally:
             query.drop()
 
-    grant_q = session.declare_queryable(keys.grant(args.run), on_grant_request)
+    grant_q = session.declare_queryable(keys.grant_all(args.run), on_grant_request)
     status_key = keys.status(args.run, "learner")
     if args.queue_mb * 1024 * 1024 < codec.MAX_BYTES["traj"]:
         raise ServiceError(
