@@ -778,35 +778,48 @@ def test_arm_without_depth_or_a_range_sensor_never_arms_and_says_what_is_missing
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    reason="known race, issue 12 item 5: on a loaded machine the range sensors' staleness hold can fire before "
-    "the 1.5 s link timeout names the link (seen once in three CI runs); the fix is to attribute a hold to the "
-    "link when every vehicle stream stopped together",
-    strict=False,
-)
 def test_link_blackout_and_a_killed_vehicle_say_link_lost_once_each_with_bounded_holds(cluster):
     udp = free_udp_port()
     sitl, record = sitl_proc(cluster, "link", udp, ["--armed", "--scene", "empty", "--pilot-stick", "0,0",
                                                     "--handover-after", "1", "--blackout", "2:4"])  # fmt: skip
+    # --drain-timeout 1: the flight's last chunk stays unacknowledged (the learner trains per 100 frames)
     actor = actor_proc(cluster, "link", ["--system-address", f"udpin://127.0.0.1:{udp}", "--connect-wait", "60",
-                                         "--link-timeout", "1", "--link-lost-exit", "5", "--max-learner-gap", "0"])  # fmt: skip
+                                         "--link-timeout", "1", "--link-lost-exit", "5", "--max-learner-gap", "0",
+                                         "--drain-timeout", "1"])  # fmt: skip
     wait_for(
         lambda: "vehicle link back" in actor.text(), 90, "the blackout and the link's return", [sitl, actor]
     )
     time.sleep(2.0)
     rec = read_record(record)
+    blackout = next(e for e in rec if e["type"] == "blackout")
     back = next(e for e in rec if e["type"] == "link_back")
+    assert [e for e in setpoints(rec) if e["t"] < blackout["t"]]  # the actor was flying when the link went
     assert not [e for e in setpoints(rec) if e["t"] > back["t"]]  # no flying again without a hand-back
     sitl.kill()
     killed = time.monotonic()
-    assert actor.proc.wait(timeout=15) == 2
+    wait_for(lambda: "giving up after" in actor.text(), 30, "the actor to give up", [actor], every=0.05)
+    # --link-timeout, --link-lost-exit, --drain-timeout and a margin: the actor's own decision, timed at its
+    # error line; the interpreter's exit after it (torch's teardown) takes seconds more on a loaded machine
     took = time.monotonic() - killed
+    assert 1.0 + 5.0 - 0.2 <= took <= 1.0 + 5.0 + 1.0 + 2.0
+    assert actor.proc.wait(timeout=30) == 2
     text = actor.text()
-    assert 5.0 <= took <= 5.0 + 1.0 + 3.0  # --link-timeout, then --link-lost-exit, then the shutdown
+    lost = [ln for ln in text.splitlines() if "vehicle link lost" in ln]
     assert text.count("vehicle link lost: no MAVLink") == 2  # once per loss
+    assert "commanding Hold every 2s" in lost[0] and "the pilot had control" in lost[1]
+    # the blackout's Hold attempts: one at the loss, then at most one per 2 s
+    returned = next(ln for ln in text.splitlines() if "vehicle link back after" in ln)
+    lost_for = float(returned.split("vehicle link back after ")[1].split("s")[0])
+    attempts = int(returned.split("(")[1].split()[0])
+    assert 1 <= attempts <= lost_for / 2 + 1
     gave_up = next(ln for ln in text.splitlines() if "giving up after" in ln)
     assert int(gave_up.split("giving up after ")[1].split()[0]) <= 5 / 2 + 1  # one Hold per 2 s
-    assert "range sensor" not in text and "ultrasonic" not in text  # the reason is the link
+    # every stream stopped together: the hold is the link's, never a sensor's, however the streams' last
+    # messages were spaced (the 10 Hz ranges used to go stale before the 1 s link timeout and take the blame)
+    assert "range sensor" not in text and "ultrasonic" not in text and "position or attitude" not in text
+    assert "RC_CHANNELS stale" not in text
+    holds = [ln for ln in text.splitlines() if "holding level:" in ln]
+    assert len(holds) <= 1 and all("vehicle link silent" in ln for ln in holds)
     assert len([ln for ln in text.splitlines() if "WARNING" in ln or "ERROR" in ln]) <= 6
 
 

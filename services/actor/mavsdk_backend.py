@@ -78,6 +78,7 @@ ENTRY_CONFIRM_S = 3.0  # how long the OFFBOARD command may take to be acknowledg
 HANDBACK_PWM = 1700  # a hand-back switch above this is "on", below 1300 "off"
 HANDBACK_OFF_PWM = 1300
 LINK_HOLD_PERIOD_S = 2.0  # with the link lost, Hold is commanded at most once per this period
+LINK_SILENT = "vehicle link silent"  # a hold's reason while nothing comes from the vehicle
 
 
 def _pair(text: str) -> tuple[float, float]:
@@ -356,6 +357,12 @@ class MavsdkActor:
         from services.actor.spool import Spool
 
         args = self.args
+        # imported here, before any flight, though only episodes use them: the first import of iarl.rollout
+        # (it pulls in the expert) takes over a second, which stalled the first episode's setpoints past PX4's
+        # COM_OF_LOSS_T and dropped the vehicle into its offboard-loss failsafe
+        import iarl.rollout  # noqa: F401
+        import iarl.sim.env  # noqa: F401
+
         if args.max_tilt > 0.35:
             raise ServiceError("--max-tilt above 0.35 rad (20 degrees) is not a safe limit for this policy")
         if not 0.0 <= args.thrust_range[0] < args.thrust_range[1] <= 1.0:
@@ -587,11 +594,24 @@ class MavsdkActor:
                 list(t.ranges_t),
             )
 
+    def _link_silent(self, now: float) -> str | None:
+        """Nothing at all from the vehicle (HEARTBEAT, telemetry, RC, ranges) for over half of --max-obs-age:
+        every stream stopped together, so the cause is the link, not one sensor. None while anything arrives."""
+        quiet = now - self.vehicle.tel.link_t()
+        if quiet > self.args.max_obs_age / 2:
+            return f"{LINK_SILENT}: no MAVLink from the vehicle for {quiet:.1f}s"
+        return None
+
     def _problems(self, now: float) -> list[str]:
         """Every reason the actor must not fly the policy now (empty: it may)."""
         a = self.args
         _mode, _pos, pos_t, _att, att_t, _rc, rc_t, _r, ranges_t = self._snapshot()
         out = []
+        silent = self._link_silent(now)
+        if silent is not None:
+            # the vehicle's streams did not go stale one by one: naming the first to pass --max-obs-age (the
+            # ranges at 10 Hz often stop before the 20 Hz position) would blame a sensor for the link
+            out.append(silent)
         if self.depth is None:
             out.append("no depth image yet (iarl/<run>/depth/<actor>)")
         else:
@@ -600,14 +620,14 @@ class MavsdkActor:
             self.m["obs_age"].set(age)
             if age > a.max_obs_age:
                 out.append(f"depth image {age:.2f}s old")
-        if now - min(pos_t, att_t) > a.max_obs_age:
+        if silent is None and now - min(pos_t, att_t) > a.max_obs_age:
             out.append("position or attitude stale")
         for i, t in enumerate(ranges_t):
             if t == -math.inf:
                 out.append(f"no range sensor {US_NAMES[i]} (this drone needs left, front and right)")
-            elif now - t > a.max_obs_age:
+            elif silent is None and now - t > a.max_obs_age:
                 out.append(f"range sensor {US_NAMES[i].split(' ')[0]} stale")
-        if now - rc_t > a.max_obs_age:
+        if silent is None and now - rc_t > a.max_obs_age:
             out.append("RC_CHANNELS stale: the pilot's switch cannot be watched")
         if a.max_learner_gap and not self.learners and now - self.learner_seen > a.max_learner_gap:
             out.append(f"no learner for {now - self.learner_seen:.0f}s")
@@ -820,6 +840,7 @@ class MavsdkActor:
         self.episode_id = self.next_seq = int(time.time() * 1000) * 1000  # never reused by a restarted actor
         self.state = State.WAITING
         self.hold_since = self.entered_at = self.enter_sent_t = 0.0
+        self.hold_problem = ""
         self.hold_cmd_t = -math.inf
         self.hb_confirmed = False
         self.yaw_hold = 0.0
@@ -889,7 +910,7 @@ class MavsdkActor:
                     if self.had_control
                     else "the pilot had control: commanding nothing",
                 )
-                if self.had_control:
+                if self.had_control and not self.silent_hold():
                     self.m["holds"].labels(actor=a.actor, reason="link").inc()
                 self._end_episode("vehicle link lost")
                 self.guard.disarm()
@@ -916,6 +937,10 @@ class MavsdkActor:
                 v.set_mode("HOLD")  # whatever it did meanwhile, it is not flown by this actor any more
             self.had_control = False
         return True
+
+    def silent_hold(self) -> bool:
+        """Holding level because nothing came from the vehicle (already counted as a hold for the link)."""
+        return self.state is State.HOLDING and self.hold_problem.startswith(LINK_SILENT)
 
     def _arming(self, now: float) -> None:
         """--arm: arm once, only when everything needed to fly is present."""
@@ -1030,9 +1055,13 @@ class MavsdkActor:
         problem = self._problem(now)
         if problem is not None:
             self.m["holds"].labels(actor=a.actor, reason=_reason(problem)).inc()
-            log.warning("holding level: %s", problem)
+            if problem.startswith(LINK_SILENT):
+                # said once by the link watch ("vehicle link lost") at --link-timeout, if it lasts that long
+                log.info("holding level: %s", problem)
+            else:
+                log.warning("holding level: %s", problem)
             self._end_episode(f"hold: {problem}")
-            self.state, self.hold_since = State.HOLDING, now
+            self.state, self.hold_since, self.hold_problem = State.HOLDING, now, problem
             self._level()
             return
         outside = self._outside()
@@ -1061,6 +1090,8 @@ class MavsdkActor:
             log.info("observations back after %.1fs: flying a new episode", now - self.hold_since)
             self.state = State.FLYING
             self._new_episode()
+        elif problem.startswith(LINK_SILENT):
+            self._level()  # a Hold could not reach the vehicle: the link watch commands it at --link-timeout
         elif now - self.hold_since > self.args.hold_timeout:
             log.warning("still %s after %.1fs: ending offboard, Hold", problem, now - self.hold_since)
             self._hold(now, problem)
