@@ -1,10 +1,21 @@
-"""Child-process hygiene and layout shared by everything that starts `iarl` processes."""
+"""Child-process hygiene and layout shared by everything that starts `iarl` processes.
+
+`iarl up`, `iarl bench cluster` and the integration tests start services one way (`spawn_iarl`), wait for a
+port one way (`wait_listening`) and stop them one way (`stop_children`): a child started by any of them gets
+the same environment, log, session and death with its parent.
+"""
 
 from __future__ import annotations
 
 import contextlib
 import os
 import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
 
 
 def die_with_parent() -> None:
@@ -26,3 +37,66 @@ def learner_threads(actors: int, cores: int | None = None) -> int:
     del actors
     cores = cores or os.cpu_count() or 1
     return max(1, min(8, cores))
+
+
+def child_env(extra: Mapping[str, str] | None = None) -> dict[str, str]:
+    """A child's environment: this process's, unbuffered output (its log is read while it runs), one OpenMP
+    thread (each service sets its own torch threads; OpenMP's default of every core oversubscribes a small
+    machine running a cluster), then `extra`, which wins."""
+    return {**os.environ, "PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1", **(extra or {})}
+
+
+def spawn_iarl(
+    argv: Sequence[str], log: Path, env: Mapping[str, str] | None = None, module: str = "iarl.cli"
+) -> subprocess.Popen:
+    """`python -m iarl.cli ARGV` (or another of the project's modules) as a child, stdout and stderr appended
+    to `log`, stdin closed, environment `child_env(env)`.
+
+    Its own session, so a Ctrl-C at the terminal reaches the parent only, which then stops its children in
+    its own order; `die_with_parent`, so none outlives a parent killed outright. The parent closes its copy of
+    the log at once: the child holds its own.
+    """
+    with Path(log).open("ab") as f:
+        return subprocess.Popen(
+            [sys.executable, "-m", module, *argv],
+            stdout=f,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            env=child_env(env),
+            start_new_session=True,
+            preexec_fn=die_with_parent,
+        )
+
+
+def wait_listening(port: int, deadline_s: float, proc: subprocess.Popen) -> bool:
+    """True once something accepts on 127.0.0.1:`port`; False if `proc` exits first or `deadline_s` passes."""
+    end = time.monotonic() + deadline_s
+    while time.monotonic() < end:
+        if proc.poll() is not None:
+            return False
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.settimeout(0.2)
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return True
+        time.sleep(0.1)
+    return False
+
+
+def stop_children(procs: Sequence[subprocess.Popen], grace_s: float) -> list[int]:
+    """SIGTERM every child still running, all at once (so they shut down side by side), wait for them until
+    one deadline `grace_s` away, SIGKILL any left; returns their exit codes, in order.
+
+    Signals go through each Popen, i.e. to that PID, never to a name. A service winds down on SIGTERM
+    (services.common.stop_on_signals); SIGKILL is for one that hangs.
+    """
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    end = time.monotonic() + grace_s
+    for p in procs:
+        try:
+            p.wait(timeout=max(0.1, end - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(timeout=10)
+    return [p.returncode for p in procs]

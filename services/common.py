@@ -14,8 +14,6 @@ import sys
 import threading
 from collections.abc import Callable
 
-from iarl.process import die_with_parent  # noqa: F401  (re-exported for the services)
-
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 

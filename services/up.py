@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import signal
 import socket
 import subprocess
 import sys
@@ -27,8 +25,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from iarl import algorithms
-from iarl.process import learner_threads
-from services.common import ServiceError, die_with_parent, run_service
+from iarl.process import learner_threads, spawn_iarl, stop_children, wait_listening
+from services.common import ServiceError, run_service
 from services.secrets import ClusterSecrets, ensure_cluster_secrets
 
 FINAL_EVAL_GRACE_S = 180.0
@@ -106,19 +104,6 @@ def port_free(port: int, host: str = "127.0.0.1") -> bool:
         except OSError:
             return False
     return True
-
-
-def wait_listening(port: int, deadline_s: float, proc: subprocess.Popen) -> bool:
-    end = time.monotonic() + deadline_s
-    while time.monotonic() < end:
-        if proc.poll() is not None:
-            return False
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-            s.settimeout(0.2)
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return True
-        time.sleep(0.1)
-    return False
 
 
 def tail(path: Path, lines: int = 8) -> str:
@@ -343,22 +328,12 @@ def _up(args: argparse.Namespace, stop: threading.Event) -> int:
     status = Status(total, args.quiet, insecure)
     status.prefix = getattr(args, "status_prefix", None)
     # metrics of every child on loopback only, including those whose flags do not say (IARL_METRICS_HOST)
-    env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1", IARL_METRICS_HOST="127.0.0.1")
+    env = {"IARL_METRICS_HOST": "127.0.0.1"}
 
     def spawn(name: str, argv: list[str], essential: bool) -> Child:
         log = run_dir / "logs" / f"{name}.log"
-        with log.open("ab") as f:
-            # own session: Ctrl-C reaches `iarl up` only, which then stops the children in order
-            proc = subprocess.Popen(
-                [sys.executable, "-m", "iarl.cli", *argv],
-                stdout=f,
-                stderr=subprocess.STDOUT,
-                stdin=subprocess.DEVNULL,
-                env=env,
-                start_new_session=True,
-                preexec_fn=die_with_parent,
-            )
-        child = Child(name, proc, log, essential)
+        # in its own session (spawn_iarl): Ctrl-C reaches `iarl up` only, which then stops the children in order
+        child = Child(name, spawn_iarl(argv, log, env), log, essential)
         children.append(child)
         return child
 
@@ -468,17 +443,9 @@ def _watch(endpoint: str, run: str, status: Status, secrets: ClusterSecrets | No
 def _stop_all(children: list[Child]) -> None:
     """SIGTERM everyone (router last), wait, SIGKILL stragglers; no process is left behind."""
     order = [c for c in children if c.name != "router"] + [c for c in children if c.name == "router"]
+    # the router last, so the services can still reach each other while they wind down
     for group in (order[:-1], order[-1:]):
-        for c in group:
-            if c.proc.poll() is None:
-                c.proc.send_signal(signal.SIGTERM)
-        end = time.monotonic() + STOP_GRACE_S
-        for c in group:
-            try:
-                c.proc.wait(timeout=max(0.1, end - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                c.proc.kill()
-                c.proc.wait(timeout=5)
+        stop_children([c.proc for c in group], STOP_GRACE_S)
 
 
 def _summary(run_dir: Path, status: Status, children: list[Child]) -> None:

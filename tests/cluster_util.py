@@ -6,8 +6,6 @@ from __future__ import annotations
 import os
 import signal
 import socket
-import subprocess
-import sys
 import time
 import urllib.request
 from collections.abc import Callable
@@ -15,7 +13,7 @@ from pathlib import Path
 
 from prometheus_client.parser import text_string_to_metric_families
 
-from iarl.process import die_with_parent
+from iarl.process import spawn_iarl, stop_children, wait_listening
 
 
 def free_port() -> int:
@@ -25,22 +23,13 @@ def free_port() -> int:
 
 
 class Proc:
-    """One `python -m iarl.cli ...` child with its log in `log_dir`."""
+    """One `python -m iarl.cli ...` child with its log in `log_dir`, started as `iarl up` starts its own
+    (iarl.process.spawn_iarl); `env` is added to the child's environment."""
 
     def __init__(self, name: str, argv: list[str], log_dir: Path, env: dict | None = None) -> None:
         self.name, self.argv = name, argv
         self.log = log_dir / f"{name}.log"
-        self._f = self.log.open("ab")
-        child_env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1", **(env or {}))
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "iarl.cli", *argv],
-            stdout=self._f,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            env=child_env,
-            start_new_session=True,
-            preexec_fn=die_with_parent,
-        )
+        self.proc = spawn_iarl(argv, self.log, env)
 
     @property
     def pid(self) -> int:
@@ -60,15 +49,7 @@ class Proc:
 
     def stop(self, timeout: float = 15.0) -> int:
         """SIGTERM, then SIGKILL past `timeout`; returns the exit code."""
-        if self.alive():
-            os.kill(self.pid, signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                os.kill(self.pid, signal.SIGKILL)
-                self.proc.wait(timeout=10)
-        self._f.close()
-        return self.proc.returncode
+        return stop_children([self.proc], timeout)[0]
 
 
 def wait_for(
@@ -90,14 +71,15 @@ def wait_for(
 
 
 def wait_port(port: int, timeout: float, proc: Proc) -> None:
-    def up() -> bool:
-        if not proc.alive():
-            raise AssertionError(f"{proc.name} exited with {proc.proc.returncode}:\n{proc.text()[-3000:]}")
-        with socket.socket() as s:
-            s.settimeout(0.2)
-            return s.connect_ex(("127.0.0.1", port)) == 0
-
-    wait_for(up, timeout, f"port {port}", [proc])
+    """Wait until `proc` listens on `port`; fail with its log if it exits first or `timeout` passes."""
+    if wait_listening(port, timeout, proc.proc):
+        return
+    if not proc.alive():
+        raise AssertionError(f"{proc.name} exited with {proc.proc.returncode}:\n{proc.text()[-3000:]}")
+    tail = "\n".join(proc.text().splitlines()[-15:])
+    raise AssertionError(
+        f"timed out after {timeout:.0f}s waiting for port {port}\n--- {proc.name} ---\n{tail}"
+    )
 
 
 def scrape(port: int) -> dict[str, list]:

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from algo_util import SMALL, fly_chunks, small_batch, small_cfg, weights_digest
 
 from iarl.algos import (
     ALGORITHMS,
@@ -21,33 +22,11 @@ from iarl.algos import (
 from iarl.algos.batch import Batch, synthetic_chunks
 from iarl.algos.imitation import DAgger
 from iarl.algos.value_norm import ValueNormalizer
-from iarl.config import SEQ_LEN, AlgoConfig, ModelConfig
-from iarl.policy.model import PolicyRunner, weights_digest
+from iarl.config import DEPTH_H, DEPTH_W, N_FEATURES, SEQ_LEN
+from iarl.policy.model import PolicyRunner
 from iarl.trajectory import Chunk
 
-SMALL = ModelConfig(conv_channels=(4, 4, 8, 8), lstm_hidden=16, frame_embed=16)
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """These nets are small: one thread is faster than two, and far faster when the host is busy."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-def _cfg(mode: str = "chunk", **kw) -> AlgoConfig:
-    return AlgoConfig(seq_mode=mode, epochs=1, minibatch=4, **kw)
-
-
-def _batch(mode: str = "chunk", n: int = 6, seed: int = 0, mixed: bool = True) -> Batch:
-    cfg = _cfg(mode)
-    # 40-step episodes: chunks of 25 and 15 steps, so there is padding; ~30 % intervened
-    chunks = synthetic_chunks(n, cfg, hidden=SMALL.lstm_hidden, episode_len=40, g_frac=0.3, seed=seed)
-    b = Batch.from_chunks(chunks, cfg)
-    assert not mixed or 0 < int(b.g.sum()) < b.n_steps  # the mask tests need both kinds of step
-    return b
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _policy_grads(algo: IARL, b: Batch, t, term: str) -> list[torch.Tensor]:
@@ -67,8 +46,8 @@ def _first(mask: torch.Tensor) -> int:
 
 @pytest.mark.parametrize("mode", ["chunk", "window"])
 def test_surrogate_gradient_ignores_intervened_steps(mode: str) -> None:
-    algo = IARL(SMALL, _cfg(mode))
-    b = _batch(mode)
+    algo = IARL(SMALL, small_cfg(mode))
+    b = small_batch(mode)
     t = algo.prepare(b)
     ref = _policy_grads(algo, b, t, "surrogate")
     k = _first(b.g)  # an intervened step: its advantage, action and stored logp must not matter
@@ -102,8 +81,8 @@ def test_surrogate_gradient_ignores_intervened_steps(mode: str) -> None:
 
 @pytest.mark.parametrize("loss_mean", ["all_steps", "per_term"])
 def test_imitation_gradient_comes_from_intervened_steps_only(loss_mean: str) -> None:
-    algo = IARL(SMALL, dataclasses.replace(_cfg(), loss_mean=loss_mean))
-    b = _batch()
+    algo = IARL(SMALL, dataclasses.replace(small_cfg(), loss_mean=loss_mean))
+    b = small_batch()
     t = algo.prepare(b)
     ref = _policy_grads(algo, b, t, "imitation_loss")
     j, k = _first(~b.g), _first(b.g)
@@ -132,8 +111,8 @@ def test_imitation_gradient_comes_from_intervened_steps_only(loss_mean: str) -> 
 
 
 def test_value_loss_uses_every_valid_step() -> None:
-    algo = IARL(SMALL, _cfg())
-    b = _batch()
+    algo = IARL(SMALL, small_cfg())
+    b = small_batch()
     t = algo.prepare(b)
     out = algo.losses(b, torch.arange(b.n_rows), t)
     with torch.no_grad():
@@ -159,8 +138,8 @@ def test_value_loss_uses_every_valid_step() -> None:
 
 @pytest.mark.parametrize("mode", ["chunk", "window"])
 def test_padding_contributes_nothing(mode: str) -> None:
-    algo = IARL(SMALL, _cfg(mode))
-    b = _batch(mode)
+    algo = IARL(SMALL, small_cfg(mode))
+    b = small_batch(mode)
     assert int(b.lengths.min()) < SEQ_LEN  # there are padded rows
     t = algo.prepare(b)
     pad = ~b.slot_frame  # no context or step frame there (padding and the next-obs slot)
@@ -180,54 +159,17 @@ def _flown_chunks(algo: IARL, mode: str, n: int = 30) -> list[Chunk]:
     """Fly with a runner holding the algorithm's weights; every 4th step the expert has control."""
     runner = PolicyRunner(SMALL, mode, weights=algo.export_weights())
     rng = np.random.default_rng(0)
-    depth = rng.random((n + 1, 30, 45), dtype=np.float32)
-    feats = rng.random((n + 1, 120), dtype=np.float32)
-    chunks = []
-    for t0 in range(0, n, SEQ_LEN):
-        state, (cd, cf) = runner.chunk_start_state(), runner.context()
-        t = min(SEQ_LEN, n - t0)
-        g = (np.arange(t0, t0 + t) % 4 == 0).astype(np.uint8)
-        a_ref = rng.uniform(-1, 1, (t, 2)).astype(np.float32)
-        acts, logps = [], []
-        for i in range(t):
-            a, lp, _ = runner.step(depth[t0 + i], feats[t0 + i], rng)
-            acts.append(a_ref[i] if g[i] else a)
-            logps.append(0.0 if g[i] else lp)
-        term = np.zeros(t, np.uint8)
-        term[-1] = t0 + t == n
-        chunk = Chunk(
-            actor="a",
-            episode=0,
-            seq=t0 // SEQ_LEN,
-            version=0,
-            scenario=0,
-            t0=t0,
-            depth=depth[t0 : t0 + t],
-            features=feats[t0 : t0 + t],
-            action=np.stack(acts),
-            a_ref=a_ref,
-            g=g,
-            reward=np.full(t, 0.1, np.float32),
-            terminated=term,
-            truncated=np.zeros(t, np.uint8),
-            logp=np.asarray(logps, np.float32),
-            next_depth=depth[t0 + t],
-            next_features=feats[t0 + t],
-            state=state,
-            context_depth=cd,
-            context_features=cf,
-        )
-        chunk.check(hidden=SMALL.lstm_hidden)
-        chunks.append(chunk)
-    return chunks
+    depth = rng.random((n + 1, DEPTH_H, DEPTH_W), dtype=np.float32)
+    feats = rng.random((n + 1, N_FEATURES), dtype=np.float32)
+    return fly_chunks(runner, depth, feats, n, rng, expert_every=4, reward=0.1)[0]
 
 
 @pytest.mark.parametrize("mode", ["chunk", "window"])
 def test_ratio_is_one_against_logp_recorded_by_the_same_policy(mode: str) -> None:
-    algo = IARL(SMALL, _cfg(mode))
+    algo = IARL(SMALL, small_cfg(mode))
     with torch.no_grad():
         algo.policy.log_std.fill_(-0.5)  # sigma 0.61: the actions' log-probs are far from constant
-    b = Batch.from_chunks(_flown_chunks(algo, mode), _cfg(mode))
+    b = Batch.from_chunks(_flown_chunks(algo, mode), small_cfg(mode))
     t = algo.prepare(b)
     out = algo.losses(b, torch.arange(b.n_rows), t)
     ratio, g = out["ratio"].detach(), b.g[out["step"]]
@@ -241,8 +183,8 @@ def test_ratio_is_one_against_logp_recorded_by_the_same_policy(mode: str) -> Non
 
 
 def test_checkpoint_resumes_exactly(tmp_path) -> None:
-    cfg = _cfg()
-    b = _batch(n=6)
+    cfg = small_cfg()
+    b = small_batch(n=6)
     a = make_algorithm("iarl", SMALL, cfg, seed=1)
     a.update(b)
     a.beta = 0.125  # something not at its initial value
@@ -286,10 +228,10 @@ def test_load_checkpoint_never_unpickles_objects(tmp_path, capsys) -> None:
 
 @pytest.mark.parametrize("name", ALGORITHMS)
 def test_each_algorithm_runs_one_update(name: str) -> None:
-    cfg = _cfg(dagger_aggregate_frames=10, sl_epochs=2)
+    cfg = small_cfg(dagger_aggregate_frames=10, sl_epochs=2)
     algo = make_algorithm(name, SMALL, cfg)
     w0 = weights_digest(algo.export_weights())
-    stats = algo.update(_batch())
+    stats = algo.update(small_batch())
     assert stats["trained"] == 1.0
     assert all(isinstance(v, float) and math.isfinite(v) for v in stats.values()), stats
     for key in ("policy_loss", "imitation_loss", "sigma", "samples_per_s", "frames"):
@@ -303,23 +245,23 @@ def test_each_algorithm_runs_one_update(name: str) -> None:
 
 
 def test_variants_masks() -> None:
-    b = _batch()
-    noim = make_algorithm("iarl-noim", SMALL, _cfg())
+    b = small_batch()
+    noim = make_algorithm("iarl-noim", SMALL, small_cfg())
     assert noim.alpha == 0.0 and noim.name == "iarl-noim"
-    ppo = make_algorithm("ppo", SMALL, _cfg())
+    ppo = make_algorithm("ppo", SMALL, small_cfg())
     t = ppo.prepare(b)
     assert bool(t.on.all())  # no expert: every valid step is on-policy
     assert ppo.losses(b, torch.arange(b.n_rows), t)["imitation_loss"].item() == 0.0
-    iarl = make_algorithm("iarl", SMALL, _cfg())
+    iarl = make_algorithm("iarl", SMALL, small_cfg())
     assert torch.equal(iarl.prepare(b).on, ~b.g)
     with pytest.raises(ValueError):
-        make_algorithm("a3c", SMALL, _cfg())
+        make_algorithm("a3c", SMALL, small_cfg())
     with pytest.raises(ValueError, match="batch is for"):
-        iarl.update(_batch("window"))  # a window-mode batch for a chunk-mode learner
+        iarl.update(small_batch("window"))  # a window-mode batch for a chunk-mode learner
 
 
 def test_sl_lowers_mse_on_a_fixed_target() -> None:
-    cfg = _cfg(lr_policy=3e-3, sl_epochs=25)
+    cfg = small_cfg(lr_policy=3e-3, sl_epochs=25)
     chunks = synthetic_chunks(12, cfg, hidden=SMALL.lstm_hidden, episode_len=50, seed=5)
     rng = np.random.default_rng(1)
     w = rng.normal(0, 1, (120, 2)).astype(np.float32)
@@ -335,29 +277,29 @@ def test_sl_lowers_mse_on_a_fixed_target() -> None:
 
 
 def test_dagger_aggregates_and_trains_on_schedule() -> None:
-    cfg = _cfg(dagger_aggregate_frames=100)
+    cfg = small_cfg(dagger_aggregate_frames=100)
     algo = DAgger(SMALL, cfg, max_frames=150)
-    b1, b2 = _batch(n=2, seed=1, mixed=False), _batch(n=2, seed=2, mixed=False)  # 40 frames each
+    b1, b2 = small_batch(n=2, seed=1, mixed=False), small_batch(n=2, seed=2, mixed=False)  # 40 frames each
     w0 = weights_digest(algo.export_weights())
     s = algo.update(b1)
     assert s["trained"] == 0.0 and s["dataset_frames"] == 40.0
     assert weights_digest(algo.export_weights()) == w0
     algo.update(b2)
-    s = algo.update(_batch(n=2, seed=3, mixed=False))
+    s = algo.update(small_batch(n=2, seed=3, mixed=False))
     assert (
         s["trained"] == 1.0 and s["dataset_frames"] == 120.0 and weights_digest(algo.export_weights()) != w0
     )
     assert algo.parts[0].depth.dtype == torch.float16
     for i in range(3):
-        s = algo.update(_batch(n=2, seed=10 + i, mixed=False))
+        s = algo.update(small_batch(n=2, seed=10 + i, mixed=False))
     assert algo.dataset_frames <= 150  # bounded, oldest dropped
     assert s["trained"] == 1.0  # 120 new frames since the last training
 
 
 def test_dagger_state_roundtrip(tmp_path) -> None:
-    cfg = _cfg(dagger_aggregate_frames=1000)
+    cfg = small_cfg(dagger_aggregate_frames=1000)
     a = make_algorithm("dagger", SMALL, cfg)
-    a.update(_batch(n=2, mixed=False))
+    a.update(small_batch(n=2, mixed=False))
     save_checkpoint(tmp_path / "d.pt", a)
     c = make_algorithm("dagger", SMALL, cfg)
     c.load_state_dict(load_checkpoint(tmp_path / "d.pt")["state"])
@@ -368,8 +310,8 @@ def test_dagger_state_roundtrip(tmp_path) -> None:
 @pytest.mark.parametrize("mode", ["chunk", "window"])
 @torch.no_grad()
 def test_batch_select_and_concat_keep_rows_intact(mode: str) -> None:
-    algo = IARL(SMALL, _cfg(mode))
-    b = _batch(mode, n=6)
+    algo = IARL(SMALL, small_cfg(mode))
+    b = small_batch(mode, n=6)
     rows = torch.tensor([1, 2, 4])
     inp, step = b.inputs(rows)
     want = algo.policy(inp)[0]
@@ -390,8 +332,8 @@ def test_batch_select_and_concat_keep_rows_intact(mode: str) -> None:
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 @pytest.mark.parametrize("mode", ["chunk", "window"])
 def test_update_on_cuda(mode: str) -> None:
-    algo = make_algorithm("iarl", SMALL, dataclasses.replace(_cfg(mode), device="cuda"))
-    stats = algo.update(_batch(mode))
+    algo = make_algorithm("iarl", SMALL, dataclasses.replace(small_cfg(mode), device="cuda"))
+    stats = algo.update(small_batch(mode))
     assert all(math.isfinite(v) for v in stats.values())
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from algo_util import SMALL, small_cfg, small_chunks, weights_digest
 
 from iarl.algos import (
     CheckpointError,
@@ -22,19 +23,16 @@ from iarl.algos import (
     make_algorithm,
     save_checkpoint,
 )
-from iarl.algos.batch import Batch, synthetic_chunks
-from iarl.config import AlgoConfig, ModelConfig
-from iarl.policy.model import weights_digest
+from iarl.algos.batch import Batch
 
-SMALL = ModelConfig(conv_channels=(4, 4, 8, 8), lstm_hidden=16, frame_embed=16)
-CFG = AlgoConfig(seq_mode="chunk", epochs=1, minibatch=4)
+CFG = small_cfg()
 MARKER = "checkpoint-code-ran"
 
 
 def _algo(seed: int = 1, train: bool = True):
     a = make_algorithm("iarl", SMALL, CFG, seed=seed)
     if train:
-        a.update(Batch.from_chunks(synthetic_chunks(4, CFG, hidden=16, episode_len=40, seed=seed), CFG))
+        a.update(Batch.from_chunks(small_chunks(4, CFG, seed=seed), CFG))
     return a
 
 
@@ -164,7 +162,7 @@ def test_a_full_disk_keeps_the_previous_checkpoint(tmp_path, monkeypatch) -> Non
     a = _algo()
     save_checkpoint(path, a, {"version": 1})
     old = path.read_bytes()
-    a.update(Batch.from_chunks(synthetic_chunks(4, CFG, hidden=16, episode_len=40, seed=9), CFG))
+    a.update(Batch.from_chunks(small_chunks(4, CFG, seed=9), CFG))
 
     def enospc(*args, **kw):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))

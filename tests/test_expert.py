@@ -16,6 +16,7 @@ import sys
 
 import numpy as np
 import pytest
+from sim_util import HEADING_Y, obstacles
 
 from iarl.config import ExpertConfig, ScenarioConfig, SimConfig
 from iarl.expert import gate, gate_fit
@@ -29,25 +30,6 @@ from iarl.sim.env import NavigationEnv
 
 SIM, ECFG, SCFG = SimConfig(), ExpertConfig(), ScenarioConfig()
 R2 = math.sqrt(2.0)
-HEADING_Y = math.pi / 2
-
-
-@pytest.fixture(scope="module")
-def scenes():
-    # the lru_cache key Expert and gate.collect use, so the scenes are generated (or read) once per process
-    return scen.generate(SCFG, SIM, ECFG)
-
-
-def obstacles(*rows: tuple) -> scen.Obstacles:
-    """Obstacles from rows (kind, x, y, yaw, hx, hy, radius, height)."""
-    cols = list(zip(*rows, strict=True))
-    return scen.Obstacles(
-        kind=np.array(cols[0], dtype=np.int64),
-        **{
-            name: np.array(col, dtype=np.float64)
-            for name, col in zip(("x", "y", "yaw", "hx", "hy", "radius", "height"), cols[1:], strict=True)
-        },
-    )
 
 
 # --- 5. planner ----------------------------------------------------------------------------------------------

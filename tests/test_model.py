@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from algo_util import fly_chunks, weights_digest
 
 from iarl.algos.batch import Batch
 from iarl.config import DEPTH_H, DEPTH_W, N_FEATURES, SEQ_LEN, AlgoConfig, ModelConfig
@@ -14,20 +15,12 @@ from iarl.policy.model import (
     conv_out_hw,
     gaussian_kl,
     gaussian_logp,
-    weights_digest,
 )
-from iarl.trajectory import Chunk
 
 ATOL = 1e-5
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """These nets are small: one thread is faster than two, and far faster when the host is busy."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _frames(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -44,52 +37,6 @@ def _spread_heads(model: ActorCritic, seed: int = 1) -> None:
         w = model.policy.mean_head.weight
         w.copy_(torch.randn(w.shape, generator=g) * 0.5)
         model.policy.log_std.copy_(torch.tensor([-0.3, 0.2]))
-
-
-def _record(runner: PolicyRunner, depth: np.ndarray, feats: np.ndarray, n: int, seed: int = 0) -> tuple:
-    """Fly n steps with the runner, cutting chunks every SEQ_LEN steps the way an actor does."""
-    rng = np.random.default_rng(seed)
-    runner.reset()
-    chunks, mus = [], []
-    for t0 in range(0, n, SEQ_LEN):
-        state = runner.chunk_start_state()
-        ctx_d, ctx_f = runner.context()
-        t = min(SEQ_LEN, n - t0)
-        acts, logps = [], []
-        for i in range(t0, t0 + t):
-            a, lp, mu = runner.step(depth[i], feats[i], rng)
-            acts.append(a)
-            logps.append(lp)
-            mus.append(mu)
-        term = np.zeros(t, np.uint8)
-        term[-1] = t0 + t == n
-        chunks.append(
-            Chunk(
-                actor="a",
-                episode=0,
-                seq=t0 // SEQ_LEN,
-                version=0,
-                scenario=0,
-                t0=t0,
-                depth=depth[t0 : t0 + t],
-                features=feats[t0 : t0 + t],
-                action=np.stack(acts),
-                a_ref=np.zeros((t, 2), np.float32),
-                g=np.zeros(t, np.uint8),
-                reward=np.zeros(t, np.float32),
-                terminated=term,
-                truncated=np.zeros(t, np.uint8),
-                logp=np.asarray(logps, np.float32),
-                next_depth=depth[t0 + t],
-                next_features=feats[t0 + t],
-                state=state,
-                context_depth=ctx_d,
-                context_features=ctx_f,
-            )
-        )
-    for c in chunks:
-        c.check(hidden=runner.hidden_size)
-    return chunks, np.stack(mus)
 
 
 def test_shapes_and_init() -> None:
@@ -123,7 +70,7 @@ def test_window_mode_equals_windows_from_scratch() -> None:
     n = 40
     depth, feats = _frames(n + 1)
     runner = PolicyRunner(ModelConfig(), "window", weights=model.export_weights())
-    chunks, _ = _record(runner, depth, feats, n)
+    chunks, _ = fly_chunks(runner, depth, feats, n, np.random.default_rng(0))
     assert [c.context_depth.shape[0] for c in chunks] == [0, SEQ_LEN - 1]
     b = Batch.from_chunks(chunks, AlgoConfig(seq_mode="window"))
     inp, step = b.inputs(torch.arange(b.n_rows), with_next=True)
@@ -155,7 +102,7 @@ def test_runner_matches_learner(mode: str) -> None:
     n = 60  # three chunks: 25, 25, 10
     depth, feats = _frames(n + 1, seed=4)
     runner = PolicyRunner(ModelConfig(), mode, weights=model.export_weights())
-    chunks, runner_mu = _record(runner, depth, feats, n, seed=5)
+    chunks, runner_mu = fly_chunks(runner, depth, feats, n, np.random.default_rng(5))
     assert np.allclose(runner.sigma, np.exp([-0.3, 0.2]))
     b = Batch.from_chunks(chunks, AlgoConfig(seq_mode=mode))
     assert b.n_rows == 3 and b.n_steps == n

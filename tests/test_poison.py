@@ -13,11 +13,12 @@ import msgpack
 import numpy as np
 import pytest
 import torch
+from algo_util import SMALL, small_batch, small_cfg, small_chunks
 
 from iarl.algos import iarl as iarl_mod
 from iarl.algos import make_algorithm
-from iarl.algos.batch import Batch, synthetic_chunks
-from iarl.config import ACTION_DIM, AlgoConfig, ModelConfig, SimConfig
+from iarl.algos.batch import Batch
+from iarl.config import ACTION_DIM, SimConfig
 from iarl.metrics import Rejections
 from iarl.sim.env import base_reward
 from iarl.trajectory import (
@@ -31,27 +32,7 @@ from iarl.trajectory import (
 from iarl.wire import codec
 from iarl.wire.codec import WireError, decode_chunk, encode_chunk
 
-SMALL = ModelConfig(conv_channels=(4, 4, 8, 8), lstm_hidden=16, frame_embed=16)
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-def _cfg(**kw) -> AlgoConfig:
-    return AlgoConfig(**{"seq_mode": "chunk", "epochs": 1, "minibatch": 4, **kw})
-
-
-def _chunks(n: int = 4, seed: int = 0) -> list:
-    return synthetic_chunks(n, _cfg(), hidden=SMALL.lstm_hidden, episode_len=40, g_frac=0.3, seed=seed)
-
-
-def _batch(n: int = 6, seed: int = 0) -> Batch:
-    return Batch.from_chunks(_chunks(n, seed), _cfg())
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def reason_of(data: bytes, **kw) -> str:
@@ -62,7 +43,7 @@ def reason_of(data: bytes, **kw) -> str:
 
 def _mutated(mutate) -> bytes:
     """A valid chunk message with one array changed (the codec is bypassed at the sender, as an attacker would)."""
-    msg = msgpack.unpackb(encode_chunk(_chunks(1)[0]), raw=False)
+    msg = msgpack.unpackb(encode_chunk(small_chunks(1)[0]), raw=False)
     arrays = {k: np.frombuffer(v["data"], v["dtype"]).reshape(v["shape"]).copy() for k, v in _arrays(msg)}
     mutate(arrays)
     for k, a in arrays.items():
@@ -105,7 +86,7 @@ def test_logp_bounds_hold_every_sample_of_the_gaussian_head() -> None:
 
 
 def test_real_chunks_pass() -> None:
-    for c in _chunks(8):
+    for c in small_chunks(8):
         assert decode_chunk(encode_chunk(c), hidden=SMALL.lstm_hidden).seq == c.seq
     # a collision step, and r_mix of an intervened collision, are legal rewards
     ok = _mutated(lambda a: a["reward"].__setitem__(slice(0, 2), [-25.0, -30.0]))
@@ -162,7 +143,7 @@ def test_rejections_are_counted_by_reason(caplog) -> None:
         _mutated(_set("logp", -1e4)),
         _mutated(_set("action", [-30.0, 0.0])),
         _with_extra_field("junk", 1),
-        encode_chunk(_chunks(1)[0]),  # a good one in between is accepted
+        encode_chunk(small_chunks(1)[0]),  # a good one in between is accepted
     ]
     accepted = 0
     for p in payloads:
@@ -180,7 +161,7 @@ def test_rejections_are_counted_by_reason(caplog) -> None:
 
 
 def _with_extra_field(name: str, value) -> bytes:
-    msg = msgpack.unpackb(encode_chunk(_chunks(1)[0]), raw=False)
+    msg = msgpack.unpackb(encode_chunk(small_chunks(1)[0]), raw=False)
     msg[name] = value
     return msgpack.packb(msg, use_bin_type=True)
 
@@ -218,7 +199,7 @@ def test_every_schema_refuses_an_unknown_field() -> None:
         ),
         codec.decode_eval: codec.encode_eval(codec.EvalResult(1, 1.0, 2.0, 0.1, 0.0, 1.0, 1)),
         codec.decode_ack: codec.encode_ack("a", [1, 2, 5]),
-        codec.decode_chunk: encode_chunk(_chunks(1)[0]),
+        codec.decode_chunk: encode_chunk(small_chunks(1)[0]),
     }
     for decode, data in good.items():
         decode(data)  # the untouched message is fine
@@ -229,7 +210,7 @@ def test_every_schema_refuses_an_unknown_field() -> None:
 
 
 def test_an_unknown_key_inside_an_array_object_is_refused() -> None:
-    msg = msgpack.unpackb(encode_chunk(_chunks(1)[0]), raw=False)
+    msg = msgpack.unpackb(encode_chunk(small_chunks(1)[0]), raw=False)
     msg["reward"]["note"] = "x"
     assert reason_of(msgpack.packb(msg, use_bin_type=True)) == "unknown_field"
 
@@ -245,8 +226,8 @@ def test_a_container_where_a_number_belongs_is_refused_before_it_is_built() -> N
 
 
 def test_clamped_ratio_gives_the_same_losses_on_ordinary_data(monkeypatch) -> None:
-    b = _batch()
-    algo = make_algorithm("iarl", SMALL, _cfg(), seed=3)
+    b = small_batch()
+    algo = make_algorithm("iarl", SMALL, small_cfg(), seed=3)
     algo.update(b)  # move off the behaviour policy so the ratios are not all 1
     t = algo.prepare(b)
     rows = torch.arange(b.n_rows)
@@ -259,10 +240,10 @@ def test_clamped_ratio_gives_the_same_losses_on_ordinary_data(monkeypatch) -> No
 
 
 def test_clamped_ratio_stays_finite_for_an_absurd_behaviour_logp(monkeypatch) -> None:
-    b = _batch()
+    b = small_batch()
     on = ~b.g
     b.logp[on.nonzero()[0, 0]] = -1e4  # past validation, straight to the algorithm
-    algo = make_algorithm("iarl", SMALL, _cfg(), seed=3)
+    algo = make_algorithm("iarl", SMALL, small_cfg(), seed=3)
     t = algo.prepare(b)
     out = algo.losses(b, torch.arange(b.n_rows), t)
     assert torch.isfinite(out["ratio"]).all() and out["ratio"].max() <= math.exp(20.0) * 1.0001
@@ -306,8 +287,8 @@ CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
     "name, device", [("iarl", "cpu"), ("ppo", "cpu"), pytest.param("iarl", "cuda", marks=CUDA)]
 )
 def test_update_that_produces_nan_rolls_back(name: str, device: str, monkeypatch, caplog) -> None:
-    b = _batch()
-    algo = make_algorithm(name, SMALL, _cfg(device=device), seed=1)
+    b = small_batch()
+    algo = make_algorithm(name, SMALL, small_cfg(device=device), seed=1)
     assert algo.update(b)["trained"] == 1.0  # optimizer moments and value statistics now exist
     algo.beta = 0.25
     before = _state_copy(algo)
@@ -333,11 +314,11 @@ def test_update_that_produces_nan_rolls_back(name: str, device: str, monkeypatch
 
 
 def test_a_huge_but_finite_reward_past_validation_is_rolled_back(caplog) -> None:
-    b = _batch()
+    b = small_batch()
     b.reward[3] = 3e38  # the attack of issue 11, fed to the algorithm directly
     b.r_mix[3] = 3e38
-    algo = make_algorithm("iarl", SMALL, _cfg(), seed=1)
-    algo.update(_batch(seed=1))
+    algo = make_algorithm("iarl", SMALL, small_cfg(), seed=1)
+    algo.update(small_batch(seed=1))
     before = _state_copy(algo)
     with caplog.at_level(logging.WARNING, logger="iarl.algos.base"):
         stats = algo.update(b)
@@ -349,9 +330,9 @@ def test_a_huge_but_finite_reward_past_validation_is_rolled_back(caplog) -> None
 
 
 def test_a_non_finite_batch_is_refused_before_training(monkeypatch) -> None:
-    b = _batch()
+    b = small_batch()
     b.logp[0] = float("inf")
-    algo = make_algorithm("iarl", SMALL, _cfg(), seed=1)
+    algo = make_algorithm("iarl", SMALL, small_cfg(), seed=1)
     before = _state_copy(algo)
 
     def must_not_train(self, batch):
@@ -365,8 +346,8 @@ def test_a_non_finite_batch_is_refused_before_training(monkeypatch) -> None:
 
 
 def test_an_exception_inside_an_update_rolls_back_and_propagates(monkeypatch) -> None:
-    b = _batch()
-    algo = make_algorithm("iarl", SMALL, _cfg(epochs=2), seed=1)
+    b = small_batch()
+    algo = make_algorithm("iarl", SMALL, small_cfg(epochs=2), seed=1)
     algo.update(b)
     before = _state_copy(algo)
     real = type(algo).losses
@@ -386,12 +367,12 @@ def test_an_exception_inside_an_update_rolls_back_and_propagates(monkeypatch) ->
 
 @pytest.mark.parametrize("name", ["sl", "dagger"])
 def test_imitation_update_that_overflows_rolls_back(name: str) -> None:
-    cfg = _cfg(dagger_aggregate_frames=10, sl_epochs=1)
+    cfg = small_cfg(dagger_aggregate_frames=10, sl_epochs=1)
     algo = make_algorithm(name, SMALL, cfg, seed=1)
-    algo.update(Batch.from_chunks(_chunks(4), cfg))
+    algo.update(Batch.from_chunks(small_chunks(4), cfg))
     before = _state_copy(algo)
     parts = list(getattr(algo, "parts", []))
-    b = Batch.from_chunks(_chunks(4, seed=2), cfg)
+    b = Batch.from_chunks(small_chunks(4, seed=2), cfg)
     b.a_ref[:] = 1e30  # finite, past validation; squared it is inf in float32
     stats = algo.update(b)
     assert stats["trained"] == 0.0 and stats["rejected"] == 1.0

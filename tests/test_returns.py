@@ -18,13 +18,7 @@ G, L = 0.96, 0.98
 GL = G * L  # 0.9408
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """These nets are small: one thread is faster than two, and far faster when the host is busy."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_terminated_episode_no_bootstrap() -> None:

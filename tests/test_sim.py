@@ -11,6 +11,7 @@ import warnings
 
 import numpy as np
 import pytest
+from sim_util import HEADING_Y, obstacles
 
 from iarl.config import DEPTH_H, DEPTH_W, N_BINS, N_FEATURES, ExpertConfig, ScenarioConfig, SimConfig
 from iarl.sim import scenarios as scen
@@ -20,19 +21,6 @@ from iarl.sim.sensors import Sensors, goal_angle, two_hot
 from iarl.sim.world import World
 
 CFG = SimConfig()
-HEADING_Y = math.pi / 2  # the task's heading: +y; forward = +y, right = +x, left = -x
-
-
-def obstacles(*rows: tuple) -> scen.Obstacles:
-    """Obstacles from rows (kind, x, y, yaw, hx, hy, radius, height)."""
-    cols = list(zip(*rows, strict=True)) if rows else [()] * 8
-    return scen.Obstacles(
-        kind=np.array(cols[0], dtype=np.int64),
-        **{
-            name: np.array(col, dtype=np.float64)
-            for name, col in zip(("x", "y", "yaw", "hx", "hy", "radius", "height"), cols[1:], strict=True)
-        },
-    )
 
 
 def box(x: float, y: float, hx: float, hy: float, yaw: float = 0.0, height: float = 3.0) -> tuple:
@@ -58,12 +46,6 @@ def world():
     w = World(CFG)
     yield w
     w.close()
-
-
-@pytest.fixture(scope="module")
-def scenes():
-    # the same lru_cache key as Expert and gate.collect use, so the 100 scenes are generated once per process
-    return scen.generate(ScenarioConfig(), SimConfig(), ExpertConfig())
 
 
 def terminal_speed(tilt: float, cfg: SimConfig = CFG) -> float:

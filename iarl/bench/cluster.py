@@ -23,16 +23,14 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import signal
 import socket
 import subprocess
-import sys
 import tempfile
 import time
 import urllib.request
 from pathlib import Path
 
-from iarl.process import die_with_parent, learner_threads
+from iarl.process import learner_threads, spawn_iarl, stop_children, wait_listening
 
 
 def _free_port() -> int:
@@ -88,30 +86,18 @@ class _Cluster:
         endpoint = f"tcp/127.0.0.1:{self.port}"
         run = f"bench-{tag}"
         common = ["--run", run, "--connect", endpoint]
-        env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
         self.procs: list[subprocess.Popen] = []
 
-        def spawn(name: str, argv: list[str]) -> None:
-            with (log_dir / f"{run}-{name}.log").open("ab") as f:
-                self.procs.append(
-                    subprocess.Popen(
-                        [sys.executable, "-m", "iarl.cli", *argv],
-                        stdout=f,
-                        stderr=subprocess.STDOUT,
-                        stdin=subprocess.DEVNULL,
-                        env=env,
-                        start_new_session=True,
-                        preexec_fn=die_with_parent,
-                    )
-                )
+        def spawn(name: str, argv: list[str]) -> subprocess.Popen:
+            self.procs.append(spawn_iarl(argv, log_dir / f"{run}-{name}.log"))
+            return self.procs[-1]
 
-        spawn("router", ["router", "--listen", endpoint])
-        end = time.monotonic() + 20
-        while time.monotonic() < end:
-            with socket.socket() as s:
-                if s.connect_ex(("127.0.0.1", self.port)) == 0:
-                    break
-            time.sleep(0.1)
+        router = spawn("router", ["router", "--listen", endpoint])
+        if not wait_listening(self.port, 20.0, router):
+            # the logs live in a temporary folder that is gone once the bench returns: say the tail here
+            self.stop()
+            log = (log_dir / f"{run}-router.log").read_text(errors="replace")[-2000:]
+            raise RuntimeError(f"the router did not start on {endpoint}:\n{log}")
         spawn(
             "learner",
             [
@@ -146,15 +132,7 @@ class _Cluster:
             time.sleep(0.5)
 
     def stop(self) -> None:
-        for p in reversed(self.procs):
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for p in reversed(self.procs):
-            try:
-                p.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(timeout=5)
+        stop_children(self.procs[::-1], 15.0)
 
 
 def _collection_alone(n_actors: int, seconds: float, log_dir: Path) -> dict:

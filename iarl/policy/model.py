@@ -21,7 +21,6 @@ The learner-side entry point is `SeqNet.hidden(SeqInputs)`; the actor side is `P
 
 from __future__ import annotations
 
-import hashlib
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -199,20 +198,6 @@ class ValueNet(SeqNet):
     def forward(self, inp: SeqInputs) -> Tensor:
         """-> V (M,)."""
         return self.value(self.hidden(inp))
-
-
-# --- weights on the wire ------------------------------------------------------------------------------
-
-
-def weights_digest(weights: dict[str, np.ndarray]) -> str:
-    """sha256 over the sorted names, dtypes, shapes and bytes (C order) of a weights dict."""
-    h = hashlib.sha256()
-    for name in sorted(weights):
-        arr = np.ascontiguousarray(weights[name])
-        h.update(name.encode())
-        h.update(b"\0" + arr.dtype.str.encode() + b"\0" + repr(tuple(arr.shape)).encode() + b"\0")
-        h.update(arr.tobytes())
-    return h.hexdigest()
 
 
 class ActorCritic(nn.Module):
