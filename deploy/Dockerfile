@@ -55,6 +55,7 @@ ENV PATH=/opt/venv/bin:$PATH \
     OMP_NUM_THREADS=1 \
     IARL_CACHE=/opt/iarl/cache
 COPY --chmod=0755 deploy/iarl-actor-pair.sh /usr/local/bin/iarl-actor-pair
+COPY --chmod=0755 deploy/iarl-login.sh /usr/local/bin/iarl-login
 COPY --chmod=0755 deploy/iarl-healthcheck.py /usr/local/bin/iarl-healthcheck
 # the code, without dependencies (they are all in the layer above); the source is bind-mounted, not kept
 RUN --mount=type=bind,target=/src,rw \
@@ -67,12 +68,16 @@ RUN --mount=type=bind,source=deploy/build-caches.sh,target=/usr/local/bin/iarl-b
     --mount=type=cache,target=/var/cache/iarl-build \
     sh /usr/local/bin/iarl-build-caches /var/cache/iarl-build "${GATE_FRAMES}"
 
-# non-root, numeric (Kubernetes runAsNonRoot can check it); /data is where the named volumes mount (a new named
-# volume copies this folder's owner)
+# non-root, numeric (Kubernetes runAsNonRoot can check it); /data and /secrets/<part> are where the named volumes
+# mount (a new named volume copies its mount point's owner and mode: the secrets service, uid 10001, can write its
+# volumes, and they are 0700)
 RUN groupadd --system --gid 10001 iarl \
     && useradd --system --uid 10001 --gid 10001 --home-dir /home/iarl --create-home --shell /usr/sbin/nologin iarl \
     && mkdir -p /data/runs /data/spool \
-    && chown -R 10001:10001 /data
+    && chown -R 10001:10001 /data \
+    && mkdir -p /secrets/all /secrets/router /secrets/learner /secrets/evaluator /secrets/actors \
+    && chown -R 10001:10001 /secrets \
+    && chmod 0700 /secrets/all /secrets/router /secrets/learner /secrets/evaluator /secrets/actors
 USER 10001:10001
 WORKDIR /data
 # every iarl process of the container that serves --metrics-port answers /metrics (the compose file sets the same)

@@ -4,8 +4,8 @@
 #
 # It changes only what the CI machine forces, nothing the cluster does:
 # - host networking on 127.0.0.1 (no container network may be used there): every service binds loopback and
-#   finds the others through extra_hosts; the actor replicas claim port slots (IARL_ACTOR_SLOTS, see
-#   iarl-actor-pair.sh) since they share the host's ports and name;
+#   finds the others through extra_hosts; the actor replicas serve their metrics on their login slot's ports
+#   (IARL_ACTOR_SLOT_STRIDE, see iarl-actor-pair.sh) since they share the host's ports and name;
 # - local images only: the iarl image built by the script, and a STAND-IN for prom/prometheus built from
 #   Debian's prometheus package (scripts/build_base_images.sh), with prometheus.ci.yml (the same jobs and rules
 #   for loopback); Grafana has no Debian or PyPI build, so it is left out here (profile `grafana`) and checked
@@ -18,6 +18,10 @@ x-loopback-hosts: &loopback-hosts
   - "prometheus:127.0.0.1"
 
 services:
+  secrets:
+    # no network at all (network_mode: none in docker-compose.yml); the local image only
+    pull_policy: never
+
   router:
     network_mode: host
     networks: !reset []
@@ -38,7 +42,7 @@ services:
     extra_hosts: *loopback-hosts
     pull_policy: never
     environment:
-      IARL_ACTOR_SLOTS: "4"
+      IARL_ACTOR_SLOT_STRIDE: "10"
 
   evaluator:
     network_mode: host

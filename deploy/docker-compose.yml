@@ -7,6 +7,10 @@
 # Every size is an environment variable with the paper's value as default (IARL_ITERATION_FRAMES=10000, ...);
 # see deploy/README.md. The services run the same `iarl` verbs as `iarl up`; tests/test_deploy.py runs these
 # very commands as local processes.
+#
+# Secure by default, as `iarl up`: the one-shot `secrets` service makes this cluster's logins, access rules and the
+# learner's signing key on first start (kept on named volumes, files 0600), and every other service mounts only its
+# own part of them (deploy/README.md, "The compose cluster"). IARL_INSECURE=1 runs without any of them and says so.
 name: iarl
 
 x-iarl: &iarl
@@ -25,32 +29,74 @@ x-iarl: &iarl
     driver: json-file
     options: {max-size: "${IARL_LOG_MAX_SIZE:-10m}", max-file: "${IARL_LOG_MAX_FILES:-5}"}
   depends_on:
+    secrets:
+      condition: service_completed_successfully
     router:
       condition: service_started
   environment: &iarl-env
     IARL_LOG: ${IARL_LOG:-INFO}
     OMP_NUM_THREADS: "1"
+    # 1: no logins, no access rules, unsigned weights (each service says so when it starts); 0: secure
+    IARL_INSECURE: ${IARL_INSECURE:-0}
     # TLS towards the router (deploy/README.md, "Across hosts with TLS"): connect to tls/router:7447 with
     # IARL_ROUTER_ENDPOINT and mount the PEM files (e.g. a ./pki folder); empty: plain TCP
     IARL_TLS_CA: ${IARL_TLS_CA:-}
     IARL_TLS_CERT: ${IARL_TLS_CERT:-}
     IARL_TLS_KEY: ${IARL_TLS_KEY:-}
-    # the learner's Ed25519 public key (`iarl secrets` makes the pair): followers load only weights it signed
-    IARL_LEARNER_KEY: ${IARL_LEARNER_KEY:-}
   stop_grace_period: 30s
   networks: [iarl]
 
 services:
+  secrets:
+    # one-shot, before every other service (each waits for it to complete): `iarl secrets` makes or completes the
+    # cluster's credentials on the `secrets` volume (0700 folder, 0600 files; a later `up` keeps the passwords and
+    # the learner's key, `down -v` deletes them) and copies to one volume per kind of service only what it needs:
+    # router (logins, access rules), learner (its login, the signing key), evaluator and actors (their logins, the
+    # learner's public key). IARL_ACTOR_SLOTS logins actor<k>/expert<k> are made ahead for the actor replicas.
+    image: ${IARL_IMAGE:-iarl:0.1.0}
+    command:
+      - secrets
+      - --run
+      - ${IARL_RUN:-iarl}
+      - --actors
+      - ${IARL_ACTOR_SLOTS:-8}
+      - --out
+      - /secrets/all
+      - --split
+      - /secrets
+    restart: on-failure
+    init: true
+    logging: *logging
+    # it talks to no one
+    network_mode: none
+    deploy:
+      resources:
+        limits: {cpus: "0.5", memory: "256m"}
+    healthcheck:
+      disable: true
+    volumes:
+      - secrets:/secrets/all
+      - secrets-router:/secrets/router
+      - secrets-learner:/secrets/learner
+      - secrets-evaluator:/secrets/evaluator
+      - secrets-actors:/secrets/actors
+
   router:
     # `iarl router` from the iarl image (the zenoh runtime of constraints.txt' eclipse-zenoh binding): scraped by
     # Prometheus on 9104. The official zenohd image instead: docker-compose.zenohd.yml (no /metrics there).
     image: ${IARL_IMAGE:-iarl:0.1.0}
-    # --insecure: the compose network is private and the host port is on loopback; for logins, access rules and
-    # TLS set IARL_USRPWD_FILE / IARL_ACL_FILE / IARL_ROUTER_TLS_* (deploy/README.md, "Threat model")
-    command: [router, --listen, "${IARL_ROUTER_LISTEN:-tcp/0.0.0.0:7447}", --insecure, --metrics-port, "9104"]
+    # iarl-login adds --usrpwd-file and --acl-file from the router's secrets volume (or, with IARL_INSECURE=1,
+    # --insecure); TLS: IARL_ROUTER_LISTEN=tls/... and IARL_ROUTER_TLS_* (deploy/README.md, "Threat model")
+    entrypoint: [iarl-login]
+    command: [router, --listen, "${IARL_ROUTER_LISTEN:-tcp/0.0.0.0:7447}", --metrics-port, "9104"]
     restart: unless-stopped
     init: true
     logging: *logging
+    depends_on:
+      secrets:
+        condition: service_completed_successfully
+    volumes:
+      - secrets-router:/secrets/router:ro
     deploy:
       resources:
         limits: {cpus: "${IARL_ROUTER_CPUS:-1}", memory: "${IARL_ROUTER_MEMORY:-512m}"}
@@ -60,8 +106,7 @@ services:
       - "127.0.0.1:${IARL_ROUTER_HOST_PORT:-7447}:7447"
     environment:
       IARL_LOG: ${IARL_LOG:-INFO}
-      IARL_USRPWD_FILE: ${IARL_USRPWD_FILE:-}
-      IARL_ACL_FILE: ${IARL_ACL_FILE:-}
+      IARL_INSECURE: ${IARL_INSECURE:-0}
       IARL_ROUTER_TLS_CERT: ${IARL_ROUTER_TLS_CERT:-}
       IARL_ROUTER_TLS_KEY: ${IARL_ROUTER_TLS_KEY:-}
       IARL_TLS_CA: ${IARL_TLS_CA:-}
@@ -77,6 +122,8 @@ services:
 
   learner:
     <<: *iarl
+    # iarl-login adds --user learner, --password-file and --signing-key from the learner's secrets volume
+    entrypoint: [iarl-login]
     command:
       - learner
       - --algo
@@ -110,6 +157,7 @@ services:
       - "9100"
     volumes:
       - runs:/data
+      - secrets-learner:/secrets/learner:ro
     deploy:
       resources:
         limits: {cpus: "${IARL_LEARNER_CPUS:-2}", memory: "${IARL_LEARNER_MEMORY:-8g}"}
@@ -121,8 +169,8 @@ services:
       start_period: 60s
 
   actor:
-    # one simulated drone + its own expert per replica, both named after the container's hostname
-    # (deploy/iarl-actor-pair.sh): `docker compose up --scale actor=N`
+    # one simulated drone + its own expert per replica: `docker compose up --scale actor=N` (N <= IARL_ACTOR_SLOTS).
+    # Each replica claims a free login slot k and runs as actor<k> / expert<k> (deploy/iarl-actor-pair.sh)
     <<: *iarl
     entrypoint: ["iarl-actor-pair"]
     command:
@@ -158,13 +206,15 @@ services:
       - "9102"
     environment:
       <<: *iarl-env
-      # the actor's and its expert's name; empty: the container's hostname (one per replica)
+      # force the actor's and its expert's name (IARL_INSECURE=1 only: a secure replica has its slot's name)
       IARL_ACTOR_NAME: ${IARL_ACTOR_NAME:-}
-      # host networking only (docker-compose.ci.yml): replicas claim port slots, see iarl-actor-pair.sh
-      IARL_ACTOR_SLOTS: ${IARL_ACTOR_SLOTS:-0}
+      # host networking only (docker-compose.ci.yml): slot k serves its metrics ports + k * this stride
+      IARL_ACTOR_SLOT_STRIDE: ${IARL_ACTOR_SLOT_STRIDE:-0}
     volumes:
       # a MAVSDK actor's spool of unacknowledged chunks (runs/<run>/spool/<actor> under /data)
       - spool:/data/runs
+      # every slot's actor and expert logins, the slot locks and the learner's public key
+      - secrets-actors:/secrets/actors:ro
     deploy:
       resources:
         limits: {cpus: "${IARL_ACTOR_CPUS:-1}", memory: "${IARL_ACTOR_MEMORY:-3g}"}
@@ -177,6 +227,8 @@ services:
 
   evaluator:
     <<: *iarl
+    # iarl-login adds --user evaluator, --password-file and --learner-key from the evaluator's secrets volume
+    entrypoint: [iarl-login]
     command:
       - evaluator
       - --out
@@ -201,6 +253,7 @@ services:
       - "9101"
     volumes:
       - runs:/data
+      - secrets-evaluator:/secrets/evaluator:ro
     deploy:
       resources:
         limits: {cpus: "${IARL_EVALUATOR_CPUS:-1}", memory: "${IARL_EVALUATOR_MEMORY:-3g}"}
@@ -279,3 +332,9 @@ volumes:
   grafana-data: {}
   # MAVSDK actors' spools (runs/<run>/spool/<actor>): chunks not yet acknowledged survive a restart
   spool: {}
+  # the cluster's credentials (the secrets service's only), and each kind of service's part of them
+  secrets: {}
+  secrets-router: {}
+  secrets-learner: {}
+  secrets-evaluator: {}
+  secrets-actors: {}

@@ -3,25 +3,34 @@
 #
 #   iarl-actor-pair <expert args...> -- <actor args...>
 #
-# The name is $IARL_ACTOR_NAME, or else the container's hostname (unique per `--scale` replica), sanitised to
-# what iarl accepts as a name (1-64 of A-Z a-z 0-9 _ -), and appended as `--actor NAME` to both commands, so
-# the actor asks exactly its own expert (iarl/<run>/expert/NAME). SIGTERM/SIGINT are passed to both; when
-# either process exits the other is stopped and the container exits with the first one's code, so
-# `restart: on-failure` restarts the pair together.
+# The name is appended as `--actor NAME` to both commands, so the actor asks exactly its own expert
+# (iarl/<run>/expert/NAME). SIGTERM/SIGINT are passed to both; when either process exits the other is stopped and
+# the container exits with the first one's code, so `restart: on-failure` restarts the pair together.
 #
-# Host networking (`network_mode: host`, deploy/docker-compose.ci.yml): every replica then shares the host's name
-# and ports. With IARL_ACTOR_SLOTS=N the pair claims the first free slot k in 0..N-1 (an abstract unix socket
-# `@iarl-actor-slot-k`, per network namespace, held until the pair exits, so two replicas never get one slot),
-# is named NAME-k, and serves its --metrics-port values plus IARL_ACTOR_SLOT_STRIDE*k (default 10: slot 1 of
-# 9102/9103 is 9112/9113).
+# Slots (deploy/README.md, "The compose cluster"): the one-shot `secrets` service makes, in the actors' folder
+# $IARL_SECRETS_DIR/actors (default /secrets/actors), the logins actor<k>/expert<k> of IARL_ACTOR_SLOTS slots and
+# a lock file slot<k>.lock each. A replica claims the first slot k whose lock it can take (flock, held by a small
+# child until the pair exits; every replica mounts the same folder, so two replicas never hold one slot, on any
+# network), is named actor<k>, and logs in as actor<k> and expert<k> (--user/--password-file, never a password on
+# a command line) with the learner's public key (--learner-key). No free slot: exit code 3.
+# With IARL_ACTOR_SLOT_STRIDE=S (host networking, deploy/docker-compose.ci.yml, where replicas share the host's
+# ports) the pair also serves its --metrics-port values plus S*k (S=10: slot 1 of 9102/9103 is 9112/9113).
+#
+# IARL_INSECURE=1: no logins (the insecure cluster, said on every start); the name is still the slot's, or
+# $IARL_ACTOR_NAME, or without a slots folder the container's hostname sanitised to what iarl accepts as a name
+# (1-64 of A-Z a-z 0-9 _ -). IARL_ACTOR_NAME needs IARL_INSECURE=1: a secure replica has the name of its login.
 set -uo pipefail
 
-raw="${IARL_ACTOR_NAME:-${HOSTNAME:-}}"
-if [ -z "$raw" ] && [ -r /etc/hostname ]; then
-  raw="$(cat /etc/hostname)"
-fi
-name="$(printf '%s' "$raw" | tr -c 'A-Za-z0-9_-' '_' | cut -c1-64)"
-name="${name:-actor}"
+sanitise() { printf '%s' "$1" | tr -c 'A-Za-z0-9_-' '_' | cut -c1-64; }
+case "${IARL_INSECURE:-0}" in
+  0 | "") secure=1 ;;
+  1) secure=0 ;;
+  *)
+    echo "iarl-actor-pair: IARL_INSECURE must be 0 (the default: secure) or 1, not '${IARL_INSECURE}'" >&2
+    exit 2
+    ;;
+esac
+slots_dir="${IARL_SECRETS_DIR:-/secrets}/actors"
 
 expert=()
 while [ $# -gt 0 ] && [ "$1" != "--" ]; do
@@ -39,38 +48,61 @@ if [ ${#actor[@]} -eq 0 ]; then
   exit 2
 fi
 
-holder_pid=""
-slots="${IARL_ACTOR_SLOTS:-0}"
-if [ "$slots" -gt 0 ] 2>/dev/null; then
-  stride="${IARL_ACTOR_SLOT_STRIDE:-10}"
-  slot=""
-  for ((k = 0; k < slots; k++)); do
-    exec 3< <(exec python3 -c '
-import socket, sys, time
-s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-try:
-    s.bind("\0iarl-actor-slot-" + sys.argv[1])
-except OSError:
-    print("taken", flush=True)
-    sys.exit(1)
-print("held", flush=True)
-while True:
-    time.sleep(3600)
-' "$k")
-    holder_pid=$!
-    read -r answer <&3 || answer=""
-    if [ "$answer" = held ]; then
-      slot=$k
-      break
-    fi
-    wait "$holder_pid" 2>/dev/null
-    holder_pid=""
-  done
-  if [ -z "$slot" ]; then
-    echo "iarl-actor-pair: all $slots slots taken (IARL_ACTOR_SLOTS)" >&2
-    exit 3
+holder_pid="" slot="" name=""
+if [ -n "${IARL_ACTOR_NAME:-}" ]; then
+  if [ "$secure" = 1 ]; then
+    echo "iarl-actor-pair: IARL_ACTOR_NAME needs IARL_INSECURE=1: a replica of the secure cluster is named" \
+      "after the login slot it claims (actor<k>)" >&2
+    exit 2
   fi
-  name="${name:0:60}-$slot"
+  name="$(sanitise "$IARL_ACTOR_NAME")"
+elif [ -e "$slots_dir/slot0.lock" ]; then
+  # the holder takes the first free lock, prints its slot and keeps the lock until it is stopped or the pair dies
+  exec 3< <(exec python3 -c '
+import fcntl, os, sys, time
+d = sys.argv[1]
+k = 0
+while os.path.exists(os.path.join(d, f"slot{k}.lock")):
+    fd = os.open(os.path.join(d, f"slot{k}.lock"), os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        k += 1
+        continue
+    print(k, flush=True)
+    while True:
+        time.sleep(3600)
+print(f"none {k}", flush=True)
+' "$slots_dir")
+  holder_pid=$!
+  read -r answer <&3 || answer=""
+  case "$answer" in
+    "" | *[!0-9]*)
+      wait "$holder_pid" 2>/dev/null
+      echo "iarl-actor-pair: all ${answer#none } actor slots in $slots_dir are taken: raise IARL_ACTOR_SLOTS" \
+        "(the secrets service makes that many logins) and run docker compose up again" >&2
+      exit 3
+      ;;
+  esac
+  slot=$answer
+  name="actor$slot"
+  echo "iarl-actor-pair: slot $slot" >&2
+elif [ "$secure" = 1 ]; then
+  echo "iarl-actor-pair: no actor slots in $slots_dir (slot0.lock): the compose service 'secrets' makes them" \
+    "before the actors start (or set IARL_INSECURE=1 for a cluster without logins)" >&2
+  exit 2
+else
+  raw="${HOSTNAME:-}"
+  if [ -z "$raw" ] && [ -r /etc/hostname ]; then
+    raw="$(cat /etc/hostname)"
+  fi
+  name="$(sanitise "$raw")"
+fi
+name="${name:-actor}"
+
+stride="${IARL_ACTOR_SLOT_STRIDE:-0}"
+if [ -n "$slot" ] && [ "$stride" -gt 0 ] 2>/dev/null; then
   shift_ports() { # the named array's --metrics-port values, moved to this slot
     local -n argv=$1
     local i
@@ -82,7 +114,21 @@ while True:
   }
   shift_ports expert
   shift_ports actor
-  echo "iarl-actor-pair: slot $slot of $slots" >&2
+fi
+
+if [ "$secure" = 1 ]; then
+  for f in "$slots_dir/actor$slot.pw" "$slots_dir/expert$slot.pw" "$slots_dir/learner.pub"; do
+    if [ ! -r "$f" ]; then
+      echo "iarl-actor-pair: $f is missing or unreadable (the compose service 'secrets' makes it)" >&2
+      [ -n "$holder_pid" ] && kill -TERM "$holder_pid" 2>/dev/null
+      exit 2
+    fi
+  done
+  expert+=(--user "expert$slot" --password-file "$slots_dir/expert$slot.pw")
+  actor+=(--user "actor$slot" --password-file "$slots_dir/actor$slot.pw" --learner-key "$slots_dir/learner.pub")
+else
+  echo "iarl-actor-pair: INSECURE cluster (IARL_INSECURE=1): actor and expert run without logins or signed" \
+    "weights; anyone who reaches the router may answer as this actor's expert or fly it" >&2
 fi
 
 echo "iarl-actor-pair: actor and expert named $name" >&2

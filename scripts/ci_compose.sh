@@ -9,8 +9,9 @@
 # change; runs the cluster with the smoke budget and `--scale actor=2`, and checks: the learner reaches version
 # >= 2, the evaluator writes eval.jsonl on its volume, two distinct actors whose chunks the learner accepts, the
 # containerised Prometheus (a stand-in from Debian's package) scrapes the learner, both actors and the router,
-# every health check goes healthy, log rotation and limits are applied, and `docker compose down -v` leaves no
-# container, network or volume. Everything it starts it stops (trap), and every wait is bounded.
+# every health check goes healthy, log rotation and limits are applied, the cluster is secure by default (logins and
+# access rules on, an anonymous session refused, 0600 secrets, each service holding only its own), and
+# `docker compose down -v` leaves no container, network or volume. Everything it starts it stops (trap), and every wait is bounded.
 #
 # Skips with one line (exit 0) only where an engine cannot run: not Linux, not root, no apt-get, or dockerd does
 # not start here. Any failed check exits 1.
@@ -306,8 +307,40 @@ for c in $(compose ps -q learner actor); do
   case "$lc" in "json-file 10m "[1-9]*" "[1-9]*) ;; *) fail "log rotation or limits missing: $lc" ;; esac
 done
 say "log rotation (json-file, 10m) and CPU/memory limits applied"
-actors="$(compose ps -q actor | while read -r c; do $DOCKER logs "$c" 2>&1 | grep -o 'named [A-Za-z0-9_-]*' | head -n 1; done | sort -u | wc -l)"
-[ "$actors" = 2 ] || fail "the two actor replicas did not take two distinct names"
+actors="$(compose ps -q actor | while read -r c; do $DOCKER logs "$c" 2>&1 | grep -o 'named [A-Za-z0-9_-]*' | head -n 1; done | sort -u | tr '\n' ' ')"
+[ "$actors" = "named actor0 named actor1 " ] || fail "the two actor replicas did not take the login slots 0 and 1: $actors"
+
+# --- secure by default (deploy/README.md, "The compose cluster") -------------------------------------------------
+router_c="$(compose ps -q router)"
+router_cmd="$($DOCKER inspect --format '{{join .Config.Entrypoint " "}} {{join .Config.Cmd " "}}' "$router_c")"
+case "$router_cmd" in *--insecure*) fail "the router runs --insecure: $router_cmd" ;; esac
+$DOCKER exec "$router_c" sh -c 'cat /proc/[0-9]*/cmdline 2>/dev/null | tr "\000" " "' \
+  | grep -q -- "--usrpwd-file /secrets/router/usrpwd.txt --acl-file /secrets/router/acl.json5" \
+  || fail "the router does not run with the cluster's logins and access rules"
+# an anonymous session is refused by the compose router (from a throw-away container of the image, on loopback)
+$DOCKER run --rm --network host --entrypoint python3 "$IARL_IMAGE" -c '
+from iarl.wire.session import SessionError, open_session
+try:
+    open_session("client", ["tcp/127.0.0.1:7447"], connect_timeout_s=3.0).close()
+except SessionError:
+    print("ci_compose: an anonymous session is refused by the router")
+else:
+    raise SystemExit("ci_compose: FAIL: an anonymous session was accepted")
+' || fail "the router accepted an anonymous session"
+# the credentials: 0700 folders, 0600 files of uid 10001 on every secrets volume; each container sees its own part
+for v in secrets secrets-router secrets-learner secrets-evaluator secrets-actors; do
+  mp="$($DOCKER volume inspect --format '{{.Mountpoint}}' "${PROJECT}_$v")" || fail "no volume ${PROJECT}_$v"
+  bad="$(find "$mp" -mindepth 1 \( -type f ! -perm 0600 ! -name learner.pub -o ! -uid 10001 \) -printf '%p %m %U; ')"
+  [ -z "$bad" ] && [ "$(stat -c '%a %u' "$mp")" = "700 10001" ] || fail "volume $v: wrong modes or owners: $(stat -c '%a %u' "$mp") $bad"
+done
+for svc_part in learner:learner evaluator:evaluator actor:actors router:router; do
+  svc="${svc_part%%:*}" part="${svc_part#*:}"
+  for c in $(compose ps -q "$svc"); do
+    seen="$($DOCKER exec "$c" sh -c 'ls -d /secrets/*/* 2>/dev/null' | sed 's#/secrets/##; s#/.*##' | sort -u | tr '\n' ' ')"
+    [ "$seen" = "$part " ] || fail "$svc sees secrets of: $seen(wanted only $part)"
+  done
+done
+say "secure by default: logins and access rules on, anonymous refused, each service holds only its own secrets"
 
 # --- teardown ---------------------------------------------------------------------------------------------------
 stamp "docker compose down -v"

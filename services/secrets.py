@@ -8,6 +8,16 @@ already trust. `iarl secrets` makes the same folder for a cluster started by oth
     secrets/acl.json5         the router's access_control section (iarl.wire.acl: default deny, per role)
     secrets/learner.key       the learner's Ed25519 private key, --signing-key     (0600)
     secrets/learner.pub       its public key, every follower's --learner-key
+
+With `--split DIR` (the compose cluster's one-shot `secrets` service, deploy/docker-compose.yml) it also copies
+into DIR/<part>/ only what one kind of service needs, so each container mounts its own part and no other:
+
+    router/      usrpwd.txt, acl.json5 (and zenohd.json5 with --zenohd-config: the official router image's config)
+    learner/     learner.pw, learner.key
+    evaluator/   evaluator.pw, learner.pub
+    actors/      actor<k>.pw and expert<k>.pw of every slot k, learner.pub, and slot<k>.lock: a replica claims
+                 slot k by holding a lock on slot<k>.lock (deploy/iarl-actor-pair.sh), so every actor replica
+                 can read every slot's passwords (deploy/README.md, "The compose cluster", says what that means)
 """
 
 from __future__ import annotations
@@ -16,11 +26,15 @@ import argparse
 import json
 import os
 import secrets as pysecrets
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 from iarl.wire import acl
 from iarl.wire.signing import write_private
+
+# the parts of a split (`--split`), one per kind of compose service
+PARTS = ("router", "learner", "evaluator", "actors")
 
 
 @dataclass(frozen=True)
@@ -111,18 +125,110 @@ def _write_public(private_path: Path, public_path: Path) -> None:
     )
 
 
+def split_for_services(
+    s: ClusterSecrets, out: str | os.PathLike, *, zenohd_config: str | os.PathLike | None = None
+) -> dict[str, Path]:
+    """Copy into `out/<part>/` only what each kind of service needs (module docstring); {part: folder}.
+
+    A file is rewritten only when its content changed and the lock files are never replaced, so running this
+    again while a cluster runs (compose re-runs its one-shot service on every `up`) leaves the files, and the
+    slot locks the running actor replicas hold, as they are. Files no longer part of a folder are removed.
+    """
+    out = Path(out)
+    actors = [i for i in s.identities if i.role == "actor"]
+    experts = {i.actor: i.user for i in s.identities if i.role == "expert"}
+    files: dict[str, dict[str, Path]] = {
+        "router": {"usrpwd.txt": s.usrpwd, "acl.json5": s.acl},
+        "learner": {"learner.pw": s.password_file("learner"), "learner.key": s.signing_key},
+        "evaluator": {"evaluator.pw": s.password_file("evaluator"), "learner.pub": s.learner_pub},
+        "actors": {"learner.pub": s.learner_pub},
+    }
+    for a in actors:
+        files["actors"][f"{a.user}.pw"] = s.password_file(a.user)
+        files["actors"][f"{experts[a.actor]}.pw"] = s.password_file(experts[a.actor])
+    made: dict[str, bytes] = {}
+    if zenohd_config is not None:
+        made["zenohd.json5"] = zenohd_router_config(zenohd_config, s, out / "router" / "usrpwd.txt")
+    dirs = {}
+    for part in PARTS:
+        d = out / part
+        d.mkdir(parents=True, exist_ok=True)
+        os.chmod(d, 0o700)
+        keep = set(files[part])
+        contents = {name: src.read_bytes() for name, src in files[part].items()}
+        if part == "router":
+            contents |= made
+            keep |= set(made)
+        for name, data in contents.items():
+            path = d / name
+            if not path.is_file() or path.read_bytes() != data:
+                write_private(path, data)
+            else:
+                os.chmod(path, 0o600)  # e.g. learner.pub, written 0644 in the main folder
+        if part == "actors":
+            for k in range(len(actors)):
+                lock = d / f"slot{k}.lock"
+                keep.add(lock.name)
+                # created once and never replaced: a replica's lock is on this very inode
+                os.close(os.open(lock, os.O_RDONLY | os.O_CREAT, 0o600))
+        for stale in d.iterdir():
+            if stale.name not in keep:
+                stale.unlink()
+        dirs[part] = d
+    return dirs
+
+
+def zenohd_router_config(
+    base: str | os.PathLike, s: ClusterSecrets, dictionary_file: str | os.PathLike
+) -> bytes:
+    """The official router image's config: `base` (deploy/zenoh/router.json5) with usrpwd authentication
+    (`dictionary_file`, as the router will see it) and this cluster's access rules switched on."""
+    import zenoh
+
+    config = zenoh.Config.from_file(str(base))
+    config.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(dictionary_file)))
+    config.insert_json5("access_control", s.acl.read_text())
+    return (str(config) + "\n").encode()
+
+
 def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     p = p or argparse.ArgumentParser(prog="iarl secrets", description=__doc__)
     p.add_argument("--run", required=True, help="run name the access rules are written for")
     p.add_argument("--actors", type=int, default=2, help="actors actor0..actor<N-1> (default: 2)")
     p.add_argument("--depth", action="store_true", help="also a depth-<actor> login per actor (MAVSDK)")
     p.add_argument("--out", required=True, help="the secrets folder to create or complete")
+    p.add_argument(
+        "--split",
+        metavar="DIR",
+        help="also copy into DIR/router, DIR/learner, DIR/evaluator and DIR/actors only what each needs "
+        "(the compose cluster's folders, one per kind of service)",
+    )
+    p.add_argument(
+        "--zenohd-config",
+        metavar="BASE",
+        help="with --split: write DIR/router/zenohd.json5, the config BASE (deploy/zenoh/router.json5) with "
+        "these logins and access rules, for the official router image",
+    )
     return p
 
 
 def main(args: argparse.Namespace) -> int:
-    s = ensure_cluster_secrets(
-        args.out, args.run, [f"actor{i}" for i in range(args.actors)], depth=args.depth
-    )
+    if args.zenohd_config and not args.split:
+        print("iarl secrets: --zenohd-config needs --split", file=sys.stderr)
+        return 2
+    try:
+        s = ensure_cluster_secrets(
+            args.out, args.run, [f"actor{i}" for i in range(args.actors)], depth=args.depth
+        )
+        parts = split_for_services(s, args.split, zenohd_config=args.zenohd_config) if args.split else {}
+    except OSError as e:
+        # typically a compose volume whose root this user does not own (the image makes its mount points)
+        print(
+            f"iarl secrets: cannot write {e.filename}: {e.strerror} (running as uid {os.getuid()})",
+            file=sys.stderr,
+        )
+        return 2
     print(f"secrets of run {args.run} in {s.dir}: users {', '.join(i.user for i in s.identities)}")
+    for part, d in parts.items():
+        print(f"  {part}: {d} ({', '.join(sorted(p.name for p in d.iterdir()))})")
     return 0

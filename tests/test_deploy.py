@@ -37,6 +37,7 @@ DEPLOY = ROOT / "deploy"
 COMPOSE = DEPLOY / "docker-compose.yml"
 DOCKERFILE = DEPLOY / "Dockerfile"
 PAIR_SCRIPT = DEPLOY / "iarl-actor-pair.sh"
+LOGIN_SCRIPT = DEPLOY / "iarl-login.sh"
 HEALTHCHECK = DEPLOY / "iarl-healthcheck.py"
 BUILD_CACHES = DEPLOY / "build-caches.sh"
 OVERRIDES = {n: DEPLOY / f"docker-compose.{n}.yml" for n in ("ci", "gpu", "zenohd")}
@@ -49,6 +50,9 @@ DASHBOARD_PROVIDERS = DEPLOY / "grafana" / "provisioning" / "dashboards"
 ROUTER_JSON5 = DEPLOY / "zenoh" / "router.json5"
 
 PAIR_ENTRYPOINT = "iarl-actor-pair"  # the name the Dockerfile installs deploy/iarl-actor-pair.sh under
+LOGIN_ENTRYPOINT = "iarl-login"  # and deploy/iarl-login.sh
+SECRETS = "/secrets"  # where the secrets service's volumes mount (IARL_SECRETS_DIR of the scripts)
+SLOTS = 8  # IARL_ACTOR_SLOTS' default: actor logins made ahead for the replicas
 ITERATION = 150  # frames per learner iteration in the live cluster: versions advance every few seconds
 # what the live cluster overrides through the compose file's own variables; everything else keeps its default
 SMALL = {
@@ -112,23 +116,57 @@ def load_compose(env: dict[str, str] | None = None, path: Path = COMPOSE) -> dic
     return interpolate(raw, {**required, **(env or {})})
 
 
+def one_shot(compose: dict) -> set[str]:
+    """The one-shot services: those another service waits to complete (the secrets service)."""
+    return {
+        dep
+        for s in compose["services"].values()
+        for dep, cond in (s.get("depends_on") or {}).items()
+        if cond.get("condition") == "service_completed_successfully"
+    }
+
+
 def iarl_services(compose: dict) -> dict[str, dict]:
-    """The services that run the iarl image (its ENTRYPOINT is `iarl`)."""
-    return {n: s for n, s in compose["services"].items() if "build" in s or s["image"].startswith("iarl:")}
+    """The long-running services that run the iarl image (its ENTRYPOINT is `iarl`)."""
+    return {
+        n: s
+        for n, s in compose["services"].items()
+        if ("build" in s or s["image"].startswith("iarl:")) and n not in one_shot(compose)
+    }
 
 
-def iarl_commands(name: str, svc: dict, actor_name: str = "actorname") -> list[tuple[str, list[str]]]:
-    """(role, argv after `iarl`) of every iarl process a service's container runs: one, or for the pair
-    entrypoint the expert and the actor, each with the `--actor NAME` the entrypoint script appends."""
+def login_flags(role: str, slot: int = 0, secrets: str = SECRETS) -> list[str]:
+    """The credentials deploy/iarl-login.sh (router, learner, evaluator) and deploy/iarl-actor-pair.sh (expert,
+    actor of slot `slot`) add in the secure default; test_login_scripts_add_each_services_own_credentials checks
+    the scripts against this."""
+    return {
+        "router": ["--usrpwd-file", f"{secrets}/router/usrpwd.txt", "--acl-file", f"{secrets}/router/acl.json5"],
+        "learner": ["--user", "learner", "--password-file", f"{secrets}/learner/learner.pw",
+                    "--signing-key", f"{secrets}/learner/learner.key"],
+        "evaluator": ["--user", "evaluator", "--password-file", f"{secrets}/evaluator/evaluator.pw",
+                      "--learner-key", f"{secrets}/evaluator/learner.pub"],
+        "expert": ["--user", f"expert{slot}", "--password-file", f"{secrets}/actors/expert{slot}.pw"],
+        "actor": ["--user", f"actor{slot}", "--password-file", f"{secrets}/actors/actor{slot}.pw",
+                  "--learner-key", f"{secrets}/actors/learner.pub"],
+    }[role]  # fmt: skip
+
+
+def iarl_commands(name: str, svc: dict, slot: int = 0) -> list[tuple[str, list[str]]]:
+    """(role, argv after `iarl`) of every iarl process a service's container runs, as its entrypoint script
+    runs it in the secure default: one with its login (iarl-login), or for the pair entrypoint the expert and the
+    actor of login slot `slot`, each with its login and the `--actor actor<slot>` the script appends."""
     command = [str(a) for a in svc["command"]]
     entrypoint = svc.get("entrypoint")
     if entrypoint is None:
         return [(name, command)]
+    if entrypoint == [LOGIN_ENTRYPOINT]:
+        return [(name, command + login_flags(command[0]))]
     assert entrypoint == [PAIR_ENTRYPOINT], f"{name}: unexpected entrypoint {entrypoint}"
     cut = command.index("--")
+    actor = ["--actor", f"actor{slot}"]
     return [
-        ("expert", command[:cut] + ["--actor", actor_name]),
-        ("actor", command[cut + 1 :] + ["--actor", actor_name]),
+        ("expert", command[:cut] + login_flags("expert", slot) + actor),
+        ("actor", command[cut + 1 :] + login_flags("actor", slot) + actor),
     ]
 
 
@@ -164,7 +202,8 @@ def test_compose_images_are_pinned_and_every_iarl_command_parses():
     )
     compose = load_compose()
     services = compose["services"]
-    assert {"router", "learner", "actor", "evaluator", "prometheus", "grafana"} <= set(services)
+    assert {"secrets", "router", "learner", "actor", "evaluator", "prometheus", "grafana"} <= set(services)
+    assert one_shot(compose) == {"secrets"}
     version = metadata.version("iarl")
     for name, svc in services.items():
         image = svc["image"]
@@ -172,12 +211,16 @@ def test_compose_images_are_pinned_and_every_iarl_command_parses():
         assert repo and "/" not in tag and tag and tag != "latest", f"{name}: image {image} is not pinned"
         assert re.search(r"\d", tag), f"{name}: image {image} needs a concrete version tag"
         assert svc.get("restart") in ("on-failure", "unless-stopped", "always"), f"{name}: no restart policy"
-        assert svc.get("healthcheck", {}).get("test"), f"{name}: no healthcheck"
+        if name in one_shot(compose):  # runs for a second and exits: nothing to check the health of
+            assert svc.get("healthcheck") == {"disable": True} and svc["restart"] == "on-failure", name
+        else:
+            assert svc.get("healthcheck", {}).get("test"), f"{name}: no healthcheck"
         # log rotation and CPU/memory limits on every service
         assert svc.get("logging", {}).get("options", {}).get("max-size"), f"{name}: no log rotation"
         limits = svc.get("deploy", {}).get("resources", {}).get("limits", {})
         assert limits.get("cpus") and limits.get("memory"), f"{name}: no CPU or memory limit"
-    zenohd = yaml.safe_load(OVERRIDES["zenohd"].read_text())["services"]["router"]
+    # compose's merge tags (!reset) keep their value when read as plain YAML
+    zenohd = yaml.safe_load(re.sub(r"!reset\b", "", OVERRIDES["zenohd"].read_text()))["services"]["router"]
     assert zenohd["image"] == f"eclipse/zenoh:{metadata.version('eclipse-zenoh')}", (
         "the official router image must match the eclipse-zenoh binding"
     )
@@ -190,8 +233,10 @@ def test_compose_images_are_pinned_and_every_iarl_command_parses():
         assert svc["healthcheck"]["test"] == ["CMD", "iarl-healthcheck"], f"{name}: the image's healthcheck"
         if name == "router":
             assert svc["restart"] == "unless-stopped"
-            args = parser.parse_args([str(a) for a in svc["command"]])
+            ((_, argv),) = iarl_commands(name, svc)
+            args = parser.parse_args(argv)
             assert args.verb == "router" and args.listen == ["tcp/0.0.0.0:7447"] and args.metrics_port > 0
+            assert args.usrpwd_file and args.acl_file and not args.insecure, "the router requires logins"
             continue
         assert svc["build"]["dockerfile"] == "deploy/Dockerfile"
         assert svc["restart"] == "on-failure"
@@ -211,8 +256,8 @@ def test_compose_images_are_pinned_and_every_iarl_command_parses():
     assert seen["expert"][:2] == ["expert", "serve"]
     # the router listens where the services connect, and the host port maps onto it
     assert "7447:7447" in " ".join(services["router"]["ports"])
-    assert any("router.json5:/etc/zenoh/router.json5" in v for v in zenohd["volumes"])
-    assert zenohd["command"] == ["-c", "/etc/zenoh/router.json5"]
+    # the official router reads the config the secrets service makes from zenoh/router.json5 (secure default)
+    assert zenohd["command"] == ["-c", "/secrets/router/zenohd.json5"]
     # checkpoints and evaluation results live on named volumes
     learner_mounts = named_mounts(iarl["learner"], compose)
     assert any(flag(seen["learner"], "--run-dir").startswith(t + "/") for t in learner_mounts)
@@ -235,6 +280,68 @@ def test_every_compose_variable_is_documented_in_the_readme():
     names = {n for n, _op in variables(yaml.safe_load(COMPOSE.read_text()))}
     missing = sorted(n for n in names if n not in readme)
     assert not missing, f"deploy/README.md does not mention {missing}"
+
+
+def test_compose_cluster_is_secure_by_default():
+    """As `iarl up`: logins, per-role access rules and signed weights unless IARL_INSECURE=1 says otherwise; the
+    credentials made per cluster by the one-shot secrets service, each service mounting only its own part."""
+    from iarl.cli import build_parser
+    from services.secrets import PARTS
+
+    raw = yaml.safe_load(COMPOSE.read_text())
+    compose = load_compose()
+    services = compose["services"]
+    assert "--insecure" not in json.dumps(raw), "no service is insecure by default"
+    parser = build_parser()
+    # the secrets service: every part, one volume each, under the folder the scripts read; no network
+    sec = services["secrets"]
+    args = parser.parse_args([str(a) for a in sec["command"]])
+    assert args.verb == "secrets" and args.run == flag(
+        iarl_commands("learner", services["learner"])[0][1], "--run"
+    )
+    assert args.actors == SLOTS and args.split == SECRETS and args.out == f"{SECRETS}/all"
+    assert sec["network_mode"] == "none" and "networks" not in sec
+    sec_mounts = named_mounts(sec, compose)
+    assert sec_mounts == {f"{SECRETS}/all": "secrets", **{f"{SECRETS}/{p}": f"secrets-{p}" for p in PARTS}}
+    assert not any(str(v).endswith(":ro") for v in sec["volumes"])  # it writes them
+    part_of = {"router": "router", "learner": "learner", "evaluator": "evaluator", "actor": "actors"}
+    for name, svc in services.items():
+        mounts = {t: v for t, v in named_mounts(svc, compose).items() if v.startswith("secrets")}
+        if name == "secrets":
+            continue
+        if name not in part_of:  # Prometheus, Grafana
+            assert not mounts, f"{name} mounts credentials"
+            continue
+        part = part_of[name]
+        # its own part, read-only, and nothing else (the master volume only in the secrets service)
+        assert mounts == {f"{SECRETS}/{part}": f"secrets-{part}"}, (name, mounts)
+        assert f"secrets-{part}:{SECRETS}/{part}:ro" in svc["volumes"], name
+        assert svc["environment"]["IARL_INSECURE"] == "0", f"{name}: secure unless IARL_INSECURE=1"
+        assert svc["depends_on"]["secrets"]["condition"] == "service_completed_successfully", name
+        for role, argv in iarl_commands(name, svc):
+            # every credential it is given lies in its own part
+            paths = [a for a in argv if a.startswith(SECRETS + "/")]
+            assert paths and all(p.startswith(f"{SECRETS}/{part}/") for p in paths), (name, role, paths)
+            args = parser.parse_args(argv)
+            if role in ("learner", "evaluator", "actor", "expert"):
+                assert args.user and args.password_file and args.password is None, (name, role)
+            if role == "learner":
+                assert args.signing_key
+            if role in ("evaluator", "actor"):
+                assert args.learner_key, f"{name} ({role}) must load only signed weights"
+    assert "IARL_INSECURE" in raw["services"]["router"]["environment"]
+    assert raw["x-iarl"]["environment"]["IARL_INSECURE"] == "${IARL_INSECURE:-0}"
+    # the image makes the mount points, owned by the services' user, so a new volume is theirs and 0700
+    text = DOCKERFILE.read_text()
+    for part in ("all", *PARTS):
+        assert f"{SECRETS}/{part}" in text
+    assert "chown -R 10001:10001 /secrets" in text and "chmod 0700 /secrets/all" in text
+    # the official router image's override: the same logins and rules, from the config the secrets service makes
+    zenohd = yaml.safe_load(re.sub(r"!reset\b", "", OVERRIDES["zenohd"].read_text()))["services"]
+    assert zenohd["router"]["command"] == ["-c", f"{SECRETS}/router/zenohd.json5"]
+    zsec = parser.parse_args([str(a) for a in interpolate(zenohd["secrets"]["command"], {})])
+    assert zsec.split == SECRETS and zsec.zenohd_config == "/etc/zenoh/router.json5"
+    assert "./zenoh/router.json5:/etc/zenoh/router.json5:ro" in zenohd["secrets"]["volumes"]
 
 
 def test_prometheus_scrapes_every_metrics_port_by_service_name():
@@ -335,6 +442,7 @@ def test_dockerfile_layers_builds_the_caches_and_runs_iarl_unprivileged():
     )
     assert re.search(r"IARL_CACHE=/opt/iarl/cache", text)
     assert f"/usr/local/bin/{PAIR_ENTRYPOINT}" in text and "deploy/iarl-actor-pair.sh" in text
+    assert f"/usr/local/bin/{LOGIN_ENTRYPOINT}" in text and "deploy/iarl-login.sh" in text
     assert "deploy/iarl-healthcheck.py /usr/local/bin/iarl-healthcheck" in text
     assert any("build-caches.sh" in ln and "type=cache" in ln for ln in instr)
     assert "mkdir -p /data/runs /data/spool" in text
@@ -351,6 +459,7 @@ def test_dockerfile_layers_builds_the_caches_and_runs_iarl_unprivileged():
         "iarl/",
         "services/",
         "deploy/iarl-actor-pair.sh",
+        "deploy/iarl-login.sh",
         "deploy/iarl-healthcheck.py",
         "deploy/build-caches.sh",
     ):
@@ -386,8 +495,14 @@ def test_overrides_and_env_example():
     """The override files change what they say they change; .env.example lists the settings."""
     # compose's merge tags (!reset, !override) keep their value when read as plain YAML
     ci = yaml.safe_load(re.sub(r"!(reset|override)\b", "", OVERRIDES["ci"].read_text()))
+    base = load_compose()["services"]
     for name, svc in ci["services"].items():
-        assert svc.get("network_mode") == "host", f"{name}: the CI test uses host networking only"
+        # host networking only; the secrets service keeps the base file's none (it talks to no one)
+        mode = svc.get("network_mode", base[name].get("network_mode"))
+        assert mode == ("none" if name == "secrets" else "host"), (
+            f"{name}: the CI test uses host networking only"
+        )
+    assert ci["services"]["actor"]["environment"]["IARL_ACTOR_SLOT_STRIDE"] == "10"
     assert ci["services"]["grafana"]["profiles"], "Grafana (no local build) is left out of the CI run"
     assert "stand-in" in OVERRIDES["ci"].read_text().lower()
     assert any("prometheus.ci.yml" in str(v) for v in ci["services"]["prometheus"]["volumes"])
@@ -489,8 +604,13 @@ def write_fake_iarl(bin_dir: Path, log: Path) -> None:
 def test_actor_pair_names_actor_and_expert_alike_and_stops_both(tmp_path):
     log = tmp_path / "calls.log"
     write_fake_iarl(tmp_path / "bin", log)
+    # the insecure cluster without a slots folder (the image run on its own): named after the host name
     env = dict(
-        os.environ, PATH=f"{tmp_path / 'bin'}{os.pathsep}{os.environ['PATH']}", HOSTNAME="deploy-actor.3 x"
+        os.environ,
+        PATH=f"{tmp_path / 'bin'}{os.pathsep}{os.environ['PATH']}",
+        HOSTNAME="deploy-actor.3 x",
+        IARL_INSECURE="1",
+        IARL_SECRETS_DIR=str(tmp_path / "no-secrets"),
     )
     env.pop("IARL_ACTOR_NAME", None)
     argv = [
@@ -535,6 +655,166 @@ def test_actor_pair_names_actor_and_expert_alike_and_stops_both(tmp_path):
         ["bash", str(PAIR_SCRIPT), "expert", "serve"], env=env, capture_output=True, text=True, timeout=10
     )
     assert bad.returncode == 2 and "usage" in bad.stderr
+
+
+def make_secrets(root: Path, slots: int = 2, zenohd: bool = False):
+    """What the compose file's secrets service makes, in `root` (its /secrets)."""
+    from services.secrets import ensure_cluster_secrets, split_for_services
+
+    s = ensure_cluster_secrets(root / "all", SMALL["IARL_RUN"], [f"actor{i}" for i in range(slots)])
+    split_for_services(s, root, zenohd_config=ROUTER_JSON5 if zenohd else None)
+    return s
+
+
+def test_secrets_service_gives_each_kind_of_service_only_its_own_part(tmp_path):
+    import stat
+
+    from services.secrets import PARTS
+
+    root = tmp_path / "secrets"
+    s = make_secrets(root, slots=3, zenohd=True)
+    parts = {p: sorted(f.name for f in (root / p).iterdir()) for p in PARTS}
+    assert parts == {
+        "router": ["acl.json5", "usrpwd.txt", "zenohd.json5"],
+        "learner": ["learner.key", "learner.pw"],
+        "evaluator": ["evaluator.pw", "learner.pub"],
+        "actors": sorted(
+            ["learner.pub"] + [f"{r}{k}.pw" for r in ("actor", "expert") for k in range(3)]
+            + [f"slot{k}.lock" for k in range(3)]
+        ),
+    }  # fmt: skip
+    for d in [root / "all", *(root / p for p in PARTS)]:
+        assert stat.S_IMODE(d.stat().st_mode) == 0o700, d
+        for f in d.iterdir():
+            if f.name != "learner.pub" or d.name != "all":
+                assert stat.S_IMODE(f.stat().st_mode) == 0o600, f
+    for p in PARTS:
+        for f in (root / p).iterdir():
+            if f.suffix in (".pw", ".key", ".pub"):
+                assert f.read_bytes() == (s.dir / f.name).read_bytes(), f
+    # a second run (compose runs the one-shot service on every `up`) keeps passwords, keys and the locks' inodes
+    before = {f: (f.stat().st_ino, f.read_bytes()) for p in PARTS for f in (root / p).iterdir()}
+    make_secrets(root, slots=3, zenohd=True)
+    assert {f: (f.stat().st_ino, f.read_bytes()) for f in before} == before
+
+    # the official router image's config: the logins and the access rules on, the rest as router.json5
+    import zenoh
+
+    from iarl.wire import session as wire
+
+    config = zenoh.Config.from_file(str(root / "router" / "zenohd.json5"))
+    assert json.loads(config.get_json("access_control/enabled")) is True
+    assert json.loads(config.get_json("access_control/default_permission")) == "deny"
+    assert json.loads(config.get_json("transport/auth/usrpwd/dictionary_file")) == f"{root}/router/usrpwd.txt"
+    assert json.loads(config.get_json("scouting/multicast/enabled")) is False
+    port = free_port()
+    config.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    router = zenoh.open(config)
+    try:
+        ep = f"tcp/127.0.0.1:{port}"
+        with pytest.raises(wire.SessionError):
+            wire.open_session("client", [ep], connect_timeout_s=2.0)  # anonymous
+        actor = wire.open_session(
+            "client", [ep], connect_timeout_s=5.0, user="actor2", password=s.password("actor2")
+        )
+        actor.close()
+    finally:
+        router.close()
+
+
+def write_quick_iarl(bin_dir: Path, log: Path) -> None:
+    """An `iarl` that records its arguments and exits at once (for the exec of iarl-login)."""
+    bin_dir.mkdir(parents=True, exist_ok=True)
+    fake = bin_dir / "iarl"
+    fake.write_text(f'#!/usr/bin/env bash\necho "$*" >> {shlex.quote(str(log))}\n')
+    fake.chmod(0o755)
+
+
+def test_login_scripts_add_each_services_own_credentials_and_insecure_says_so(tmp_path):
+    root = tmp_path / "secrets"
+    make_secrets(root, slots=2)
+    log = tmp_path / "calls.log"
+    write_quick_iarl(tmp_path / "quick", log)
+    base = {k: v for k, v in os.environ.items() if not k.startswith("IARL_")}
+    env = dict(base, PATH=f"{tmp_path / 'quick'}{os.pathsep}{base['PATH']}", IARL_SECRETS_DIR=str(root))
+    for verb in ("router", "learner", "evaluator"):
+        log.unlink(missing_ok=True)
+        r = subprocess.run(
+            ["bash", str(LOGIN_SCRIPT), verb, "--flag", "x"],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=20,
+        )
+        assert r.returncode == 0 and r.stderr == "", r.stderr
+        assert log.read_text().split() == [verb, "--flag", "x", *login_flags(verb, secrets=str(root))]
+    # the opt-out: no credentials (the router --insecure), said on every start
+    for verb, want in (("router", ["router", "--insecure"]), ("learner", ["learner"])):
+        log.unlink(missing_ok=True)
+        r = subprocess.run(
+            ["bash", str(LOGIN_SCRIPT), verb], env=dict(env, IARL_INSECURE="1"), capture_output=True, text=True,
+            timeout=20,
+        )  # fmt: skip
+        assert r.returncode == 0 and log.read_text().split() == want
+        assert r.stderr.startswith("iarl-login: INSECURE cluster (IARL_INSECURE=1)"), r.stderr
+    # never a silent fallback: a missing file, or an opt-out that is not exactly 1, is one line and exit 2
+    for extra in ({"IARL_SECRETS_DIR": str(tmp_path / "empty")}, {"IARL_INSECURE": "yes"}):
+        log.unlink(missing_ok=True)
+        r = subprocess.run(
+            ["bash", str(LOGIN_SCRIPT), "learner"], env=dict(env, **extra), capture_output=True, text=True,
+            timeout=20,
+        )  # fmt: skip
+        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and not log.exists(), r.stderr
+
+    # the actor pairs: each replica claims its own slot and logs in as it; none left is exit code 3
+    pair_log = tmp_path / "pairs.log"
+    write_fake_iarl(tmp_path / "bin", pair_log)
+    penv = dict(env, PATH=f"{tmp_path / 'bin'}{os.pathsep}{base['PATH']}", IARL_ACTOR_SLOT_STRIDE="10")
+    argv = ["bash", str(PAIR_SCRIPT), "expert", "serve", "--metrics-port", "9103", "--", "actor", "--metrics-port",
+            "9102"]  # fmt: skip
+    pairs = []
+    try:
+        for n in (1, 2):
+            pairs.append(
+                subprocess.Popen(
+                    argv, env=penv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True
+                )
+            )
+            wait_for(
+                lambda n=n: pair_log.is_file() and pair_log.read_text().count("|pid") == 2 * n,
+                10,
+                f"pair {n}",
+            )
+        third = subprocess.run(argv, env=penv, capture_output=True, text=True, timeout=20)
+        assert third.returncode == 3 and "slots" in third.stderr and "taken" in third.stderr, third.stderr
+        forced = subprocess.run(
+            argv, env=dict(penv, IARL_ACTOR_NAME="drone-7"), capture_output=True, text=True, timeout=20
+        )
+        assert forced.returncode == 2 and "IARL_INSECURE=1" in forced.stderr, forced.stderr
+    finally:
+        for p in pairs:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(p.pid, signal.SIGTERM)
+        for p in pairs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait(timeout=5)
+    calls = [c.split(" |pid")[0] for c in pair_log.read_text().splitlines() if "|pid" in c]
+    for k in (0, 1):
+        ports = {"expert": str(9103 + 10 * k), "actor": str(9102 + 10 * k)}
+        for role in ("expert", "actor"):
+            head = ["expert", "serve"] if role == "expert" else ["actor"]
+            want = [
+                *head,
+                "--metrics-port",
+                ports[role],
+                *login_flags(role, k, str(root)),
+                "--actor",
+                f"actor{k}",
+            ]
+            assert " ".join(want) in calls, (want, calls)
 
 
 # --- the live cluster: the compose commands as local processes -----------------------------------------------
@@ -613,8 +893,9 @@ def localise(argv: list[str], router_port: int, ports: dict[int, int], mounts: d
 
 @pytest.fixture(scope="module")
 def deployed(tmp_path_factory):
-    """The compose cluster as local processes: iarl router, learner, two actor replicas (each one
-    iarl-actor-pair: actor + expert), evaluator. Yields what the tests need to look at it."""
+    """The compose cluster as local processes, secure as its default: the secrets service's command, then iarl
+    router, learner and evaluator through iarl-login, two actor replicas (each one iarl-actor-pair: actor + expert
+    of the login slot it claims). Yields what the tests need to look at it."""
     root = tmp_path_factory.mktemp("deploy")
     logs, cache, work, bin_dir = root / "logs", root / "cache", root / "work", root / "bin"
     for d in (logs, cache, work, bin_dir):
@@ -625,7 +906,9 @@ def deployed(tmp_path_factory):
     wrapper.chmod(0o755)
     compose = load_compose(SMALL)
     services = iarl_services(compose)
-    image_env = {"IARL_CACHE": str(cache), "OMP_NUM_THREADS": "1"}  # the Dockerfile's ENV
+    # the Dockerfile's ENV, and where the secrets service's volumes are (the scripts' IARL_SECRETS_DIR)
+    secrets_dir = root / "secrets"
+    image_env = {"IARL_CACHE": str(cache), "OMP_NUM_THREADS": "1", "IARL_SECRETS_DIR": str(secrets_dir)}
     # the image's cache, built by the Dockerfile's own commands (a small G). The scenes are deterministic and
     # keyed by the configs that shape them: this machine's copy, where there is one, saves their generation.
     from iarl.config import cache_dir
@@ -642,9 +925,20 @@ def deployed(tmp_path_factory):
     assert len(list(cache.glob("gate-*.json"))) == 1  # the default gate, keyed by its configs
 
     router_port = free_port()
+    # a named volume is a temporary folder; the secrets volumes lie where their mount points say, under
+    # secrets_dir, as they do under /secrets in the containers
     volumes = {v: root / "volumes" / v for v in compose["volumes"]}
+    for target, v in named_mounts(compose["services"]["secrets"], compose).items():
+        volumes[v] = secrets_dir / target.removeprefix(SECRETS + "/")
     for d in volumes.values():
         d.mkdir(parents=True)
+    sec = compose["services"]["secrets"]
+    sec_mounts = {SECRETS: secrets_dir} | {t: volumes[v] for t, v in named_mounts(sec, compose).items()}
+    r = subprocess.run(
+        [sys.executable, "-m", "iarl.cli", *localise([str(a) for a in sec["command"]], 0, {}, sec_mounts)],
+        env=child_env(image_env, bin_dir), cwd=work, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert r.returncode == 0, f"the secrets service failed:\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}"
     instances = [("learner", None), *(("actor", r) for r in REPLICAS), ("evaluator", None)]
     procs: dict[str, Process] = {}
     ports: dict[str, dict[int, int]] = {}
@@ -656,8 +950,11 @@ def deployed(tmp_path_factory):
             [str(a) for a in services["router"]["command"]], router_port, ports["router"], {}
         )
         router_cmd[router_cmd.index("--listen") + 1] = f"tcp/127.0.0.1:{router_port}"
+        assert services["router"]["entrypoint"] == [LOGIN_ENTRYPOINT]
+        router_env = {k: str(v) for k, v in services["router"].get("environment", {}).items()}
         procs["router"] = Process(
-            "router", [sys.executable, "-m", "iarl.cli", *router_cmd], logs, child_env(image_env, bin_dir), work,
+            "router", ["bash", str(LOGIN_SCRIPT), *router_cmd], logs, child_env({**image_env, **router_env}, bin_dir),
+            work,
         )  # fmt: skip
         wait_for(
             lambda: procs["router"].alive() and "listening" in procs["router"].text(), 30, "the router",
@@ -675,6 +972,8 @@ def deployed(tmp_path_factory):
             if svc.get("entrypoint") == [PAIR_ENTRYPOINT]:
                 env["HOSTNAME"] = replica  # what Docker sets in each replica's container
                 argv = ["bash", str(PAIR_SCRIPT), *command]
+            elif svc.get("entrypoint") == [LOGIN_ENTRYPOINT]:
+                argv = ["bash", str(LOGIN_SCRIPT), *command]
             else:
                 argv = [sys.executable, "-m", "iarl.cli", *command]
             argvs[key] = command
@@ -687,6 +986,8 @@ def deployed(tmp_path_factory):
             "argvs": argvs,
             "volumes": volumes,
             "run_dir": volumes["runs"] / "runs" / SMALL["IARL_RUN"],
+            "router_port": router_port,
+            "secrets_dir": secrets_dir,
         }
     finally:
         stop_all([p for n, p in procs.items() if n != "router"])
@@ -708,8 +1009,14 @@ def wait_live(predicate, timeout: float, what: str, procs: list[Process]):
     return wait_for(check, timeout, what, procs)
 
 
-def sanitised(hostname: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_-]", "_", hostname)[:64]
+def replica_name(cluster, replica: str) -> str:
+    """The name a replica's pair took (its login slot's actor<k>), from the line iarl-actor-pair logs."""
+    proc = cluster["procs"][replica]
+    text = wait_live(
+        lambda: (m := re.search(r"actor and expert named (\S+)", proc.text())) and m.group(1), 30,
+        f"{replica}'s name", [proc],
+    )  # fmt: skip
+    return text
 
 
 def learner_version(cluster) -> float | None:
@@ -737,9 +1044,11 @@ def test_compose_commands_train_and_evaluate_as_local_processes(deployed):
         "the evaluator's iarl_eval_evaluations_total",
         procs,
     )
-    # every replica flies as its sanitised host name, and its own expert (same name) answers it
+    # every replica flies as the login slot it claimed (two replicas, two slots), and its own expert answers it
+    names = {replica: replica_name(deployed, replica) for replica in REPLICAS}
+    assert sorted(names.values()) == ["actor0", "actor1"], names
     for replica in REPLICAS:
-        name = sanitised(replica)
+        name = names[replica]
         actor_port, expert_port = deployed["ports"][replica][9102], deployed["ports"][replica][9103]
         wait_live(
             lambda p=actor_port, n=name: (
@@ -767,6 +1076,47 @@ def test_compose_commands_train_and_evaluate_as_local_processes(deployed):
         assert r.returncode == 0, f"{key}: healthcheck failed: {r.stdout[-1000:]}"
     for name, p in deployed["procs"].items():
         assert p.alive(), f"{name} exited:\n{p.text()[-3000:]}"
+
+
+@pytest.mark.slow
+def test_compose_cluster_runs_secure_by_default(deployed):
+    """The compose commands as they run: the router refuses an anonymous session and a wrong password, and lets
+    an actor slot's login reach its own keys only; the learner signs what the followers load."""
+    from iarl.wire import codec, keys
+    from iarl.wire import session as wire
+
+    procs = list(deployed["procs"].values())
+    wait_live(
+        lambda: (v := learner_version(deployed)) is not None and v >= 1, 240, "learner version >= 1", procs
+    )
+    ep = f"tcp/127.0.0.1:{deployed['router_port']}"
+    with pytest.raises(wire.SessionError):
+        wire.open_session("client", [ep], connect_timeout_s=2.0)
+    with pytest.raises(wire.SessionError):
+        wire.open_session("client", [ep], connect_timeout_s=2.0, user="actor0", password="guess")
+    actors = deployed["secrets_dir"] / "actors"
+    # a free slot's login (the replicas hold 0 and 1) gets signed weights, and no grant in another's name
+    s = wire.open_session(
+        "client",
+        [ep],
+        connect_timeout_s=5.0,
+        user="actor7",
+        password=(actors / "actor7.pw").read_text().strip(),
+    )
+    try:
+        from iarl.wire.signing import Verifier
+
+        w = codec.decode_weights(wire.query(s, keys.weights_latest(SMALL["IARL_RUN"]), timeout_s=5.0))
+        assert w.sig is not None and w.run == SMALL["IARL_RUN"]
+        assert Verifier(actors / "learner.pub").valid(
+            w.sig, codec.weights_signed_bytes(w.run, w.version, w.hash)
+        )
+        req = codec.encode_grant_request(codec.GrantRequest("actor0", 0, 0))
+        assert wire.query(s, keys.grant(SMALL["IARL_RUN"], "actor0"), timeout_s=1.0, payload=req) is None
+    finally:
+        s.close()
+    for name in ("router", "learner", "evaluator", *REPLICAS):
+        assert "INSECURE" not in deployed["procs"][name].text(), name
 
 
 def exported_names(port: int) -> set[str]:
@@ -897,7 +1247,7 @@ def test_real_prometheus_scrapes_the_cluster_with_the_deploy_config(deployed):
             "prometheus",
         }
         actors = series("iarl_actor_frames_total")
-        assert {s["metric"]["actor"] for s in actors or []} <= {sanitised(r) for r in REPLICAS}
+        assert {s["metric"]["actor"] for s in actors or []} <= {"actor0", "actor1"}
         # and every dashboard query is valid PromQL for a real server
         for title, expr in dashboard_exprs():
             r = prom_query(port, expr.replace("$actor", ".*"))
