@@ -11,6 +11,7 @@ import collections
 import json
 import math
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -171,6 +172,53 @@ def test_emulator_refuses_offboard_without_a_setpoint_stream_and_falls_back_to_h
     v.tick(1.5)  # 1.1 s without a setpoint: COM_OF_LOSS_T
     assert v.mode == "HOLD"
     assert [e["by"] for e in events if e["type"] == "mode"] == ["command", "failsafe"]
+
+
+def test_emulator_armed_on_the_ground_stays_there_unless_arming_means_take_off():
+    pytest.importorskip("pymavlink")
+    from pymavlink.dialects.v20 import common as mav
+
+    from iarl.mavlink.vehicle import EmulatedVehicle
+
+    gcs = mav.MAVLink(None, srcSystem=245, srcComponent=190)
+    arm = gcs.command_long_encode(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+    for takeoff, in_air in ((False, False), (True, True)):
+        v = EmulatedVehicle(lambda _b: None, now=0.0, takeoff_on_arm=takeoff)
+        v.receive(arm.pack(gcs), 0.1)
+        v.tick(1.0)
+        assert v.armed and v.in_air is in_air
+        assert v.ned()[2] == pytest.approx(-v.cfg.height if takeoff else 0.0, abs=0.05)
+
+
+def test_a_blocking_mavsdk_call_gives_way_to_stop_within_a_fraction_of_a_second():
+    from services.actor.mavsdk_vehicle import Interrupted, wait_call
+
+    stop = threading.Event()
+    threading.Timer(0.3, stop.set).start()
+    t = time.monotonic()
+    with pytest.raises(Interrupted):
+        wait_call(lambda: time.sleep(5), stop, "param X", 10.0)
+    assert 0.29 <= time.monotonic() - t <= 0.3 + 0.5  # polled every 0.1 s (margin for a loaded machine)
+    with pytest.raises(TimeoutError):
+        wait_call(lambda: time.sleep(5), threading.Event(), "param Y", 0.3)
+    with pytest.raises(KeyError):  # the call's own error reaches the caller
+        wait_call(lambda: {}["x"], threading.Event(), "param Z", 1.0)
+
+
+def test_readmes_say_what_a_drone_needs():
+    root = Path(__file__).resolve().parent.parent
+    for name in ("README.md", "deploy/README.md"):
+        text = " ".join((root / name).read_text().split())
+        for needed in (
+            "RC_MAP_ROLL",
+            "RC_MAP_PITCH",
+            "RC_MAP_FLTMODE",
+            "COM_FLTMODE1..6",
+            "`iarl/<run>/depth/<actor>`",
+            "DISTANCE_SENSOR",
+            "270 (left), 0 (front) and 90 (right)",
+        ):
+            assert needed in text, f"{name} does not say {needed!r}"
 
 
 # --- processes ------------------------------------------------------------------------------------------------
@@ -778,6 +826,96 @@ def test_arm_without_depth_or_a_range_sensor_never_arms_and_says_what_is_missing
 
 
 @pytest.mark.slow
+def test_arm_arms_once_everything_is_present_and_disarms_on_exit_when_it_never_left_the_ground(cluster):
+    udp = free_udp_port()
+    # --arm-on-ground: arming leaves the emulated vehicle armed and idle on the ground (no instant take-off)
+    sitl, record = sitl_proc(
+        cluster, "armexit", udp, ["--scene", "empty", "--pilot", "none", "--arm-on-ground"]
+    )
+    actor = actor_proc(cluster, "armexit", ["--system-address", f"udpin://127.0.0.1:{udp}", "--connect-wait", "60",
+                                            "--arm", "--max-learner-gap", "0"])  # fmt: skip
+
+    def armed():
+        check_alive(sitl, actor)
+        return [ln for ln in actor.text().splitlines() if ln.endswith(" INFO armed")]
+
+    wait_for(armed, 90, "the actor to arm the vehicle", [sitl, actor])
+    time.sleep(2.0)  # armed on the ground: the actor must neither take off nor enter offboard
+    assert actor.stop() == 0
+    time.sleep(0.5)
+    sitl.stop()
+    rec, text = read_record(record), actor.text()
+    arming = [e for e in rec if e["type"] in ("arm", "disarm")]
+    assert [(e["type"], e["by"]) for e in arming] == [("arm", "command"), ("disarm", "command")]
+    assert not [e for e in rec if e["type"] == "state" and e["armed"] and e["t"] > arming[1]["t"] + 0.6]
+    # it armed only once depth, the three ranges, position, RC and weights were all there, and said so once
+    assert text.count("arming: depth, ranges, position, RC and weights are present") == 1
+    assert "not arming (--arm)" not in text or text.index("not arming (--arm)") < text.index("arming: depth")
+    assert text.count(" INFO armed") == 1
+    if "no heartbeat yet" in text:  # the armed state is known only from HEARTBEAT: no arming before one
+        assert text.index("no heartbeat yet") < text.index("arming: depth")
+    assert "disarm: accepted (armed by this actor, it never left the ground)" in text
+    assert not setpoints(rec) and not [e for e in commands(rec, 176) if e["params"][1] == 6]
+
+
+@pytest.fixture(scope="module")
+def refused_in_the_air(cluster):
+    """Two vehicles hovering armed, each with a fresh actor the pilot hands back to twice (SIGUSR1 to `iarl
+    sitl`): one actor's --alt-band is above the hover height, the other vehicle's camera never publishes."""
+    flights = {}
+    for name, sitl_args, actor_args in (
+        ("highband", [], ["--alt-band", "1.5,3"]),
+        ("nodepth", ["--no-zenoh"], []),
+    ):
+        udp = free_udp_port()
+        sitl, record = sitl_proc(cluster, name, udp, ["--armed", "--scene", "empty", "--pilot-stick", "0,0",
+                                                      "--handback", "channel", "--handback-channel", "7", *sitl_args])  # fmt: skip
+        actor = actor_proc(cluster, name, ["--system-address", f"udpin://127.0.0.1:{udp}", "--connect-wait", "60",
+                                           "--handback-channel", "7", "--max-learner-gap", "0", *actor_args])  # fmt: skip
+        flights[name] = {"sitl": sitl, "actor": actor, "record": record}
+    procs = [p for f in flights.values() for p in (f["sitl"], f["actor"])]
+
+    def watching():
+        check_alive(*procs)
+        return all("not fit to fly:" in f["actor"].text() for f in flights.values())
+
+    wait_for(watching, 90, "both actors watching their vehicle", procs)
+    time.sleep(1.0)
+    for _ in range(2):  # the pilot raises the hand-back switch (held 1 s), twice
+        for f in flights.values():
+            os.kill(f["sitl"].pid, signal.SIGUSR1)
+        time.sleep(3.0)
+    for f in flights.values():
+        check_alive(f["sitl"], f["actor"])
+        f["log"] = f["actor"].text()
+        f["rec"] = read_record(f["record"])
+    yield flights
+    for f in flights.values():
+        f["actor"].stop()
+        f["sitl"].stop()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "name, reason",
+    [("highband", "m outside the band 1.5..3 m (--alt-band)"), ("nodepth", "no depth image yet")],
+)
+def test_a_refused_handback_in_the_air_is_logged_with_its_reason_once_and_sends_no_offboard_entry(
+    refused_in_the_air, name, reason
+):
+    f = refused_in_the_air[name]
+    rec, text = f["rec"], f["log"]
+    pulses = [e for e in rec if e["type"] == "handback_switch"]
+    assert len(pulses) == 2
+    assert all(e["ned"][2] < -0.9 for e in rec if e["type"] == "state")  # hovering: in the air all along
+    refusals = [ln for ln in text.splitlines() if "hand-back refused" in ln]
+    assert len(refusals) == 2 and all(reason in ln for ln in refusals)  # one line per hand-back, not per tick
+    assert not setpoints(rec)  # not even the level setpoint that precedes an entry
+    assert not [e for e in commands(rec, 176) if e["params"][1] == 6]  # no DO_SET_MODE OFFBOARD
+    assert not [e for e in rec if e["type"] == "mode"]
+
+
+@pytest.mark.slow
 def test_link_blackout_and_a_killed_vehicle_say_link_lost_once_each_with_bounded_holds(cluster):
     udp = free_udp_port()
     sitl, record = sitl_proc(cluster, "link", udp, ["--armed", "--scene", "empty", "--pilot-stick", "0,0",
@@ -825,8 +963,6 @@ def test_link_blackout_and_a_killed_vehicle_say_link_lost_once_each_with_bounded
 
 @pytest.mark.slow
 def test_second_actor_on_the_port_exits_with_one_line_and_sigint_in_the_connect_wait_stops_within_1s(cluster):
-    import signal
-
     udp = free_udp_port()
     first = actor_proc(
         cluster, "porta", ["--system-address", f"udpin://127.0.0.1:{udp}", "--connect-wait", "60"]

@@ -20,6 +20,7 @@ lands and stays armed).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -86,6 +87,11 @@ class EmulatedPilot:
         self._handbacks = sorted(handback_at)
         if handback_channel:
             vehicle.set_channel(handback_channel, SWITCH_LOW)
+
+    def work_handback(self) -> None:
+        """Work the hand-back input once more at the next update, as `handback_at` does (`iarl sitl`'s SIGUSR1,
+        a test's trigger at a moment of its choosing)."""
+        self._handbacks.insert(0, -math.inf)
 
     def wants_control(self, now: float) -> bool:
         v = self.v

@@ -158,6 +158,7 @@ class EmulatedVehicle:
         mode_switch: px4.ModeSwitch = MODE_SWITCH,
         ranges: tuple[int, ...] = (270, 0, 90),
         hidden_params: tuple[str, ...] = (),
+        takeoff_on_arm: bool = True,
     ) -> None:
         """`start`: (x, y, yaw) in the simulation's frame, also the local NED origin (default the scene's
         start); `stick_tilt`: the tilt a full stick commands in the pilot's modes (default the simulation's
@@ -165,7 +166,9 @@ class EmulatedVehicle:
         in m/s^2; `on_event(dict)`: every mode change, setpoint, command and collision, for a flight record; `armed`:
         start armed and hovering, as after the pilot's take-off; `ranges`: the DISTANCE_SENSOR orientations
         fitted, as yaw degrees (270 left, 0 front, 90 right); `hidden_params`: parameters never answered (a
-        read of them times out, as over a lossy link)."""
+        read of them times out, as over a lossy link); `takeoff_on_arm`: an armed command puts the vehicle in a
+        hover at the flight height at once (the default: the take-off is not emulated), or with False leaves it
+        armed and idle on the ground, as PX4 before a take-off."""
         base = sim or SimConfig()
         self.stick = stick or px4.StickMap()
         self.stick_tilt = base.max_tilt if stick_tilt is None else stick_tilt
@@ -184,6 +187,7 @@ class EmulatedVehicle:
             self.params.pop(name, None)
         self._param_names = list(self.params)
         self.range_orientations = tuple(ranges)
+        self.takeoff_on_arm = takeoff_on_arm
         self.on_event = on_event or (lambda _e: None)
         self.mav = mav.MAVLink(_Writer(send), srcSystem=system_id, srcComponent=mav.MAV_COMP_ID_AUTOPILOT1)
         self.mav.robust_parsing = True
@@ -303,10 +307,11 @@ class EmulatedVehicle:
                 result = mav.MAV_RESULT_DENIED
             elif arm != self.armed:
                 self.armed = arm
-                self.landed = False
+                # armed and idle on the ground (landed) until a take-off that is not emulated, when asked
+                self.landed = arm and not self.takeoff_on_arm
                 s = self.drone.s
                 # the pilot's take-off (or landing) is instantaneous: armed means hovering at flight height
-                s.z = self.cfg.height if arm else 0.0
+                s.z = self.cfg.height if arm and self.takeoff_on_arm else 0.0
                 s.vx = s.vy = s.vz = 0.0
                 self.z_ref, self.yaw_ref = self.cfg.height, s.yaw
                 self.drone._alt_integral = 0.0

@@ -959,6 +959,8 @@ class MavsdkActor:
                     return
             elif now - self.arm_sent_t < 5.0:
                 return
+        if v.tel.hb_t == -math.inf:
+            return  # no HEARTBEAT yet: whether the pilot armed it is not known
         if v.tel.armed:
             return  # the pilot armed it: nothing to do
         missing = self._problems(now)

@@ -18,7 +18,9 @@ As PX4: HEARTBEAT at 1 Hz (`--heartbeat-hz`), strictly periodic, so a mode chang
 while the pilot's mode switch (RC_MAP_FLTMODE = 5 with COM_FLTMODE1..6) shows in RC_CHANNELS at once. Scripted
 transitions for the actor's safety tests: `--handover-after` (the pilot hands the vehicle over once armed),
 `--land-at` (the pilot lands and stays armed), `--blackout` (the link goes silent both ways), `--ranges`
-(which range sensors are fitted) and `--hide-param` (a parameter whose read times out).
+(which range sensors are fitted), `--hide-param` (a parameter whose read times out) and `--arm-on-ground`
+(an armed command leaves the vehicle idle on the ground). SIGUSR1 makes the pilot work the hand-back input
+once, at a moment a test chooses.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import contextlib
 import json
 import logging
 import select
+import signal
 import socket
 import threading
 import time
@@ -206,6 +209,12 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         help="never answer a read of this parameter (it times out, as over a bad link); repeatable",
     )
     p.add_argument(
+        "--arm-on-ground",
+        action="store_true",
+        help="an arm command leaves the vehicle armed and idle on the ground, as PX4 before a take-off (default: "
+        "arming puts it in a hover at the flight height at once)",
+    )
+    p.add_argument(
         "--max-tilt",
         type=float,
         default=0.35,
@@ -364,6 +373,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         armed=args.armed,
         ranges=tuple(orient[x] for x in fitted),
         hidden_params=tuple(args.hide_param),
+        takeoff_on_arm=not args.arm_on_ground,
     )
     pilot = None
     if args.pilot != "none":
@@ -382,6 +392,10 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             handback_at=tuple(args.handback_at),
             t0=t0,
         )
+    handback_asked = threading.Event()
+    if pilot is not None:
+        # a test's trigger: the pilot works the hand-back input once (the handler only sets the event)
+        signal.signal(signal.SIGUSR1, lambda _sig, _frame: handback_asked.set())
     session = publisher = None
     if not args.no_zenoh:
         session = open_zenoh(args)
@@ -414,6 +428,9 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
                 vehicle.receive(data, now)
             in_blackout(now)
             vehicle.tick(now)
+            if pilot is not None and handback_asked.is_set():
+                handback_asked.clear()
+                pilot.work_handback()
             if pilot is not None and now >= next_pilot:
                 next_pilot = max(next_pilot + sim.dt, now)
                 pilot.update(now)
