@@ -13,6 +13,11 @@ Acknowledgements come after the checkpoint: a chunk's seq is acked on `iarl/<run
 checkpoint that holds its update is on disk, so an acked chunk survives a learner crash and an unacked one is
 resent by a spooling actor; a duplicate of a checkpointed chunk is acked again at once (the first ack may have
 been lost), a duplicate of one still waiting for its checkpoint is not.
+
+The shape is Sample Factory's learner worker (docs/architecture.md, "Learner"): `Ingest` (ingest.py) judges each
+message and keeps the ack bookkeeping, with no Zenoh in it; `Collection` holds the chunks toward the next
+iteration and flow control's rule for when they make one; `Learner.train_iteration` updates, checkpoints and
+writes versions.jsonl; `_run` opens Zenoh and joins them in a short loop.
 """
 
 from __future__ import annotations
@@ -25,7 +30,9 @@ import os
 import queue
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from iarl import algorithms
 from services.common import (
@@ -37,6 +44,14 @@ from services.common import (
     setup_logging,
     start_metrics,
 )
+from services.learner.ingest import Ingest, IngestMetrics, ack_messages
+
+if TYPE_CHECKING:
+    from prometheus_client import Counter, Gauge, Histogram
+
+    from iarl.flow import GrantLedger
+    from iarl.metrics import Rejections
+    from iarl.trajectory import Chunk
 
 log = logging.getLogger("learner")
 ACK_EVERY_S = 0.5  # how often re-acks of duplicates go out; first acks go right after their checkpoint
@@ -44,9 +59,13 @@ ACK_EVERY_S = 0.5  # how often re-acks of duplicates go out; first acks go right
 # maximum-size puts during an update costs at most this much beyond the learner's own memory
 DEFAULT_QUEUE_MB = 128.0
 STATUS_EVERY_S = 1.0
+# flow control's settling (docs/architecture.md, "Flow control"): once every granted frame is flown, train when
+# the queue is empty and no chunk came for SETTLE_QUIET_S, or after SETTLE_MAX_S whatever is still in flight
+SETTLE_QUIET_S = 0.1
+SETTLE_MAX_S = 1.0
 
 
-# per-iteration statistics kept in versions.jsonl (see the iteration loop)
+# per-iteration statistics kept in versions.jsonl (Learner.train_iteration)
 VERSION_STATS = (
     "intervened_frac",
     "sigma",
@@ -172,13 +191,300 @@ def ranges_to_seqs(ranges: dict) -> dict[str, set[int]]:
     return out
 
 
+@dataclasses.dataclass
+class LearnerMetrics:
+    """The learner's Prometheus metrics, created once per process (`iarl.metrics` returns existing ones)."""
+
+    g: dict[str, Gauge]  # gauges by short name: iarl_learner_<name>
+    chunks_in: Counter
+    frames_in: Counter
+    update_time: Counter
+    duplicates: Counter
+    queue_drops: Counter
+    lag_hist: Histogram
+    rejects: Rejections
+    grant_rejects: Rejections
+    rejected_batches: Counter
+    checkpoint_failures: Counter
+    frames_dropped: Counter
+    frames_granted: Counter
+    frames_written_off: Counter
+    grant_wait: Counter
+
+    @classmethod
+    def create(cls) -> LearnerMetrics:
+        from iarl import metrics
+
+        g = {
+            name: metrics.gauge(f"iarl_learner_{name}", doc)
+            for name, doc in (
+                ("iteration", "iterations completed"),
+                ("version", "weights version broadcast"),
+                ("frames", "frames trained on"),
+                ("samples_per_second", "update throughput, samples per second"),
+                ("policy_loss", "policy surrogate loss of the last iteration"),
+                ("value_loss", "value loss of the last iteration"),
+                ("imitation_loss", "imitation loss of the last iteration"),
+                ("kl", "mean KL(pi_old || pi_new) on g = 0 steps"),
+                ("beta", "adaptive KL penalty coefficient"),
+                ("sigma", "policy standard deviation"),
+                ("queue_depth", "chunks waiting in the ingest queue"),
+                ("policy_lag", "version lag of the last accepted chunk"),
+                ("pending_frames", "frames collected toward the next iteration"),
+                ("last_update_seconds", "seconds the last update took"),
+            )
+        }
+        return cls(
+            g=g,
+            chunks_in=metrics.counter("iarl_learner_chunks_accepted_total", "chunks accepted", ["actor"]),
+            frames_in=metrics.counter("iarl_learner_frames_received_total", "frames in accepted chunks"),
+            update_time=metrics.counter(
+                "iarl_learner_update_seconds_total", "seconds spent in updates (the learner's share of time)"
+            ),
+            duplicates=metrics.counter(
+                "iarl_learner_chunks_duplicate_total", "chunks already received (same actor and seq)"
+            ),
+            queue_drops=metrics.counter(
+                "iarl_learner_queue_dropped_total", "chunks dropped: ingest queue full"
+            ),
+            lag_hist=metrics.histogram(
+                "iarl_learner_policy_lag_versions",
+                "version lag of accepted chunks",
+                buckets=(0, 1, 2, 3, 5, 10),
+            ),
+            rejects=metrics.Rejections("traj", log),
+            grant_rejects=metrics.Rejections("grant_request", log),
+            rejected_batches=metrics.counter(
+                "iarl_learner_batches_rejected_total",
+                "updates rolled back because they made a non-finite state",
+            ),
+            checkpoint_failures=metrics.counter(
+                "iarl_learner_checkpoint_failures_total", "checkpoint saves that failed"
+            ),
+            frames_dropped=metrics.counter(
+                "iarl_learner_frames_dropped_total",
+                "frames received and not trained on, by reason (stale: past --max-lag; duplicate)",
+                ["reason"],
+            ),
+            frames_granted=metrics.counter("iarl_learner_frames_granted_total", "frames granted to actors"),
+            frames_written_off=metrics.counter(
+                "iarl_learner_frames_written_off_total",
+                "granted frames of actors that went silent (lease expired)",
+            ),
+            grant_wait=metrics.counter(
+                "iarl_learner_collect_seconds_total",
+                "seconds the learner waited for granted frames to arrive",
+            ),
+        )
+
+    def ingest_hooks(self) -> IngestMetrics:
+        """`Ingest`'s counting hooks on these metrics."""
+
+        def accepted(chunk: Chunk, lag: int) -> None:
+            self.frames_in.inc(len(chunk))
+            self.chunks_in.labels(chunk.actor).inc()
+            self.g["policy_lag"].set(lag)
+            self.lag_hist.observe(lag)
+
+        return IngestMetrics(
+            reject=self.rejects.reject,
+            frames_dropped=lambda reason, frames: self.frames_dropped.labels(reason=reason).inc(frames),
+            duplicate=self.duplicates.inc,
+            accepted=accepted,
+        )
+
+
+class Collection:
+    """The chunks accepted toward the next iteration, and flow control's rule for when they make one
+    (docs/architecture.md, "Flow control"): enough frames, or every granted frame flown and the last chunks in
+    flight settled; an iteration left short by more than half (held episodes, dropped collisions) asks the
+    ledger to grant the rest instead."""
+
+    def __init__(self, ledger: GrantLedger, iteration_frames: int, now: float) -> None:
+        self.ledger = ledger
+        self.iteration_frames = iteration_frames
+        self.chunks: list[Chunk] = []
+        self.frames = 0
+        self.received = 0  # frames accepted since the learner started (the status line's fps)
+        self.since = now
+        self.last_chunk_at = now
+        self.started = now  # when this epoch's collection began (iarl_learner_collect_seconds_total)
+        self.complete_since: float | None = None
+
+    def add(self, chunk: Chunk, now: float) -> None:
+        self.chunks.append(chunk)
+        self.frames += len(chunk)
+        self.received += len(chunk)
+        self.last_chunk_at = now
+
+    def ready(self, now: float, queue_empty: bool) -> bool:
+        """Whether to train now; may extend the ledger's epoch (then not yet)."""
+        if self.frames >= self.iteration_frames:
+            return True
+        if not self.ledger.complete():
+            self.complete_since = None
+            return False
+        # every granted frame is flown: wait a moment for the last chunks in flight, then train
+        self.complete_since = self.complete_since or now
+        settled = queue_empty and now - self.last_chunk_at >= SETTLE_QUIET_S
+        if not settled and now - self.complete_since < SETTLE_MAX_S:
+            return False
+        if self.frames < self.iteration_frames // 2:
+            # held episodes and dropped collisions left the iteration short: grant the rest
+            self.ledger.extend(self.iteration_frames - self.frames)
+            self.complete_since = None
+            return False
+        return True
+
+    def take(self) -> tuple[list[Chunk], int]:
+        """The iteration's chunks and frames; collection starts again from none."""
+        out = self.chunks, self.frames
+        self.chunks, self.frames = [], 0
+        return out
+
+    def restart(self, now: float) -> None:
+        """A new epoch is open (after an update)."""
+        self.complete_since, self.started = None, now
+
+    def fps(self, now: float) -> float:
+        return self.received / max(now - self.since, 1e-9)
+
+
+class Learner:
+    """The training state of one learner and its iteration step, without Zenoh (docs/architecture.md,
+    "Learner"): `train_iteration` updates on one iteration's chunks, checkpoints (with the seqs `Ingest` says
+    the checkpoint holds), and writes versions.jsonl; what goes out (acks, weights) goes through the callables
+    it is given."""
+
+    def __init__(
+        self,
+        algo: Any,
+        algo_cfg: Any,
+        *,
+        name: str,
+        run: str,
+        intervention_penalty: float,
+        ingest: Ingest,
+        metrics: LearnerMetrics,
+        ckpt_path: Path,
+        versions_path: Path,
+        encode: Callable[[int], bytes],
+        version: int = 0,
+        frames_total: int = 0,
+    ) -> None:
+        self.algo, self.algo_cfg = algo, algo_cfg
+        self.name, self.run = name, run
+        self.intervention_penalty = intervention_penalty
+        self.ingest, self.m = ingest, metrics
+        self.ckpt_path, self.versions_path = ckpt_path, versions_path
+        self.encode = encode
+        self.version, self.frames_total = version, frames_total
+        self.weights = encode(version)  # the current weights message: broadcast, and served on weights/latest
+
+    def train_iteration(
+        self,
+        chunks: list[Chunk],
+        frames: int,
+        *,
+        send_acks: Callable[[], None],
+        broadcast: Callable[[bytes], None],
+    ) -> dict[str, Any]:
+        """Update on `chunks` (`frames` frames), checkpoint, ack what the checkpoint holds (`send_acks`, once it
+        is on disk), broadcast the new version (`broadcast`), log; returns the update's statistics."""
+        from iarl.algos import Batch, save_checkpoint
+        from iarl.algos.base import CheckpointError
+
+        m, g = self.m, self.m.g
+        t0 = time.perf_counter()
+        batch = Batch.from_chunks(chunks, self.algo_cfg, self.intervention_penalty)
+        stats = self.algo.update(batch)
+        elapsed = time.perf_counter() - t0
+        self.frames_total += frames
+        self.ingest.mark_trained(chunks)
+        if stats.get("trained", True):
+            self.version += 1
+        if stats.get("rejected"):
+            m.rejected_batches.inc()
+        saved = self.ingest.checkpoint_seqs()
+        try:
+            save_checkpoint(
+                self.ckpt_path,
+                self.algo,
+                extra={
+                    "version": self.version,
+                    "frames_total": self.frames_total,
+                    "algo": self.name,
+                    "run": self.run,
+                    "consumed": seqs_to_ranges(saved),
+                },
+            )
+        except CheckpointError as e:
+            # e.g. a full disk: the previous checkpoint is intact; keep training and try again next time.
+            # Nothing of this iteration is acked: a crash now would lose it, so the actors keep it.
+            m.checkpoint_failures.inc()
+            log.error("%s; retrying at the next iteration", e)
+        else:
+            self.ingest.checkpoint_saved(saved)
+            send_acks()  # at once: the actors' spools can let go of what is now on disk
+        if stats.get("trained", True):
+            self.weights = self.encode(self.version)
+            broadcast(self.weights)
+            # frames trained at each version: what a report's x-axis needs (eval lines carry versions);
+            # the training statistics beside them give the training-time curves (IR of the trained frames)
+            row = {"version": self.version, "frames": self.frames_total, "time": time.time()}
+            row |= {k: float(stats[k]) for k in VERSION_STATS if k in stats}
+            with self.versions_path.open("a") as f:
+                f.write(json.dumps(row) + "\n")
+        g["iteration"].set(self.algo.iterations)
+        g["version"].set(self.version)
+        g["frames"].set(self.frames_total)
+        g["last_update_seconds"].set(elapsed)
+        m.update_time.inc(elapsed)
+        for name in (
+            "samples_per_second",
+            "policy_loss",
+            "value_loss",
+            "imitation_loss",
+            "kl",
+            "beta",
+            "sigma",
+        ):
+            key = "samples_per_s" if name == "samples_per_second" else name
+            if key in stats:
+                g[name].set(float(stats[key]))
+        log.info(
+            "version %d: %d frames, update %.1fs, %s",
+            self.version,
+            self.frames_total,
+            elapsed,
+            ", ".join(f"{k} {float(v):.4g}" for k, v in stats.items() if isinstance(v, int | float)),
+        )
+        return stats
+
+
+def _resume(ckpt_path: Path, algo: Any) -> tuple[int, int, dict[str, set[int]]]:
+    """(version, frames trained, consumed seqs) of the checkpoint on disk, loaded into `algo`; (0, 0, {}) with
+    none."""
+    from iarl.algos import load_checkpoint
+
+    if not ckpt_path.is_file():
+        return 0, 0, {}
+    try:
+        ckpt = load_checkpoint(ckpt_path)
+        algo.load_state_dict(ckpt["state"])
+        consumed = ranges_to_seqs(ckpt["extra"].get("consumed", {}))
+    except (ValueError, RuntimeError, KeyError, TypeError) as e:
+        raise ServiceError(f"cannot resume from {ckpt_path}: {e}; move it away to start fresh") from None
+    version, frames_total = int(ckpt["extra"]["version"]), int(ckpt["extra"]["frames_total"])
+    log.info("resumed from %s: version %d, %d frames trained", ckpt_path, version, frames_total)
+    return version, frames_total, consumed
+
+
 def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     limit_threads(args.threads)
     import torch
 
-    from iarl import metrics
-    from iarl.algos import Batch, load_checkpoint, make_algorithm, save_checkpoint
-    from iarl.algos.base import CheckpointError
+    from iarl.algos import make_algorithm
     from iarl.config import ModelConfig
     from iarl.flow import GrantLedger
     from iarl.wire import codec, keys
@@ -196,72 +502,12 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     model_cfg = ModelConfig()
     algo = make_algorithm(args.algo, model_cfg, algo_cfg, seed=args.seed)
     ckpt_path = Path(args.run_dir) / "checkpoints" / "latest.pt"
-    versions_path = Path(args.run_dir) / "versions.jsonl"
-    version, frames_total = 0, 0
     # seqs of the chunks whose update is in the checkpoint on disk, per actor: exactly what has been acked
-    consumed: dict[str, set[int]] = {}
-    if ckpt_path.is_file():
-        try:
-            ckpt = load_checkpoint(ckpt_path)
-            algo.load_state_dict(ckpt["state"])
-            consumed = ranges_to_seqs(ckpt["extra"].get("consumed", {}))
-        except (ValueError, RuntimeError, KeyError, TypeError) as e:
-            raise ServiceError(f"cannot resume from {ckpt_path}: {e}; move it away to start fresh") from None
-        version, frames_total = int(ckpt["extra"]["version"]), int(ckpt["extra"]["frames_total"])
-        log.info("resumed from %s: version %d, %d frames trained", ckpt_path, version, frames_total)
+    version, frames_total, consumed = _resume(ckpt_path, algo)
 
     start_metrics(args.metrics_port, args.metrics_host)
-    g = {
-        name: metrics.gauge(f"iarl_learner_{name}", doc)
-        for name, doc in (
-            ("iteration", "iterations completed"),
-            ("version", "weights version broadcast"),
-            ("frames", "frames trained on"),
-            ("samples_per_second", "update throughput, samples per second"),
-            ("policy_loss", "policy surrogate loss of the last iteration"),
-            ("value_loss", "value loss of the last iteration"),
-            ("imitation_loss", "imitation loss of the last iteration"),
-            ("kl", "mean KL(pi_old || pi_new) on g = 0 steps"),
-            ("beta", "adaptive KL penalty coefficient"),
-            ("sigma", "policy standard deviation"),
-            ("queue_depth", "chunks waiting in the ingest queue"),
-            ("policy_lag", "version lag of the last accepted chunk"),
-            ("pending_frames", "frames collected toward the next iteration"),
-            ("last_update_seconds", "seconds the last update took"),
-        )
-    }
-    chunks_in = metrics.counter("iarl_learner_chunks_accepted_total", "chunks accepted", ["actor"])
-    frames_in = metrics.counter("iarl_learner_frames_received_total", "frames in accepted chunks")
-    update_time = metrics.counter(
-        "iarl_learner_update_seconds_total", "seconds spent in updates (the learner's share of time)"
-    )
-    duplicates = metrics.counter(
-        "iarl_learner_chunks_duplicate_total", "chunks already received (same actor and seq)"
-    )
-    queue_drops = metrics.counter("iarl_learner_queue_dropped_total", "chunks dropped: ingest queue full")
-    lag_hist = metrics.histogram(
-        "iarl_learner_policy_lag_versions", "version lag of accepted chunks", buckets=(0, 1, 2, 3, 5, 10)
-    )
-    rejects = metrics.Rejections("traj", log)
-    grant_rejects = metrics.Rejections("grant_request", log)
-    rejected_batches = metrics.counter(
-        "iarl_learner_batches_rejected_total", "updates rolled back because they made a non-finite state"
-    )
-    checkpoint_failures = metrics.counter(
-        "iarl_learner_checkpoint_failures_total", "checkpoint saves that failed"
-    )
-    frames_dropped = metrics.counter(
-        "iarl_learner_frames_dropped_total",
-        "frames received and not trained on, by reason (stale: past --max-lag; duplicate)",
-        ["reason"],
-    )
-    frames_granted = metrics.counter("iarl_learner_frames_granted_total", "frames granted to actors")
-    frames_written_off = metrics.counter(
-        "iarl_learner_frames_written_off_total", "granted frames of actors that went silent (lease expired)"
-    )
-    grant_wait = metrics.counter(
-        "iarl_learner_collect_seconds_total", "seconds the learner waited for granted frames to arrive"
-    )
+    m = LearnerMetrics.create()
+    g = m.g
 
     sign = None
     if args.signing_key:
@@ -279,18 +525,39 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     def encode(v: int) -> bytes:
         return codec.encode_weights(v, algo.export_weights(), run=args.run, sign=sign)
 
+    ingest = Ingest(
+        args.run,
+        hidden=model_cfg.lstm_hidden,
+        state_rows=4 if algo_cfg.seq_mode == "chunk" else 0,
+        max_lag=algo_cfg.max_policy_lag,
+        consumed=consumed,
+        metrics=m.ingest_hooks(),
+    )
     session = open_zenoh(args)
     token = declare_alive(session, args.run, "learner", "learner")
-    current = {"bytes": encode(version)}
-    latest_q = serve_bytes(session, keys.weights_latest(args.run), lambda: current["bytes"])
+    learner = Learner(
+        algo,
+        algo_cfg,
+        name=args.algo,
+        run=args.run,
+        intervention_penalty=run_cfg.sim.intervention_penalty,
+        ingest=ingest,
+        metrics=m,
+        ckpt_path=ckpt_path,
+        versions_path=Path(args.run_dir) / "versions.jsonl",
+        encode=encode,
+        version=version,
+        frames_total=frames_total,
+    )
+    latest_q = serve_bytes(session, keys.weights_latest(args.run), lambda: learner.weights)
     weights_pub = declare_publisher(session, keys.weights(args.run))
     ledger = GrantLedger(
         slice_frames=args.grant_frames,
         lease_s=args.grant_lease,
-        on_granted=frames_granted.inc,
-        on_written_off=frames_written_off.inc,
+        on_granted=m.frames_granted.inc,
+        on_written_off=m.frames_written_off.inc,
     )
-    ledger.open(version, algo_cfg.iteration_frames)
+    ledger.open(learner.version, algo_cfg.iteration_frames)
 
     def on_grant_request(query) -> None:
         # Zenoh's thread: decode, ask the ledger (a lock and some arithmetic), reply
@@ -307,7 +574,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
                 raise codec.WireError("wrong_actor", f"grant request for {req.actor} on {query.key_expr}")
             query.reply(query.key_expr, codec.encode_grant(ledger.request(req)))
         except codec.WireError as e:
-            grant_rejects.reject(e.reason, e.detail)
+            m.grant_rejects.reject(e.reason, e.detail)
         finally:
             query.drop()
 
@@ -318,31 +585,21 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             f"--queue-mb must hold at least one chunk of the largest size ({codec.MAX_BYTES['traj'] // 2**20} MiB)"
         )
     q = BoundedQueue(
-        args.queue, "drop_oldest", on_drop=queue_drops.inc, max_bytes=int(args.queue_mb * 1024 * 1024)
+        args.queue, "drop_oldest", on_drop=m.queue_drops.inc, max_bytes=int(args.queue_mb * 1024 * 1024)
     )
     sub = subscribe_to_queue(
-        session, keys.traj_all(args.run), q, max_bytes=codec.MAX_BYTES["traj"], on_reject=rejects.reject
+        session, keys.traj_all(args.run), q, max_bytes=codec.MAX_BYTES["traj"], on_reject=m.rejects.reject
     )
-    weights_pub.put(current["bytes"])
-    g["version"].set(version)
-    g["frames"].set(frames_total)
+    weights_pub.put(learner.weights)
+    g["version"].set(learner.version)
+    g["frames"].set(learner.frames_total)
     g["beta"].set(float(getattr(algo, "beta", 0.0)))
     g["sigma"].set(algo.sigma())
 
-    hidden = model_cfg.lstm_hidden
-    state_rows = 4 if algo_cfg.seq_mode == "chunk" else 0
-    seen: dict[str, set[int]] = {
-        a: set(v) for a, v in consumed.items()
-    }  # consumed + waiting for a checkpoint
-    trained: dict[str, set[int]] = {}  # trained on, not yet in a checkpoint on disk (a save failed)
-    to_ack: dict[str, list[int]] = {}
-    pending: list = []
-    pending_frames = 0
-    last_ack = last_status = last_chunk_at = time.monotonic()
-    complete_since: float | None = None
-    collect_start = time.monotonic()
-    ingest_start, ingested = time.monotonic(), 0
-    done = frames_total >= total_frames
+    now = time.monotonic()
+    collection = Collection(ledger, algo_cfg.iteration_frames, now)
+    last_ack = last_status = now
+    done = learner.frames_total >= total_frames
     log.info(
         "learning %s (%s mode): %d frames per iteration, %d epochs, until %d frames",
         args.algo,
@@ -353,27 +610,25 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     )
 
     def send_acks() -> None:
-        for actor, seqs in to_ack.items():
-            # MAX_ACK_RANGES bounds one message; a long outage can leave more ranges than that to ack
-            ranges = codec.seq_ranges(seqs)
-            for i in range(0, len(ranges), codec.MAX_ACK_RANGES // 2):
-                part = [s for lo, hi in ranges[i : i + codec.MAX_ACK_RANGES // 2] for s in range(lo, hi + 1)]
-                session.put(keys.ack(args.run, actor), codec.encode_ack(actor, part))
-        to_ack.clear()
+        nonlocal last_ack
+        for actor, payload in ack_messages(ingest.take_acks()):
+            session.put(keys.ack(args.run, actor), payload)
+        last_ack = time.monotonic()
 
     def publish_status(state: str) -> None:
-        fps = ingested / max(time.monotonic() - ingest_start, 1e-9)
         status = {
             "state": state,
-            "version": version,
-            "frames": frames_total,
-            "pending": pending_frames,
+            "version": learner.version,
+            "frames": learner.frames_total,
+            "pending": collection.frames,
             "total": total_frames,
-            "fps": fps,
+            "fps": collection.fps(time.monotonic()),
             "iteration": algo.iterations,
         }
         session.put(status_key, json.dumps(status).encode())
 
+    # Sample Factory's learner-worker shape: take what arrived, let Ingest judge it, and train once flow control
+    # says the iteration is formed; acks and status go out on their clocks in between
     try:
         while not stop.is_set() and not done:
             try:
@@ -381,155 +636,36 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             except queue.Empty:
                 msg = None
             if msg is not None:
-                try:
-                    chunk = codec.decode_chunk(msg.payload, hidden=hidden)
-                    if keys.actor_of_traj_key(args.run, msg.key) != chunk.actor:
-                        raise codec.WireError("bad_value", f"chunk of {chunk.actor} published on {msg.key}")
-                    if chunk.state.shape[0] != state_rows:
-                        raise codec.WireError(
-                            "bad_shape",
-                            f"LSTM state rows {chunk.state.shape[0]}: the actor runs another --seq-mode",
-                        )
-                    lag = version - chunk.version
-                    if lag > algo_cfg.max_policy_lag or lag < 0:
-                        raise codec.WireError(
-                            "stale", f"chunk from version {chunk.version}, learner at {version}"
-                        )
-                except (codec.WireError, ValueError) as e:
-                    if isinstance(e, codec.WireError) and e.reason == "stale":
-                        frames_dropped.labels(reason="stale").inc(len(chunk))
-                    if isinstance(e, codec.WireError):
-                        rejects.reject(e.reason, e.detail)
-                    else:
-                        rejects.reject("bad_value", str(e))
-                else:
-                    seqs = seen.setdefault(chunk.actor, set())
-                    if chunk.seq in seqs:
-                        duplicates.inc()
-                        frames_dropped.labels(reason="duplicate").inc(len(chunk))
-                        if chunk.seq in consumed.get(chunk.actor, ()):
-                            # ack again: the first ack can be lost (the actor restarted meanwhile), and a
-                            # spooling actor resends until it hears one; one still waiting for its checkpoint
-                            # is acked once that is on disk
-                            to_ack.setdefault(chunk.actor, []).append(chunk.seq)
-                    else:
-                        seqs.add(chunk.seq)
-                        pending.append(chunk)
-                        pending_frames += len(chunk)
-                        ingested += len(chunk)
-                        frames_in.inc(len(chunk))
-                        chunks_in.labels(chunk.actor).inc()
-                        g["policy_lag"].set(lag)
-                        lag_hist.observe(lag)
-                        last_chunk_at = time.monotonic()
+                verdict = ingest.offer(msg.payload, msg.key, learner.version)
+                if verdict.outcome == "accepted":
+                    collection.add(verdict.chunk, time.monotonic())
             now = time.monotonic()
-            if now - last_ack >= ACK_EVERY_S and to_ack:
+            if now - last_ack >= ACK_EVERY_S and ingest.to_ack:
                 send_acks()
-                last_ack = now
             if now - last_status >= STATUS_EVERY_S:
                 g["queue_depth"].set(q.qsize())
-                g["pending_frames"].set(pending_frames)
+                g["pending_frames"].set(collection.frames)
                 publish_status("collecting")
                 last_status = now
-            if pending_frames < algo_cfg.iteration_frames:
-                if not ledger.complete():
-                    complete_since = None
-                    continue
-                # every granted frame is flown: wait a moment for the last chunks in flight, then train
-                complete_since = complete_since or now
-                settled = q.qsize() == 0 and now - last_chunk_at >= 0.1
-                if not settled and now - complete_since < 1.0:
-                    continue
-                if pending_frames < algo_cfg.iteration_frames // 2:
-                    # held episodes and dropped collisions left the iteration short: grant the rest
-                    ledger.extend(algo_cfg.iteration_frames - pending_frames)
-                    complete_since = None
-                    continue
-            # --- one iteration -----------------------------------------------------------------------------
+            if not collection.ready(now, q.qsize() == 0):
+                continue
             ledger.close()
-            grant_wait.inc(time.monotonic() - collect_start)
+            m.grant_wait.inc(time.monotonic() - collection.started)
             publish_status("updating")
-            t0 = time.perf_counter()
-            batch = Batch.from_chunks(pending, algo_cfg, run_cfg.sim.intervention_penalty)
-            stats = algo.update(batch)
-            elapsed = time.perf_counter() - t0
-            frames_total += pending_frames
-            for c in pending:
-                trained.setdefault(c.actor, set()).add(c.seq)
-            pending, pending_frames = [], 0
-            if stats.get("trained", True):
-                version += 1
-            if stats.get("rejected"):
-                rejected_batches.inc()
-            saved = {a: consumed.get(a, set()) | trained.get(a, set()) for a in {*consumed, *trained}}
-            try:
-                save_checkpoint(
-                    ckpt_path,
-                    algo,
-                    extra={
-                        "version": version,
-                        "frames_total": frames_total,
-                        "algo": args.algo,
-                        "run": args.run,
-                        "consumed": seqs_to_ranges(saved),
-                    },
-                )
-            except CheckpointError as e:
-                # e.g. a full disk: the previous checkpoint is intact; keep training and try again next time.
-                # Nothing of this iteration is acked: a crash now would lose it, so the actors keep it.
-                checkpoint_failures.inc()
-                log.error("%s; retrying at the next iteration", e)
-            else:
-                for a, seqs in trained.items():
-                    to_ack.setdefault(a, []).extend(seqs)
-                consumed, trained = saved, {}
-                send_acks()  # at once: the actors' spools can let go of what is now on disk
-                last_ack = time.monotonic()
-            if stats.get("trained", True):
-                current["bytes"] = encode(version)
-                weights_pub.put(current["bytes"])
-                # frames trained at each version: what a report's x-axis needs (eval lines carry versions);
-                # the training statistics beside them give the training-time curves (IR of the trained frames)
-                row = {"version": version, "frames": frames_total, "time": time.time()}
-                row |= {k: float(stats[k]) for k in VERSION_STATS if k in stats}
-                with versions_path.open("a") as f:
-                    f.write(json.dumps(row) + "\n")
-            g["iteration"].set(algo.iterations)
-            g["version"].set(version)
-            g["frames"].set(frames_total)
-            g["last_update_seconds"].set(elapsed)
-            update_time.inc(elapsed)
-            for name in (
-                "samples_per_second",
-                "policy_loss",
-                "value_loss",
-                "imitation_loss",
-                "kl",
-                "beta",
-                "sigma",
-            ):
-                key = "samples_per_s" if name == "samples_per_second" else name
-                if key in stats:
-                    g[name].set(float(stats[key]))
-            log.info(
-                "version %d: %d frames, update %.1fs, %s",
-                version,
-                frames_total,
-                elapsed,
-                ", ".join(f"{k} {float(v):.4g}" for k, v in stats.items() if isinstance(v, int | float)),
-            )
-            done = frames_total >= total_frames
+            chunks, frames = collection.take()
+            learner.train_iteration(chunks, frames, send_acks=send_acks, broadcast=weights_pub.put)
+            done = learner.frames_total >= total_frames
             if not done:
-                ledger.open(version, algo_cfg.iteration_frames)
-            complete_since, collect_start = None, time.monotonic()
-        if to_ack:
+                ledger.open(learner.version, algo_cfg.iteration_frames)
+            collection.restart(time.monotonic())
+        if ingest.to_ack:
             send_acks()
         publish_status("done" if done else "stopped")
-        if done and current.get("bytes") is not None:
+        if done:
             # A put leaves asynchronously and closing the session can drop it: without this the final
             # version's broadcast was lost whenever the learner exited right after it. Send it again and
             # keep answering weights/latest a moment, so the evaluator and late actors get it.
-            weights_pub.put(current["bytes"])
+            weights_pub.put(learner.weights)
             stop.wait(args.linger)
     finally:
         sub.undeclare()
@@ -540,7 +676,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         session.close()
     log.info(
         "finished at version %d, %d frames" if done else "stopped at version %d, %d frames",
-        version,
-        frames_total,
+        learner.version,
+        learner.frames_total,
     )
     return 0
