@@ -59,11 +59,48 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="AlgoConfig override")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default: 1)")
-    p.add_argument("--out", required=True, help="JSON-lines file, one line per iteration")
+    p.add_argument("--out", help="JSON-lines file, one line per iteration")
+    p.add_argument(
+        "--summarize",
+        nargs="+",
+        metavar="FILE",
+        help="instead of training: a table of earlier runs' lines, per window of --window frames",
+    )
+    p.add_argument(
+        "--window", type=int, default=10_000, help="frames per row of --summarize (default: 10,000)"
+    )
     return p
 
 
+def summarize(paths: list[str], window: int) -> str:
+    """Markdown table: per window of frames trained, each run's behaviour IR (frame-weighted), collisions
+    per episode while training, and its sigma and beta at the window's end."""
+    runs = {
+        Path(p).stem: [json.loads(line) for line in Path(p).read_text().splitlines() if line] for p in paths
+    }
+    last = max((r[-1]["frames"] for r in runs.values() if r), default=0)
+    head = "| frames trained | " + " | ".join(f"{n}: IR, collisions, sigma, beta" for n in runs) + " |"
+    lines = [head, "|---|" + "---|" * len(runs)]
+    for lo in range(0, int(last), window):
+        cells = []
+        for rows in runs.values():
+            sel = [r for r in rows if lo < r["frames"] <= lo + window]
+            if not sel:
+                cells.append("")
+                continue
+            ir = sum(r["behaviour_ir"] * r["flown"] for r in sel) / max(1, sum(r["flown"] for r in sel))
+            coll = sum(r["collisions"] for r in sel) / max(1, sum(r["episodes"] for r in sel))
+            cells.append(f"{ir:.3f}, {coll:.0%}, {sel[-1].get('sigma', 0):.2f}, {sel[-1].get('beta', 0):g}")
+        lines.append(f"| {lo:,}-{lo + window:,} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main(args: argparse.Namespace) -> int:
+    if args.summarize:
+        print(summarize(args.summarize, args.window))
+        return 0
+    if not args.out:
+        raise SystemExit("iarl ablate: --out FILE is needed to train (or --summarize FILE... to read runs)")
     import torch
 
     from iarl.algorithms import spec
