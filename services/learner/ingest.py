@@ -1,10 +1,11 @@
-"""The learner's ingest rules and ack bookkeeping, with no Zenoh and no torch in them (docs/architecture.md,
-"Learner").
+"""The learner's ingest rules and ack bookkeeping, calling no Zenoh and importing no torch (docs/architecture.md,
+"Learner"), so they are unit-tested directly (tests/test_ingest.py).
 
 `Ingest.offer(payload, key, version)` takes one raw `traj` message as it came off the subscriber's queue and
-returns the chunk to train on, or None: the message is decoded and validated (`iarl.wire.codec`), the key must
-name the chunk's actor, the LSTM state rows must be those of the learner's `--seq-mode`, the chunk must be at
-most `max_lag` versions old (and not from a version the learner has not made), and its (actor, seq) must be new.
+returns a `Verdict`, whose `chunk` is to be trained on when its `outcome` is "accepted": the message is decoded
+and validated (`iarl.wire.codec`), the key must name the chunk's actor, the LSTM state rows must be those of the
+learner's `--seq-mode`, the chunk must be at most `max_lag` versions old (and not from a version the learner has
+not made), and its (actor, seq) must be new.
 Every message not accepted is counted through the injected `IngestMetrics` hooks, the same counters and labels
 the learner has always exported.
 
