@@ -589,3 +589,12 @@ def test_reference_policy_flies_test_scenes_to_the_goal(nav_env, scenes):
                 break
         assert info["success"] and not info["collision"], (scene.index, info)
         assert min_clear > SIM.drone_radius
+
+
+def test_clearance_sweep_charges_a_closer_line_more_interventions(default_gate) -> None:
+    from iarl.expert.check import clearance_sweep
+
+    out = clearance_sweep(default_gate, gaps=(0.9, 0.4), scenes=[90, 93], workers=1)
+    assert out[0.9]["episodes"] == out[0.4]["episodes"] == 2
+    # the same competent pilot passing obstacles at 0.4 m instead of 0.9 m is taken over from far more often
+    assert out[0.4]["ir"] > 2 * out[0.9]["ir"]

@@ -113,3 +113,77 @@ def run(
             else float("nan"),
         },
     }
+
+
+def _fly_reference_through_gate(args: tuple) -> tuple[float, int, int, bool]:
+    """pi_ref planned with another preferred gap, judged by the default expert's G (g = 1 flies its a_ref)."""
+    import dataclasses
+
+    from iarl.expert.expert import Expert
+    from iarl.expert.gate import GateModel
+    from iarl.sim import scenarios as scen
+    from iarl.sim.env import NavigationEnv
+
+    gap, index, gate_path, sim, ecfg, scfg = args
+    scene = scen.generate(scfg, sim, ecfg)[index]
+    env = NavigationEnv(sim, [scene], scfg, render=False)
+    judge = Expert(sim, ecfg, scfg, gate=GateModel(gate_path), mode="gated", seed=index)
+    flyer = Expert(sim, dataclasses.replace(ecfg, preferred_gap=gap), scfg, mode="never", seed=index)
+    env.reset(seed=index, options={"scene": scene})
+    judge.reset(index)
+    flyer.reset(index)
+    steps = interventions = 0
+    while True:
+        priv = env.privileged()
+        d = judge.act(priv)
+        _, _r, terminated, truncated, info = env.step(d.a_ref if d.g else flyer.act(priv).a_ref)
+        steps += 1
+        interventions += d.g
+        if terminated or truncated:
+            break
+    env.close()
+    return gap, interventions, steps, bool(info["collision"])
+
+
+def clearance_sweep(
+    gate_path: Path,
+    gaps: tuple[float, ...] = (0.9, 0.6, 0.4),
+    scenes: list[int] | None = None,
+    sim: SimConfig | None = None,
+    ecfg: ExpertConfig | None = None,
+    scfg: ScenarioConfig | None = None,
+    workers: int | None = None,
+) -> dict[float, dict]:
+    """IR through G of competent pilots that keep less clearance: pi_ref planned with each `preferred_gap`.
+
+    What it answers: how much of a learned policy's intervention rate G charges for the line it flies rather
+    than for danger (docs/results.md, "What holds IR")."""
+    sim, ecfg, scfg = sim or SimConfig(), ecfg or ExpertConfig(), scfg or ScenarioConfig()
+    from iarl.sim import scenarios as scen
+
+    scen.generate(scfg, sim, ecfg)  # cached before forking
+    scenes = list(range(scfg.n_train, scfg.n_scenes)) if scenes is None else scenes
+    jobs = [(g, i, str(gate_path), sim, ecfg, scfg) for g in gaps for i in scenes]
+    with mp.get_context("fork").Pool(workers or min(2, os.cpu_count() or 1)) as pool:
+        res = pool.map(_fly_reference_through_gate, jobs)
+    out = {}
+    for g in gaps:
+        rows = [r for r in res if r[0] == g]
+        out[g] = {
+            "ir": sum(r[1] for r in rows) / max(1, sum(r[2] for r in rows)),
+            "collisions": sum(r[3] for r in rows),
+            "episodes": len(rows),
+        }
+    return out
+
+
+if __name__ == "__main__":
+    # python -m iarl.expert.check [train|test]: the clearance sweep on every 6th training scene or the test scenes
+    import sys
+
+    from iarl.expert.gate_fit import ensure_default_gate
+
+    which = sys.argv[1] if len(sys.argv) > 1 else "test"
+    picked = list(range(0, 90, 6)) if which == "train" else None
+    for gap, row in clearance_sweep(ensure_default_gate(), scenes=picked).items():
+        print(f"preferred gap {gap} m: IR {row['ir']:.4f}, collisions {row['collisions']}/{row['episodes']}")
