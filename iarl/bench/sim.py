@@ -80,9 +80,38 @@ def run(seconds: float = 3.0, gate_path: str | None = None) -> dict:
         "bound": f"{checks} contact queries + 1 ray batch + 1 depth render per step, no Python logic",
     }
     env.close()
+    result.update(_policy_timing(seconds))
     if gate_path:
         result.update(_expert_timing(gate_path, seconds))
     return result
+
+
+def _policy_timing(seconds: float) -> dict:
+    """An actor's batch-1 policy step (chunk mode: policy and value LSTMs), with and without oneDNN, timed
+    in alternation so a busy host weighs on both alike."""
+    import torch
+
+    from iarl.policy.model import PolicyRunner
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as an actor runs it
+    rng = np.random.default_rng(0)
+    depth = rng.random((30, 45), dtype=np.float32)
+    features = rng.random(120, dtype=np.float32)
+    rates: dict[bool, list[float]] = {True: [], False: []}
+    runners = {flag: PolicyRunner(onednn=flag) for flag in rates}
+    weights = runners[False].export_weights()
+    runners[True].load_weights(weights)
+    for _ in range(6):
+        for flag, runner in runners.items():
+            rates[flag].append(_rate(lambda _i, r=runner: r.step(depth, features, rng), seconds / 6))
+    torch.set_num_threads(threads)
+    without, with_ = float(np.median(rates[False])), float(np.median(rates[True]))
+    return {
+        "policy_steps_per_s": without,
+        "policy_steps_per_s_onednn": with_,
+        "policy_speedup_without_onednn": without / with_,
+    }
 
 
 def _expert_timing(gate_path: str, seconds: float) -> dict:

@@ -249,7 +249,11 @@ class PolicyRunner:
         device: str = "cpu",
         weights: dict[str, np.ndarray] | None = None,
         window: int = SEQ_LEN,
+        onednn: bool = False,
     ) -> None:
+        # oneDNN's convolutions pay a set-up cost per call that batch-1 inputs never win back: without it an
+        # actor's step costs about 0.8x (`iarl bench sim` times both); the learner's batches keep it.
+        self.onednn = onednn
         self.mode = check_seq_mode(seq_mode)
         self.device = torch.device(device)
         self.window = window
@@ -314,6 +318,16 @@ class PolicyRunner:
         The raw Gaussian sample is returned; the actor clips it to [-1, 1] to fly. `deterministic` returns
         the mean (and its log-prob).
         """
+        with torch.backends.mkldnn.flags(enabled=self.onednn):
+            return self._step(depth, features, rng, deterministic)
+
+    def _step(
+        self,
+        depth: np.ndarray,
+        features: np.ndarray,
+        rng: np.random.Generator | torch.Generator | None,
+        deterministic: bool,
+    ) -> tuple[np.ndarray, float, np.ndarray]:
         depth = np.asarray(depth, np.float32)
         features = np.asarray(features, np.float32)
         d = torch.from_numpy(depth).to(self.device).view(1, DEPTH_H, DEPTH_W)
