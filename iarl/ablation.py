@@ -36,16 +36,17 @@ def _value(text: str):
     return text
 
 
-def algo_overrides(pairs: list[str]) -> dict:
+def algo_overrides(pairs: list[str], cfg_class: type = AlgoConfig, flag: str = "--set") -> dict:
     """`--set alpha=10 --set loss_mean=per_term` -> {"alpha": 10, "loss_mean": "per_term"}, checked against
-    AlgoConfig's fields so a typo is one clear error, not a silent no-op."""
-    fields = {f.name for f in dataclasses.fields(AlgoConfig)}
+    the config's fields (AlgoConfig, or ExpertConfig for --expert) so a typo is one clear error, not a
+    silent no-op."""
+    fields = {f.name for f in dataclasses.fields(cfg_class)}
     out = {}
     for pair in pairs:
         key, sep, text = pair.partition("=")
         if not sep or key not in fields:
             raise SystemExit(
-                f"iarl ablate: --set {pair!r}: expected FIELD=VALUE with FIELD one of AlgoConfig's"
+                f"iarl ablate: {flag} {pair!r}: expected FIELD=VALUE with FIELD one of {cfg_class.__name__}'s"
             )
         out[key] = _value(text)
     return out
@@ -58,6 +59,10 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     p.add_argument("--total-frames", type=int, default=60_000, help="default: 60,000")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="AlgoConfig override")
+    p.add_argument(
+        "--expert", action="append", default=[], metavar="FIELD=VALUE", help="ExpertConfig override"
+    )
+    p.add_argument("--gate", help="gate model file (default: the cached default G)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default: 1)")
     p.add_argument("--out", help="JSON-lines file, one line per iteration")
     p.add_argument(
@@ -123,8 +128,11 @@ def main(args: argparse.Namespace) -> int:
     runner.load_weights(algo.export_weights())
     scenes = scen.split(scen.generate())[0]
     env = NavigationEnv(scenes=scenes)
-    gate = GateModel(ensure_default_gate(log=lambda m: print(m, file=sys.stderr)))
-    expert = Expert(gate=gate, mode=entry.expert_mode or "never", seed=args.seed)
+    from iarl.config import ExpertConfig
+
+    ecfg = dataclasses.replace(ExpertConfig(), **algo_overrides(args.expert, ExpertConfig, "--expert"))
+    gate = GateModel(args.gate or ensure_default_gate(log=lambda m: print(m, file=sys.stderr)))
+    expert = Expert(ecfg=ecfg, gate=gate, mode=entry.expert_mode or "never", seed=args.seed)
     rng = np.random.default_rng([args.seed, 1])
     drop_collided = entry.drops_collided and algo_cfg.drop_collided_iarl_episodes
     uses_expert = entry.expert_mode not in (None, "never")

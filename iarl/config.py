@@ -90,6 +90,15 @@ class ExpertConfig:
     pilot_reaction_steps: int = 2  # 0.2 s reaction time
     pilot_min_hold_steps: int = 5  # once in, the pilot keeps control at least 0.5 s
     gate_frames: int = 50_000
+    # What G models. "onset": the probability that the pilot seizes control in a state where the drone flies
+    # itself (frames during the pilot's holds are left out of G's data); "control": whether the pilot is in
+    # control at all. The pilot holds control by its own state (reaction delay, minimum hold, hysteresis),
+    # which G's features cannot see, so a "control" G is soft far from danger (0.9 m here), and drawing g
+    # from it afresh at every step takes over from a competent line (docs/results.md, "What holds IR").
+    gate_labels: str = "control"
+    # Steps the gated expert keeps control once G's draw took over (a person holds the sticks a while); 0 is
+    # the paper's reading, a fresh draw from G at every step. Only meaningful with an "onset" G.
+    gate_hold_steps: int = 0
     n_nearest: int = 10  # top-10 nearest obstacles are G's features
 
 

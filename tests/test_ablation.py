@@ -55,7 +55,7 @@ def test_overrides_are_checked_against_the_config() -> None:
         "loss_mean": "per_term",
         "normalize_values": False,
     }
-    with pytest.raises(SystemExit, match="FIELD one of"):
+    with pytest.raises(SystemExit, match="FIELD one of AlgoConfig"):
         algo_overrides(["alpah=10"])
 
 

@@ -598,3 +598,42 @@ def test_clearance_sweep_charges_a_closer_line_more_interventions(default_gate) 
     assert out[0.9]["episodes"] == out[0.4]["episodes"] == 2
     # the same competent pilot passing obstacles at 0.4 m instead of 0.9 m is taken over from far more often
     assert out[0.4]["ir"] > 2 * out[0.9]["ir"]
+
+
+def test_an_onset_gate_learns_only_from_frames_the_drone_flew_itself() -> None:
+    import dataclasses
+
+    control = gate_fit.collect(1500, SIM, ECFG, SCFG, workers=1)
+    onset = gate_fit.collect(1500, SIM, dataclasses.replace(ECFG, gate_labels="onset"), SCFG, workers=1)
+    assert control.y.sum() > 0 and onset.y.sum() > 0
+    # a take-over is one positive row in onset data; in control data it is every step the pilot holds (>= 5)
+    assert onset.y.mean() < control.y.mean() / 3
+
+
+class _OnceGate:
+    """G that fires once (p = 1 on its first call), then never."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def prob(self, _features: np.ndarray) -> float:
+        self.calls += 1
+        return 1.0 if self.calls == 1 else 0.0
+
+
+def test_the_gated_expert_keeps_control_for_its_hold_after_a_take_over(scenes) -> None:
+    import dataclasses
+
+    from iarl.sim.env import NavigationEnv
+
+    ecfg = dataclasses.replace(ECFG, gate_hold_steps=4)
+    expert = Expert(SIM, ecfg, SCFG, gate=_OnceGate(), mode="gated", seed=0)
+    env = NavigationEnv(SIM, [scenes[0]], SCFG, render=False)
+    env.reset(seed=0, options={"scene": scenes[0]})
+    gs = []
+    for _ in range(7):
+        d = expert.act(env.privileged())
+        gs.append(d.g)
+        env.step(d.a_ref)
+    env.close()
+    assert gs == [1, 1, 1, 1, 0, 0, 0]  # one draw took over; the expert held 4 steps in all, then handed back

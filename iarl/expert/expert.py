@@ -53,6 +53,7 @@ class Expert:
         self.scenario: int | None = None
         self.geometry: scen.Obstacles | None = None
         self.plan = None
+        self._hold = 0  # steps the gated expert still keeps control (ExpertConfig.gate_hold_steps)
         self._spacing = self.ecfg.ref_speed * self.sim.dt
 
     def reset(self, scenario: int) -> None:
@@ -63,6 +64,7 @@ class Expert:
             self.plan = plan_for(scene, self.sim, self.ecfg, self.scfg)
             self.scenario = scenario
         self.pilot.reset()
+        self._hold = 0
 
     def reference_action(self, priv: Privileged) -> np.ndarray:
         """a_ref: the MPC's first action toward the next three planned positions."""
@@ -82,4 +84,10 @@ class Expert:
             g = int(self.pilot.decide(priv.state, self.geometry))
             return Decision(g, a_ref, float(g))
         p = self.gate.prob(gate_features(priv.state, self.geometry, self.ecfg.n_nearest))
-        return Decision(int(self.rng.random() < p), a_ref, p)
+        if self._hold > 0:  # still holding from an earlier take-over (ExpertConfig.gate_hold_steps)
+            self._hold -= 1
+            return Decision(1, a_ref, p)
+        g = int(self.rng.random() < p)
+        if g:
+            self._hold = max(0, self.ecfg.gate_hold_steps - 1)
+        return Decision(g, a_ref, p)

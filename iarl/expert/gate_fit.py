@@ -46,6 +46,7 @@ def _collect_episodes(args: tuple) -> tuple[list, list, list]:
     scenes = scen.split(scen.generate(scfg, sim, ecfg), scfg)[0]
     env = NavigationEnv(sim, scenes, scfg, render=False)
     expert = Expert(sim, ecfg, scfg, gate=None, mode="rule")
+    onset_only = ecfg.gate_labels == "onset"
     xs, ys, eps = [], [], []
     for episode, frames in episodes:
         rng = np.random.default_rng([7, episode])
@@ -53,12 +54,15 @@ def _collect_episodes(args: tuple) -> tuple[list, list, list]:
         scene = scenes[episode % len(scenes)]
         env.reset(seed=episode, options={"scene": scene})
         expert.reset(scene.index)
+        was_in_control = False
         for _ in range(frames):
             priv = env.privileged()
             decision = expert.act(priv)
-            xs.append(gate_features(priv.state, expert.geometry, ecfg.n_nearest))
-            ys.append(decision.g)
-            eps.append(episode)
+            if not (onset_only and was_in_control):
+                xs.append(gate_features(priv.state, expert.geometry, ecfg.n_nearest))
+                ys.append(decision.g)
+                eps.append(episode)
+            was_in_control = bool(decision.g)
             action = decision.a_ref if decision.g else driver.act(priv.state, decision.a_ref)
             _, _, terminated, truncated, _ = env.step(action)
             if terminated or truncated:
@@ -75,7 +79,10 @@ def collect(
     workers: int | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> GateData:
-    """Fly the imperfect driver with the safety pilot in the loop over the training scenes; deterministic."""
+    """Fly the imperfect driver with the safety pilot in the loop over the training scenes; deterministic.
+
+    With `gate_labels = "onset"` a row is a frame the drone flew itself, labelled 1 where the pilot seized
+    control at it; the frames of the pilot's holds are flown but not recorded (`frames` counts rows)."""
     sim, ecfg, scfg = sim or SimConfig(), ecfg or ExpertConfig(), scfg or ScenarioConfig()
     workers = workers or min(2, os.cpu_count() or 1)
     per_episode = 300  # frames from each episode at most, so many scenes contribute
