@@ -205,8 +205,10 @@ for port in 7447 9090 9100 9101 9102 9103 9104 9112 9113; do
   if (exec 3<>"/dev/tcp/127.0.0.1/$port") 2>/dev/null; then fail "port $port on 127.0.0.1 is in use"; fi
 done
 compose() { $DOCKER compose -p "$PROJECT" --project-directory "$CTX/deploy" -f "$CTX/deploy/docker-compose.yml" -f "$CTX/deploy/docker-compose.ci.yml" "$@"; }
-# the smoke preset's sizes (1,000-frame iterations, 1 epoch), 6,000 frames so the cluster is still up for the checks
-export IARL_RUN=$RUN_NAME IARL_PRESET=smoke IARL_ITERATION_FRAMES=1000 IARL_EPOCHS=1 IARL_TOTAL_FRAMES=6000 \
+# the smoke preset's sizes (1,000-frame iterations, 1 epoch), and far more frames than the checks need: with flow
+# control a 6,000-frame learner finished (exit 0, not restarted) about two minutes after up, and Prometheus drops
+# an exited target's series at once (staleness), so the later checks found no learner; `down` ends this one
+export IARL_RUN=$RUN_NAME IARL_PRESET=smoke IARL_ITERATION_FRAMES=1000 IARL_EPOCHS=1 IARL_TOTAL_FRAMES=200000 \
   IARL_LEARNER_THREADS=1 IARL_EVAL_SCENES=1 IARL_EVAL_EVERY=1 IARL_ROUTER_LISTEN=tcp/127.0.0.1:7447
 stamp "docker compose up -d --no-build --scale actor=2"
 compose_started=1
@@ -314,9 +316,12 @@ actors="$(compose ps -q actor | while read -r c; do $DOCKER logs "$c" 2>&1 | gre
 router_c="$(compose ps -q router)"
 router_cmd="$($DOCKER inspect --format '{{join .Config.Entrypoint " "}} {{join .Config.Cmd " "}}' "$router_c")"
 case "$router_cmd" in *--insecure*) fail "the router runs --insecure: $router_cmd" ;; esac
-$DOCKER exec "$router_c" sh -c 'cat /proc/[0-9]*/cmdline 2>/dev/null | tr "\000" " "' \
-  | grep -q -- "--usrpwd-file /secrets/router/usrpwd.txt --acl-file /secrets/router/acl.json5" \
-  || fail "the router does not run with the cluster's logins and access rules"
+# (captured first: with pipefail, `docker exec | grep -q` can fail on the pipe grep closes early)
+router_procs="$($DOCKER exec "$router_c" sh -c 'cat /proc/[0-9]*/cmdline 2>/dev/null | tr "\000" " "')"
+case "$router_procs" in
+  *"--usrpwd-file /secrets/router/usrpwd.txt --acl-file /secrets/router/acl.json5"*) ;;
+  *) fail "the router does not run with the cluster's logins and access rules: $router_procs" ;;
+esac
 # an anonymous session is refused by the compose router (from a throw-away container of the image, on loopback)
 $DOCKER run --rm --network host --entrypoint python3 "$IARL_IMAGE" -c '
 from iarl.wire.session import SessionError, open_session
