@@ -60,12 +60,16 @@ def _scenarios(args: argparse.Namespace) -> int:
 
 
 def _gate_fit(args: argparse.Namespace) -> int:
+    from iarl.config import ExpertConfig
     from iarl.expert import gate_fit as gate
     from iarl.progress import Progress
 
+    ecfg = ExpertConfig(gate_labels=args.labels)
+    if args.labels != ExpertConfig().gate_labels and not args.out:
+        raise UserError(f"--labels {args.labels} is not the default G: pass --out FILE for it")
     out = Path(args.out) if args.out else gate.default_gate_path()
     bar = Progress(args.frames, "gate data", unit="frames", quiet=args.json)
-    data = gate.collect(args.frames, progress=bar.update)
+    data = gate.collect(args.frames, ecfg=ecfg, progress=bar.update)
     bar.close()
     stats = gate.fit(data, out)
     _print_json_or(
@@ -161,6 +165,20 @@ def _bench(args: argparse.Namespace) -> int:
 
         result = transport.run(args.seconds)
         text = lambda r: json.dumps(r, indent=2)  # noqa: E731
+    elif args.what == "console":
+        from iarl.bench import console
+
+        result = console.run(args)
+        text = lambda r: (  # noqa: E731
+            f"telemetry {r['without_slow_client']['telemetry_published_per_s']:.1f} msgs/s published, "
+            f"{r['without_slow_client']['fast_client_frames_per_s']:.1f} frames/s at a WebSocket; actor step "
+            f"to WebSocket median {r['step_to_ws_latency_ms_median']:.1f} ms, p99 "
+            f"{r['step_to_ws_latency_ms_p99']:.1f} ms; a slow client got "
+            f"{r['with_slow_client']['slow_client_frames_per_s']:.1f} frames/s "
+            f"({r['with_slow_client']['slow_client_missed_fraction']:.0%} dropped), actor step rate with it / "
+            f"without {r['actor_rate_ratio']:.2f} (with a second fast client instead: "
+            f"{r['actor_rate_ratio_second_fast_client']:.2f})"
+        )
     else:
         from iarl.bench import cluster
 
@@ -231,6 +249,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--out", help="where to save the XGBoost JSON model (default: the cache, used by every verb)"
     )
+    p.add_argument(
+        "--labels",
+        choices=("control", "onset"),
+        default="control",
+        help="what G learns: the pilot in control (default) or its take-over onsets (ExpertConfig.gate_labels)",
+    )
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(_handler=_gate_fit)
 
@@ -256,9 +280,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-trajectories", action="store_true", help="skip Figure 4 (it flies three policies)")
     p.set_defaults(_handler=_report)
 
-    p = verbs.add_parser("bench", help="benchmarks: sim, learner, transport, cluster")
-    p.add_argument("what", choices=("sim", "learner", "transport", "cluster"), help="what to measure")
-    p.add_argument("--seconds", type=float, default=3.0, help="seconds per timed section (default: 3)")
+    p = verbs.add_parser("bench", help="benchmarks: sim, learner, transport, cluster, console")
+    p.add_argument(
+        "what", choices=("sim", "learner", "transport", "cluster", "console"), help="what to measure"
+    )
+    p.add_argument(
+        "--seconds",
+        type=float,
+        default=3.0,
+        help="seconds per timed section (default: 3; bench console: per window, at least 5)",
+    )
     p.add_argument(
         "--mode",
         choices=("window", "chunk", "both"),

@@ -83,13 +83,26 @@ def _read_dictionary(path: Path) -> dict[str, str]:
 
 
 def ensure_cluster_secrets(
-    secrets_dir: str | os.PathLike, run: str, actors: list[str], *, depth: bool = False
+    secrets_dir: str | os.PathLike,
+    run: str,
+    actors: list[str],
+    *,
+    depth: bool = False,
+    console: str | None = None,
+    console_flies: bool = True,
 ) -> ClusterSecrets:
-    """Create or complete `secrets_dir` for `run` with these actors; existing passwords and keys are kept."""
+    """Create or complete `secrets_dir` for `run` with these actors; existing passwords and keys are kept.
+
+    `console` / `console_flies`: `iarl up --console`'s pilot console login (iarl.wire.acl.cluster_identities).
+    """
     d = Path(secrets_dir)
     d.mkdir(parents=True, exist_ok=True)
     os.chmod(d, 0o700)  # nothing in it is anyone else's business
-    identities = tuple(acl.cluster_identities(actors, experts=True, depth=depth))
+    identities = tuple(
+        acl.cluster_identities(
+            actors, experts=True, depth=depth, console=console, console_flies=console_flies
+        )
+    )
     s = ClusterSecrets(d, identities)
     users = _read_dictionary(s.usrpwd)
     changed = False

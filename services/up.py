@@ -6,6 +6,12 @@ line shows frames, frames/s, version, the latest IR and collision rate, and the 
 frame budget (after the evaluator has scored the final version) or on Ctrl-C; either way every child is
 stopped and none is left behind. A child that dies ends the run with its name and the tail of its log.
 
+`--console [ACTOR]` hands one actor (the first by default) to a person: its expert is the pilot console
+(`iarl console`, services/console/main.py) instead of `iarl expert serve`, with the algorithm's simulated
+expert as the fallback while nobody flies, on http://127.0.0.1:<--console-port>/, printed once
+(docs/architecture.md, "Wire"). It logs in as its own identity, allowed only that actor's expert,
+telemetry and the run's evaluations (iarl.wire.acl, "console").
+
 Secure by default: every service logs in to the router with its own generated password and may use only its
 own keys (iarl.wire.acl), and the learner signs its weights with a key pair made for the run; all of it lives
 in `<run-dir>/secrets/` (0600) and is reused when the run is resumed. Metrics bind 127.0.0.1. `--insecure`
@@ -26,6 +32,7 @@ from pathlib import Path
 
 from iarl import algorithms
 from iarl.process import learner_threads, spawn_iarl, stop_children, wait_listening
+from iarl.wire import acl
 from services.common import ServiceError, run_service
 from services.secrets import ClusterSecrets, ensure_cluster_secrets
 
@@ -80,6 +87,22 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     p.add_argument("--seed", type=int, default=0, help="base seed")
     p.add_argument("--quiet", action="store_true", help="no live status line")
     p.add_argument(
+        "--console",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="ACTOR",
+        help="also serve the pilot console for ACTOR (default: the first actor) as its expert: watch its drone "
+        "in a browser and take it over (hold Space), the algorithm's simulated expert answering whenever you "
+        "do not fly; its URL is printed once, even with --quiet (extra `console`)",
+    )
+    p.add_argument(
+        "--console-port",
+        type=int,
+        default=8080,
+        help="port of the pilot console, bound to 127.0.0.1 only (default: 8080)",
+    )
+    p.add_argument(
         "--insecure",
         action="store_true",
         help="no logins, no access control, unsigned weights: anyone who reaches the router port can fly "
@@ -106,6 +129,13 @@ def port_free(port: int, host: str = "127.0.0.1") -> bool:
     return True
 
 
+def listening(port: int, host: str = "127.0.0.1") -> bool:
+    """Something accepts on host:port now (one connect, no wait)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.settimeout(0.2)
+        return s.connect_ex((host, port)) == 0
+
+
 def tail(path: Path, lines: int = 8) -> str:
     try:
         return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
@@ -115,6 +145,23 @@ def tail(path: Path, lines: int = 8) -> str:
 
 def actor_names(args: argparse.Namespace) -> list[str]:
     return [f"actor{i}" for i in range(args.actors)]
+
+
+def console_actor(args: argparse.Namespace) -> str | None:
+    """The actor `--console` hands to a person (the first one when none is named), or None."""
+    name = getattr(args, "console", None)  # iarl study builds its own namespace: no console then
+    if name is None:
+        return None
+    actors = actor_names(args)
+    if name == "":
+        return actors[0]
+    if name not in actors:
+        raise ServiceError(f"--console {name}: no such actor, choose one of {', '.join(actors)}")
+    return name
+
+
+def console_url(args: argparse.Namespace) -> str:
+    return f"http://127.0.0.1:{args.console_port}/"
 
 
 def service_commands(
@@ -161,9 +208,18 @@ def service_commands(
         learner += ["--signing-key", str(secrets.signing_key)]
     cmds = [("learner", learner + common + login("learner") + metrics(0), True)]
     expert_mode = algorithms.spec(args.algo).expert_mode
+    console = console_actor(args)
     for i in range(args.actors):
         actor = f"actor{i}"
-        if expert_mode:
+        if actor == console:
+            # the console is this actor's expert service (the person, else the algorithm's simulated expert),
+            # so no `expert serve` runs beside it; without an expert mode the actor asks nobody: watch only
+            flies = ["--expert-mode", expert_mode] if expert_mode else ["--watch"]
+            argv = ["console", "--actor", actor, *flies, "--seed", str(args.seed + i)]
+            argv += ["--listen", f"127.0.0.1:{args.console_port}"]
+            user = acl.console_user(actor_names(args), actor)
+            cmds.append(("console", argv + common + login(user) + metrics(2), True))
+        elif expert_mode:
             cmds.append(
                 (
                     f"expert{i}",
@@ -284,6 +340,12 @@ class Status:
             else:
                 print(self.line(), file=sys.stderr, flush=True)
 
+    def announce(self, text: str) -> None:
+        """One line that stays (the console's URL), printed even when quiet, above the live line."""
+        lead = "\r\x1b[2K" if self.tty and not self.quiet else ""
+        print(lead + text, file=sys.stderr, flush=True)
+        self._last_print = 0.0  # redraw the live line at once
+
 
 def main(args: argparse.Namespace) -> int:
     return run_service("up", lambda stop: _up(args, stop))
@@ -300,6 +362,16 @@ def _up(args: argparse.Namespace, stop: threading.Event) -> int:
         raise ServiceError(
             f"port {args.port} on 127.0.0.1 is in use (another router or `iarl up`?): stop it or pass --port N"
         )
+    console = console_actor(args)
+    if console is not None:
+        import importlib.util
+
+        if importlib.util.find_spec("aiohttp") is None:
+            raise ServiceError("--console needs aiohttp: pip install -c constraints.txt -e '.[console]'")
+        if args.console_port == args.port or not port_free(args.console_port):
+            raise ServiceError(
+                f"port {args.console_port} on 127.0.0.1 is in use (another console?): pass --console-port N"
+            )
     cfg = preset(args.preset)
     total = args.total_frames or cfg.total_frames
     run = args.run or f"{args.algo}-{args.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -324,7 +396,17 @@ def _up(args: argparse.Namespace, stop: threading.Event) -> int:
     endpoint = f"tcp/127.0.0.1:{args.port}"
     children: list[Child] = []
     insecure = bool(getattr(args, "insecure", False))  # iarl study builds its own namespace: secure then
-    secrets = None if insecure else ensure_cluster_secrets(run_dir / "secrets", run, actor_names(args))
+    secrets = (
+        None
+        if insecure
+        else ensure_cluster_secrets(
+            run_dir / "secrets",
+            run,
+            actor_names(args),
+            console=console,
+            console_flies=algorithms.spec(args.algo).needs_expert,
+        )
+    )
     status = Status(total, args.quiet, insecure)
     status.prefix = getattr(args, "status_prefix", None)
     # metrics of every child on loopback only, including those whose flags do not say (IARL_METRICS_HOST)
@@ -357,9 +439,20 @@ def _up(args: argparse.Namespace, stop: threading.Event) -> int:
                 file=sys.stderr,
             )
         learner = next(c for c in children if c.name == "learner")
+        pending_url = console_url(args) if console is not None else None
         final_deadline = None
         while not stop.is_set():
             time.sleep(0.2)
+            if pending_url and listening(args.console_port):
+                # once, when the page is there to open
+                how = (
+                    "hold Space to fly it with W/A/S/D, let go and the "
+                    f"{algorithms.spec(args.algo).expert_mode} expert answers"
+                    if algorithms.spec(args.algo).needs_expert
+                    else f"watch only: {args.algo} flies without an expert"
+                )
+                status.announce(f"iarl up: pilot console for {console} on {pending_url} ({how})")
+                pending_url = None
             status.show()
             dead = [c for c in children if c.proc.poll() is not None and c is not learner]
             if dead:

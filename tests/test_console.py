@@ -207,6 +207,49 @@ def test_the_actor_puts_telemetry_at_most_every_period_and_never_waits() -> None
     assert np.allclose(last.action, [1.0, -0.2])  # the raw sample, clipped as flown
 
 
+def test_a_connection_whose_client_has_not_taken_what_was_written_gets_no_frame() -> None:
+    """The console's send loop skips a frame while more than MAX_BACKLOG_BYTES wait for that client: asyncio's
+    buffer and, on Linux, the socket's send queue (a slow link shows as the latter)."""
+    import contextlib
+    import socket
+
+    from services.console.main import MAX_BACKLOG_BYTES, TIOCOUTQ, backlog_bytes
+
+    class Transport:  # what backlog_bytes reads of an asyncio transport
+        def __init__(self, sock: socket.socket, buffered: int = 0) -> None:
+            self.sock, self.buffered = sock, buffered
+
+        def is_closing(self) -> bool:
+            return False
+
+        def get_write_buffer_size(self) -> int:
+            return self.buffered
+
+        def get_extra_info(self, name: str):
+            return self.sock if name == "socket" else None
+
+    with socket.create_server(("127.0.0.1", 0)) as srv, socket.socket() as client:
+        client.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # a slow link's small window
+        client.connect(srv.getsockname())
+        conn, _ = srv.accept()
+        with conn:
+            assert backlog_bytes(Transport(conn)) == 0 and backlog_bytes(None) == 0
+            assert backlog_bytes(Transport(conn, MAX_BACKLOG_BYTES + 1)) > MAX_BACKLOG_BYTES
+            if TIOCOUTQ is None:
+                return
+            conn.setblocking(False)
+            sent = 0
+            with contextlib.suppress(BlockingIOError):
+                while sent < 1 << 20:
+                    sent += conn.send(b"x" * 4096)
+            assert backlog_bytes(Transport(conn)) > MAX_BACKLOG_BYTES  # the client has taken nothing
+            client.settimeout(5)
+            got = 0
+            while got < sent:
+                got += len(client.recv(1 << 16))
+            wait_for(lambda: backlog_bytes(Transport(conn)) == 0, 5, "the send queue to drain")
+
+
 # --- the page in a real browser against a live cluster ----------------------------------------------------------
 
 

@@ -1,20 +1,25 @@
-"""`iarl up`: how it lays out the cluster on the cores it has, and one short run end to end."""
+"""`iarl up`: how it lays out the cluster on the cores it has, one short run end to end, and `--console`: one
+actor handed to a person through the pilot console (its page and telemetry over a live secure cluster)."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
 import subprocess
 import sys
 import time
+import urllib.request
 from pathlib import Path
 
 import pytest
-from cluster_util import Proc, free_port
+from cluster_util import Proc, free_port, wait_for
 
 from iarl.process import learner_threads
-from services.up import build_parser, service_commands
+from services.common import ServiceError
+from services.secrets import ensure_cluster_secrets
+from services.up import build_parser, console_url, service_commands
 
 
 def test_learner_threads_take_every_core_because_actors_idle_during_updates() -> None:
@@ -102,3 +107,137 @@ def test_iarl_up_trains_evaluates_checkpoints_and_leaves_no_process(tmp_path) ->
         assert long_eval.proc.wait(timeout=20) == 130
     finally:
         long_eval.stop()
+
+
+def _cmds(argv: list[str], tmp_path: Path, secrets=None) -> dict[str, list[str]]:
+    args = build_parser().parse_args(argv)
+    return {name: a for name, a, _ in service_commands(args, "r", tmp_path, "tcp/127.0.0.1:7447", secrets)}
+
+
+def _flag(argv: list[str], flag: str) -> str:
+    return argv[argv.index(flag) + 1]
+
+
+def test_console_is_its_actors_expert_on_loopback_and_logs_in_as_itself_with_that_actors_keys_only(
+    tmp_path,
+) -> None:
+    s = ensure_cluster_secrets(tmp_path / "secrets", "r", ["actor0", "actor1"], console="actor0")
+    cmds = _cmds(["--preset", "smoke", "--console"], tmp_path, s)  # no ACTOR: the first one
+    # the console answers actor0's expert queries (the person, else the algorithm's gated expert): no expert0
+    assert "expert0" not in cmds and {"console", "actor0", "expert1", "actor1"} <= set(cmds)
+    console = cmds["console"]
+    assert console[:3] == ["console", "--actor", "actor0"] and "--watch" not in console
+    assert _flag(console, "--expert-mode") == "gated" and _flag(console, "--listen") == "127.0.0.1:8080"
+    assert _flag(console, "--user") == "console0" and _flag(console, "--password-file").endswith(
+        "console0.pw"
+    )
+    assert console_url(build_parser().parse_args(["--console-port", "8123"])) == "http://127.0.0.1:8123/"
+
+    # the router's rules: console0 may serve actor0's expert and watch actor0 and the evaluations, nothing else;
+    # expert0, whose place it takes, has no rules in this start
+    rules = json.loads(s.acl.read_text())
+    mine = [r for r in rules["rules"] if r["id"].startswith("console0-")]
+    allowed = {(m, r["flows"][0], k) for r in mine for m in r["messages"] for k in r["key_exprs"]}
+    assert allowed == {
+        ("declare_queryable", "ingress", "iarl/r/expert/actor0"),
+        ("reply", "ingress", "iarl/r/expert/actor0"),
+        ("query", "egress", "iarl/r/expert/actor0"),
+        ("liveliness_token", "ingress", "iarl/r/alive/expert/actor0"),
+        ("declare_subscriber", "ingress", "iarl/r/telemetry/actor0"),
+        ("declare_subscriber", "ingress", "iarl/r/eval"),
+        ("put", "egress", "iarl/r/telemetry/actor0"),
+        ("put", "egress", "iarl/r/eval"),
+    }
+    users = {u for subj in rules["subjects"] for u in subj["usernames"]}
+    assert "console0" in users and "expert0" not in users and "expert1" in users
+    assert not any(r["id"].startswith("expert0-") for r in rules["rules"])
+
+    # a named actor; an algorithm whose actors ask no expert gets a watch-only console (a viewer login)
+    assert "expert0" in _cmds(["--console", "actor1"], tmp_path) and "expert1" not in _cmds(
+        ["--console", "actor1"], tmp_path
+    )
+    s = ensure_cluster_secrets(tmp_path / "ppo", "r", ["actor0"], console="actor0", console_flies=False)
+    watch = _cmds(["--algo", "ppo", "--actors", "1", "--console"], tmp_path, s)["console"]
+    assert "--watch" in watch and "--expert-mode" not in watch
+    viewer = [r for r in json.loads(s.acl.read_text())["rules"] if r["id"].startswith("console0-")]
+    assert {m for r in viewer for m in r["messages"]} == {"declare_subscriber", "put"}
+    with pytest.raises(ServiceError, match="no such actor"):
+        _cmds(["--console", "actor7"], tmp_path)
+
+
+@pytest.mark.slow
+def test_iarl_up_console_serves_the_page_and_the_actors_frames_and_a_person_can_take_over(
+    tmp_path, default_gate
+) -> None:
+    pytest.importorskip("aiohttp", reason="aiohttp is not installed (extra `console`)")
+    import asyncio
+
+    import aiohttp
+
+    port, web_port = free_port(), free_port()
+    run = f"up-console-{port}"
+    argv = ["up", "--preset", "smoke", "--actors", "1", "--console", "--console-port", str(web_port)]
+    # frames enough that the run never ends under the test; one test scene per evaluation keeps the load down
+    argv += ["--total-frames", "1000000", "--eval-scenes", "1", "--port", str(port)]
+    argv += ["--runs-dir", str(tmp_path), "--run", run, "--quiet"]
+    up = Proc("up", argv, tmp_path)
+    url = f"http://127.0.0.1:{web_port}/"
+    try:
+        # printed once the page can be opened (even with --quiet)
+        wait_for(lambda: url in up.text() or not up.alive(), 180, "the console's URL", [up])
+        assert up.alive(), up.text()[-3000:]
+        with urllib.request.urlopen(url, timeout=10) as r:
+            assert r.status == 200 and "iarl pilot console" in r.read().decode()
+
+        async def watch_and_fly() -> dict:
+            out: dict = {"frames": []}
+            async with aiohttp.ClientSession() as s:
+                async with s.ws_connect(url.replace("http", "ws") + "ws") as ws:
+                    end = time.monotonic() + 120
+                    while time.monotonic() < end and len(out["frames"]) < 8:
+                        msg = json.loads((await ws.receive(timeout=60)).data)
+                        if msg["type"] == "hello":
+                            out["hello"] = msg
+                        elif msg["type"] == "frame":
+                            out["frames"].append(msg)
+                    # a person takes over: held input (fresher than the 0.3 s stale bound), then let go; the page
+                    # is told it flies (a control message) while it holds
+                    hold = {"type": "input", "hold": True, "pitch": 0.6, "roll": 0.0, "source": "keyboard"}
+                    out["roles"] = set()
+                    seq, until = 0, time.monotonic() + 1.5
+                    while time.monotonic() < until:
+                        seq += 1
+                        await ws.send_str(json.dumps(hold | {"seq": seq}))
+                        with contextlib.suppress(asyncio.TimeoutError):
+                            msg = json.loads((await ws.receive(timeout=0.1)).data)
+                            if msg["type"] == "control":
+                                out["roles"].add(msg["role"])
+                    await ws.send_str(json.dumps(hold | {"seq": seq + 1, "hold": False}))
+                async with s.get(url + "api/state") as r:
+                    out["state"] = await r.json()
+            return out
+
+        got = asyncio.run(asyncio.wait_for(watch_and_fly(), 240))
+        assert got["hello"]["actor"] == "actor0" and got["hello"]["watch"] is False
+        assert got["hello"]["expert_mode"] == "gated"  # the algorithm's expert is the fallback
+        frames = got["frames"]
+        assert len(frames) == 8 and all(f["actor"] == "actor0" and f["backend"] == "sim" for f in frames)
+        assert (
+            len({(f["episode"], f["step"]) for f in frames}) == 8
+        )  # the drone flies: every frame a new step
+        assert len(frames[0]["depth"]) > 1000 and frames[0]["depth_shape"] == [30, 45]
+        # steps the console answered itself carry its simulated expert's a_ref
+        assert any(f["sim_a_ref"] is not None for f in frames), frames[-1]
+        assert "flying" in got["roles"], got["roles"]
+        takeover = got["state"]["takeovers"][0]
+        assert takeover["first_reply"] is not None and takeover["replies"] >= 1, got["state"]["takeovers"]
+        assert up.alive()
+    finally:
+        rc = up.stop()
+    out = up.text()
+    assert rc == 130, out[-3000:]  # stopped as by Ctrl-C
+    assert out.count(url) == 1 and "pilot console for actor0" in out
+    deadline = time.monotonic() + 10
+    while _processes_mentioning(run) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert _processes_mentioning(run) == []

@@ -16,6 +16,10 @@ Identities and what each may do (R = iarl/<run>):
     evaluator    put eval; ask weights/latest; receive weights and status/learner
     watcher      receive status/learner and eval (iarl up's status line); watch liveliness
     depth of X   put depth/X (the MAVSDK actor's depth camera bridge)
+    console of X `iarl up --console`'s pilot console, X's expert in place of `expert serve`: serve expert/X
+                 (only actor X may ask it), its liveliness token as X's expert; receive telemetry/X and eval
+    viewer of X  a watch-only console (`iarl up --console` for an algorithm without an expert): receive
+                 telemetry/X and eval, nothing else
 
 A publisher is told of the subscribers it may reach (`declare_subscriber` egress): zenoh 1.x clients filter on
 the writer's side, so a declared publisher that is never told of a subscriber sends nothing (seen in tests).
@@ -32,7 +36,8 @@ from typing import Any
 
 from iarl.wire import keys
 
-ROLES = ("learner", "actor", "expert", "evaluator", "watcher", "depth")
+ROLES = ("learner", "actor", "expert", "evaluator", "watcher", "depth", "console", "viewer")
+_PER_ACTOR = ("actor", "expert", "depth", "console", "viewer")
 
 
 @dataclass(frozen=True)
@@ -47,23 +52,51 @@ class Identity:
         keys.check_name(self.user, "user name")
         if self.role not in ROLES:
             raise ValueError(f"invalid role {self.role!r}: choose one of {', '.join(ROLES)}")
-        if (self.role in ("actor", "expert", "depth")) != (self.actor is not None):
+        if (self.role in _PER_ACTOR) != (self.actor is not None):
             raise ValueError(f"role {self.role} {'needs' if self.actor is None else 'takes no'} actor name")
         if self.actor is not None:
             keys.check_name(self.actor, "actor name")
 
 
-def cluster_identities(actors: Sequence[str], *, experts: bool = True, depth: bool = False) -> list[Identity]:
-    """The logins `iarl up` makes: learner, actor<i> (user = the actor's name), expert<i>, evaluator, watcher."""
+def cluster_identities(
+    actors: Sequence[str],
+    *,
+    experts: bool = True,
+    depth: bool = False,
+    console: str | None = None,
+    console_flies: bool = True,
+) -> list[Identity]:
+    """The logins `iarl up` makes: learner, actor<i> (user = the actor's name), expert<i>, evaluator, watcher.
+
+    `console`: the actor whose pilot console `iarl up --console` starts, as console<i>. With `console_flies`
+    it is that actor's expert, so it replaces expert<i> (one identity answers actor i, the one running);
+    without (an algorithm whose actors ask no expert) it is a viewer beside the others.
+    """
+    if console is not None and console not in actors:
+        raise ValueError(f"console actor {console!r} is not one of {', '.join(actors)}")
     out = [Identity("learner", "learner")]
     for i, a in enumerate(actors):
         out.append(Identity(a, "actor", a))
-        if experts:
-            out.append(Identity(f"expert{i}" if a == f"actor{i}" else f"expert-{a}", "expert", a))
+        flown_by_console = a == console and console_flies
+        if experts and not flown_by_console:
+            out.append(Identity(_per_actor_user("expert", i, a), "expert", a))
+        if a == console:
+            out.append(
+                Identity(_per_actor_user("console", i, a), "console" if console_flies else "viewer", a)
+            )
         if depth:
             out.append(Identity(f"depth-{a}", "depth", a))
     out += [Identity("evaluator", "evaluator"), Identity("watcher", "watcher")]
     return out
+
+
+def _per_actor_user(role: str, i: int, actor: str) -> str:
+    return f"{role}{i}" if actor == f"actor{i}" else f"{role}-{actor}"
+
+
+def console_user(actors: Sequence[str], actor: str) -> str:
+    """The console's login in `cluster_identities(actors, console=actor)`."""
+    return _per_actor_user("console", list(actors).index(actor), actor)
 
 
 # (messages, flow, key suffixes under R) per role; "{a}" is the actor's name
@@ -121,6 +154,18 @@ _PERMS: dict[str, list[tuple[tuple[str, ...], str, tuple[str, ...]]]] = {
     "depth": [
         (("put",), _IN, ("depth/{a}",)),
         (("declare_subscriber",), _OUT, ("depth/{a}",)),
+    ],
+    # what services/console/main.py declares, and nothing more: the expert's queryable and token, two subscribers
+    "console": [
+        (("declare_queryable", "reply"), _IN, ("expert/{a}",)),
+        (("query",), _OUT, ("expert/{a}",)),
+        (("liveliness_token",), _IN, ("alive/expert/{a}",)),
+        (("declare_subscriber",), _IN, ("telemetry/{a}", "eval")),
+        (("put",), _OUT, ("telemetry/{a}", "eval")),
+    ],
+    "viewer": [
+        (("declare_subscriber",), _IN, ("telemetry/{a}", "eval")),
+        (("put",), _OUT, ("telemetry/{a}", "eval")),
     ],
 }
 

@@ -9,7 +9,10 @@ closed tab ends the take-over: the last stick is never left held (services/conso
 
 The page is drawn from the actor's telemetry (`iarl/<run>/telemetry/<actor>`, iarl.wire.telemetry, at most
 10 Hz) and the run's evaluations (`iarl/<run>/eval`). Each browser connection gets only the latest frame when
-it is ready for one, so a slow browser drops frames and never slows the console, let alone the actor.
+it is ready for one, so a slow browser drops frames and never slows the console, let alone the actor. Ready
+means little of what was written to it is still waiting (`MAX_BACKLOG_BYTES`, asyncio's buffer and the
+socket's send queue): otherwise a slow link would be sent every frame and see them seconds late (measured by
+`iarl bench console`, docs/benchmarks.md).
 
 `--watch` serves no expert key: the page only watches (e.g. an actor of `iarl up`, whose expert already runs).
 
@@ -35,8 +38,10 @@ import logging
 import os
 import queue
 import secrets
+import struct
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from services.common import (
@@ -51,6 +56,12 @@ from services.common import (
 )
 from services.console.pilot import STALE_S, InputError, Pilot, parse_input
 
+try:  # the socket's send queue (Linux); elsewhere only asyncio's own buffer counts as a connection's backlog
+    import fcntl
+    from termios import TIOCOUTQ
+except ImportError:
+    fcntl = TIOCOUTQ = None
+
 log = logging.getLogger("console")
 
 STATIC = Path(__file__).with_name("static")
@@ -58,6 +69,11 @@ STATIC_FILES = {"console.js": "application/javascript", "console.css": "text/css
 KEY_STICK = 0.6  # the stick value of a held arrow / WASD key (the page uses it; the tests check it)
 TOKEN_COOKIE = "iarl_console_token"
 _RECENT_REPLIES = 1024  # answers remembered to tell the page who flew a telemetry frame's step
+# a connection with more than this written and not yet taken by its client is skipped until it drains: about
+# two frames, so a client on a fast link never waits while a slow one sees recent frames, not a backlog
+MAX_BACKLOG_BYTES = 4 * 1024
+HEARTBEAT_S = 5.0
+CONTROL_S = 0.25  # the control message (who flies, the last take-over) at least this often
 SECURITY_HEADERS = {
     "Content-Security-Policy": "default-src 'self'; img-src 'self' data:; script-src 'self'; style-src 'self'; "
     "connect-src 'self'; frame-ancestors 'none'; base-uri 'none'; form-action 'none'",
@@ -152,6 +168,14 @@ class Hub:
         self.steps_per_s = 0.0  # the actor's step rate from consecutive frames
         self.recent: collections.OrderedDict = collections.OrderedDict()
         self.browser_frames_dropped = 0
+        # set by the web loop: told of every new frame or evaluation, so a connection's sender sleeps until
+        # there is something to send instead of polling (fewer wake-ups beside the actor's expert answers)
+        self.on_change: Callable[[], None] | None = None
+
+    def _changed(self) -> None:
+        if self.on_change is not None:
+            with contextlib.suppress(RuntimeError):  # the web loop has closed: nobody to tell
+                self.on_change()
 
     def remember(self, scenario: int, step: int, who: str, sim_a_ref: list | None) -> None:
         with self._lock:
@@ -176,6 +200,9 @@ class Hub:
             self._prev = (frame["t"], frame["episode"], frame["step"])
             frame["fps"], frame["steps_per_s"] = round(self.fps, 1), round(self.steps_per_s, 1)
             self.frame, self.frames = frame, self.frames + 1
+            # the console's frame number: a client counts the frames it was spared (iarl bench console)
+            frame["seq"] = self.frames
+        self._changed()
 
     def latest(self) -> tuple[int, dict | None, int, dict | None]:
         with self._lock:
@@ -184,6 +211,20 @@ class Hub:
     def put_eval(self, ev: dict) -> None:
         with self._lock:
             self.eval, self.evals = ev, self.evals + 1
+        self._changed()
+
+
+def backlog_bytes(transport) -> int:
+    """Bytes written to a connection that its client has not taken: asyncio's write buffer plus, on Linux, the
+    socket's send queue (unsent behind a closed window, or sent and not yet acknowledged)."""
+    if transport is None or transport.is_closing():
+        return 0
+    queued = transport.get_write_buffer_size()
+    sock = transport.get_extra_info("socket")
+    if sock is not None and TIOCOUTQ is not None:
+        with contextlib.suppress(OSError, AttributeError, ValueError):
+            queued += struct.unpack("i", fcntl.ioctl(sock.fileno(), TIOCOUTQ, b"\0" * 4))[0]
+    return queued
 
 
 @functools.lru_cache(maxsize=128)
@@ -519,23 +560,41 @@ async def _web(args, host: str, port: int, token: str | None, n_scenes: int, pil
             }
         )
 
-    async def send_loop(ws: web.WebSocketResponse, conn: int) -> None:
+    loop = asyncio.get_running_loop()
+    wakes: set[asyncio.Event] = set()
+
+    def wake_all() -> None:
+        for wake in wakes:
+            wake.set()
+
+    hub.on_change = lambda: loop.call_soon_threadsafe(wake_all)
+
+    async def send_loop(ws: web.WebSocketResponse, conn: int, transport, wake: asyncio.Event) -> None:
         await ws.send_str(json.dumps(config()))
-        sent_frame, sent_eval, last_control = 0, 0, 0.0
+        sent_frame, sent_eval, last_control, last_frame = 0, 0, 0.0, 0.0
         while not ws.closed:
-            await asyncio.sleep(min_interval)  # the bound on what one browser gets
+            # a new frame or evaluation wakes it (Hub.on_change); otherwise the control message is due
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(wake.wait(), timeout=CONTROL_S)
+            wake.clear()
+            wait = last_frame + min_interval - time.monotonic()
+            if wait > 0:
+                await asyncio.sleep(wait)  # the bound on what one browser gets
             frames, frame, evals, ev = hub.latest()
             now = time.monotonic()
             out = []
-            if frame is not None and frames != sent_frame:
+            # a client still taking earlier frames skips this one (counted as dropped when it gets the next);
+            # the small control and eval messages still go
+            ready = backlog_bytes(transport) <= MAX_BACKLOG_BYTES
+            if frame is not None and frames != sent_frame and ready:
                 if sent_frame:
                     hub.browser_frames_dropped += max(0, frames - sent_frame - 1)
-                sent_frame = frames
+                sent_frame, last_frame = frames, now
                 out.append(frame)
             if ev is not None and evals != sent_eval:
                 sent_eval = evals
                 out.append({"type": "eval", **ev})
-            if out or now - last_control > 0.25:
+            if out or now - last_control >= 0.8 * CONTROL_S:
                 last_control = now
                 takeovers = pilot.takeovers()
                 out.append(
@@ -553,10 +612,15 @@ async def _web(args, host: str, port: int, token: str | None, n_scenes: int, pil
         origin = request.headers.get("Origin")
         if origin is not None and origin != f"{request.scheme}://{request.host}":
             raise web.HTTPForbidden(text="cross-origin WebSocket refused")
-        ws = web.WebSocketResponse(heartbeat=2.0, max_msg_size=4096)
+        # a ping every HEARTBEAT_S of silence, its pong due within half that: a dead link is let go, while a
+        # slow one, whose pong waits behind up to MAX_BACKLOG_BYTES, is not (safety needs no heartbeat: stale
+        # input ends a take-over within --stale)
+        ws = web.WebSocketResponse(heartbeat=HEARTBEAT_S, max_msg_size=4096)
         await ws.prepare(request)
         conn = next(conn_ids)
-        sender = asyncio.create_task(send_loop(ws, conn))
+        wake = asyncio.Event()
+        wakes.add(wake)
+        sender = asyncio.create_task(send_loop(ws, conn, request.transport, wake))
         try:
             async for msg in ws:
                 if msg.type != WSMsgType.TEXT:
@@ -571,6 +635,7 @@ async def _web(args, host: str, port: int, token: str | None, n_scenes: int, pil
                     pilot.update(conn, inp)
         finally:
             pilot.disconnect(conn)  # a closed tab ends its take-over now, not at the stale timeout
+            wakes.discard(wake)
             sender.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await sender
@@ -596,4 +661,5 @@ async def _web(args, host: str, port: int, token: str | None, n_scenes: int, pil
         while not stop.is_set():
             await asyncio.sleep(0.1)
     finally:
+        hub.on_change = None
         await runner.cleanup()
