@@ -21,9 +21,8 @@ from pathlib import Path
 from iarl.algorithms import NAMES
 from services.common import ServiceError, run_service
 
-ALGOS = tuple(
-    sorted(NAMES, key=("sl", "dagger", "ppo", "iarl-noim", "iarl").index)
-)  # the paper's column order
+PAPER_ORDER = ("sl", "dagger", "ppo", "iarl-noim", "iarl")  # the paper's columns; other algorithms follow
+ALGOS = tuple(sorted(NAMES, key=lambda n: PAPER_ORDER.index(n) if n in PAPER_ORDER else len(PAPER_ORDER)))
 
 
 def _csv(text: str) -> list[str]:
