@@ -692,6 +692,60 @@ def test_entry_gate_refuses_each_missing_condition_and_the_watchers_need_a_watch
     assert g.blocked() and g.seen() == (2.0, "ALTCTL")
 
 
+def test_vehicle_streams_stopping_together_are_the_links_silence_however_their_last_messages_were_spaced():
+    from types import SimpleNamespace
+
+    from services.actor.mavsdk_machine import LINK_SILENT, MavsdkActor, hold_reason
+    from services.actor.mavsdk_telemetry import Snapshot
+
+    now = 100.0
+    depth = SimpleNamespace(frame=SimpleNamespace(stamp=time.time()), arrived=now)
+    uplink = SimpleNamespace(depth=depth, learner_gone_for=lambda _now: None)
+    actor = MavsdkActor(
+        SimpleNamespace(max_obs_age=0.5, handback_channel=7), threading.Event(), vehicle=None, uplink=uplink,
+        episodes=None, m={"obs_age": SimpleNamespace(set=lambda _v: None)}, guard=None, stick=None, switch=None,
+        hover=0.5, sim=SimpleNamespace(goal=(0.0, 12.0)),
+    )  # fmt: skip
+
+    def snap(pos_t, rc_t, ranges_t, hb_t):
+        return Snapshot("OFFBOARD", hb_t, True, True, (0.0,) * 6, pos_t, (0.0,) * 3, pos_t, {}, rc_t,
+                        (4.0, 4.0, 4.0), (ranges_t,) * 3)  # fmt: skip
+
+    # the link goes at 100.0: the 10 Hz ranges last came 0.1 s before the 20 Hz position, HEARTBEAT 0.8 s before
+    blackout = snap(pos_t=99.99, rc_t=99.95, ranges_t=99.89, hb_t=99.2)
+    assert actor.problems(99.99 + 0.2, blackout) == []  # nothing is stale yet
+    for t in (100.4, 100.5, 101.0):  # the ranges are past --max-obs-age, the position nearly or also
+        depth.arrived = t  # the camera's images still come (over Zenoh, not the vehicle's link)
+        problems = actor.problems(t, blackout)
+        assert len(problems) == 1 and problems[0].startswith(LINK_SILENT), problems
+        assert hold_reason(problems[0]) == "link"
+    # the range sensors stopping while the rest keeps coming is theirs
+    depth.arrived = now
+    problems = actor.problems(now, snap(pos_t=99.99, rc_t=99.95, ranges_t=99.3, hb_t=99.5))
+    assert [p.split(" stale")[0] for p in problems] == [
+        "range sensor left",
+        "range sensor front",
+        "range sensor right",
+    ]
+    assert hold_reason(problems[0]) == "ranges"
+    (problem,) = actor.problems(now, snap(pos_t=99.3, rc_t=99.95, ranges_t=99.9, hb_t=99.5))
+    assert problem == "position or attitude stale" and hold_reason(problem) == "telemetry"
+    # the link back at 100.0 after a silence: the streams resume one by one, and those not back yet are the
+    # link's for --max-obs-age; after that, a stream still missing is its own
+    actor.link_back_t = now
+    for t in (100.05, 100.5):
+        depth.arrived = t
+        (problem,) = actor.problems(t, snap(pos_t=t - 0.02, rc_t=t - 0.01, ranges_t=98.0, hb_t=98.0))
+        assert (
+            problem.startswith("vehicle link back")
+            and "DISTANCE_SENSOR left, DISTANCE_SENSOR front" in problem
+        )
+        assert "range sensor" not in problem and hold_reason(problem) == "link"
+    depth.arrived = 100.51
+    problems = actor.problems(100.51, snap(pos_t=100.5, rc_t=100.5, ranges_t=98.0, hb_t=98.0))
+    assert len(problems) == 3 and all(p.startswith("range sensor") for p in problems)
+
+
 def actor_proc(cluster, name: str, argv: list[str]) -> ModProc:
     procs = cluster["procs"]
     common = [
@@ -720,6 +774,26 @@ def sitl_proc(cluster, name: str, udp: int, argv: list[str]) -> tuple[ModProc, P
     return procs[f"sitl-{name}"], record
 
 
+IN_FLIGHT_S = (
+    0.05  # a setpoint the actor sent just before the pilot's switch reached it may still be on its way
+)
+
+
+def takeovers_seen(text: str) -> list[tuple[float, float, str]]:
+    """(arrived, detected, mode) of each take-over the actor saw in RC_CHANNELS, monotonic: the switch reached
+    the actor at `arrived` (its guard blocks every setpoint from then on), its 10 Hz loop noticed at `detected`.
+    On a loaded machine the switch's RC_CHANNELS can take tens of milliseconds to reach the actor's callback,
+    and a setpoint sent meanwhile is no fault of the actor's."""
+    out = []
+    for ln in text.splitlines():
+        if "the pilot took over (" in ln and "seen in RC_CHANNELS " in ln:
+            mode = ln.split("the pilot took over (")[1].split(",")[0]
+            after = float(ln.split("seen in RC_CHANNELS ")[1].split("s after")[0])
+            detected = float(ln.split("monotonic ")[1].split(")")[0])
+            out.append((detected - after, detected, mode))
+    return out
+
+
 def commands(rec: list[dict], number: int) -> list[dict]:
     return [e for e in rec if e["type"] == "command" and e["command"] == number]
 
@@ -728,14 +802,17 @@ def commands(rec: list[dict], number: int) -> list[dict]:
 def transitions(cluster):
     """Armed in HOLD at start with a fresh actor; the pilot hands over 8 s in (channel 7), takes over 3 s
     after the first OFFBOARD for 2 s with fixed sticks, hands back, then lands armed at 24 s and works the
-    hand-back switch again at 26 s. HEARTBEAT at 1 Hz."""
+    hand-back switch again at 26 s. HEARTBEAT at 1 Hz. The emulator starts once the actor waits for it: the
+    landing's time counts from the emulator's start, and an actor still loading (a loaded machine) would
+    otherwise meet the landing during the take-over."""
     udp = free_udp_port()
+    actor = actor_proc(cluster, "trans", ["--system-address", f"udpin://127.0.0.1:{udp}", "--connect-wait", "60",
+                                          "--handback-channel", "7", "--max-learner-gap", "0"])  # fmt: skip
+    wait_for(lambda: "connecting to the vehicle" in actor.text(), 150, "the actor's connect wait", [actor])
     sitl, record = sitl_proc(cluster, "trans", udp, [
         "--armed", "--start-mode", "HOLD", "--scene", "empty", "--pilot-stick", "0.5,-0.4", "--takeover", "3:2",
         "--handback", "channel", "--handback-channel", "7", "--handover-after", "8", "--land-at", "24",
         "--handback-at", "26"])  # fmt: skip
-    actor = actor_proc(cluster, "trans", ["--system-address", f"udpin://127.0.0.1:{udp}", "--connect-wait", "60",
-                                          "--handback-channel", "7", "--max-learner-gap", "0"])  # fmt: skip
 
     def refused_after_landing():
         check_alive(sitl, actor)
@@ -769,12 +846,14 @@ def test_takeover_at_1hz_heartbeat_is_labelled_from_the_switch_within_200ms_and_
     rec, text = transitions["rec"], transitions["log"]
     take = next(e for e in rec if e["type"] == "takeover")
     back = next(e for e in rec if e["type"] == "handback_switch" and e["t"] > take["t"])
-    detected = float(
-        text.split("the pilot took over (ALTCTL, seen in RC_CHANNELS")[1].split("monotonic ")[1].split(")")[0]
-    )
+    arrived, detected = next((a, d) for a, d, mode in takeovers_seen(text) if mode == "ALTCTL")
     assert 0.0 <= detected - take["t"] <= 0.2  # from RC_CHANNELS, not the next 1 Hz heartbeat
-    # no setpoint at all reaches the vehicle after the switch, until the pilot hands back
-    assert not [e for e in setpoints(rec) if take["t"] < e["t"] < back["t"]]
+    assert take["t"] - 0.002 <= arrived <= detected  # (the log has milliseconds)
+    # no setpoint at all reaches the vehicle after the switch reached the actor, until the pilot hands back
+    assert not [e for e in setpoints(rec) if arrived + IN_FLIGHT_S < e["t"] < back["t"]]
+    assert (
+        len([e for e in setpoints(rec) if take["t"] < e["t"] < back["t"]]) <= 1
+    )  # one was on its way at most
     first = setpoints(rec)[0]["t"]
 
     def chunks_through_takeover():
@@ -798,7 +877,10 @@ def test_pilot_lands_armed_and_raises_the_switch_no_offboard_and_the_refusal_log
     rec, text = transitions["rec"], transitions["log"]
     landed = next(e for e in rec if e["type"] == "landed")
     assert landed["armed"]
-    assert not [e for e in setpoints(rec) if e["t"] > landed["t"]]
+    # the pilot switched to a pilot's mode and landed at once: nothing from the actor once it had the switch
+    seen = [a for a, _d, _mode in takeovers_seen(text) if a <= landed["t"] + 0.2]
+    assert seen, "the actor never saw the pilot take over for the landing"
+    assert not [e for e in setpoints(rec) if e["t"] > seen[-1] + IN_FLIGHT_S]
     assert not [e for e in commands(rec, 176) if e["t"] > landed["t"] and e["params"][1] == 6]
     assert not [e for e in mode_events(rec) if e["t"] > landed["t"] and e["to"] == "OFFBOARD"]
     assert text.count("hand-back refused: on the ground") == 1

@@ -92,9 +92,9 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     p.add_argument(
         "--max-episodes", type=int, default=0, help="stop after this many episodes (0 = run until stopped)"
     )
-    from services.actor import mavsdk_backend  # its flags only; mavsdk itself is imported when it flies
+    from services.actor import mavsdk_flags  # its flags only; mavsdk itself is imported when it flies
 
-    mavsdk_backend.build_parser(p)
+    mavsdk_flags.build_parser(p)
     add_standard_args(p)
     return p
 
@@ -104,7 +104,8 @@ def main(args: argparse.Namespace) -> int:
     if args.backend == "mavsdk":
         from services.actor import mavsdk_backend
 
-        return run_service("actor", lambda stop: mavsdk_backend.run_actor(args, stop))
+        # a drone's actor must end within a second of SIGINT: no interpreter teardown after its own clean-up
+        mavsdk_backend.exit_now(run_service("actor", lambda stop: mavsdk_backend.run_actor(args, stop)))
     return run_service("actor", lambda stop: _run(args, stop))
 
 
