@@ -164,8 +164,12 @@ def clearance_sweep(
     scen.generate(scfg, sim, ecfg)  # cached before forking
     scenes = list(range(scfg.n_train, scfg.n_scenes)) if scenes is None else scenes
     jobs = [(g, i, str(gate_path), sim, ecfg, scfg) for g in gaps for i in scenes]
-    with mp.get_context("fork").Pool(workers or min(2, os.cpu_count() or 1)) as pool:
-        res = pool.map(_fly_reference_through_gate, jobs)
+    workers = workers or min(2, os.cpu_count() or 1)
+    if workers == 1:  # in this process: forking a process that holds other threads' locks can hang the child
+        res = [_fly_reference_through_gate(job) for job in jobs]
+    else:
+        with mp.get_context("fork").Pool(workers) as pool:
+            res = pool.map(_fly_reference_through_gate, jobs)
     out = {}
     for g in gaps:
         rows = [r for r in res if r[0] == g]

@@ -6,6 +6,7 @@ shapes its data.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import multiprocessing as mp
 import os
@@ -92,11 +93,17 @@ def collect(
     xs: list = []
     ys: list = []
     eps: list = []
-    with mp.get_context("fork").Pool(workers, initializer=_worker_signals) as pool:
-        # imap keeps results in episode order, so the data set is the same for any worker count
-        for bx, by, be in pool.imap(
-            _collect_episodes, [(w, c, sim, ecfg, scfg) for w, c in enumerate(chunks)]
-        ):
+    jobs = [(w, c, sim, ecfg, scfg) for w, c in enumerate(chunks)]
+    with contextlib.ExitStack() as stack:
+        if (
+            workers == 1
+        ):  # in this process: forking a process that holds other threads' locks can hang the child
+            results = (_collect_episodes(job) for job in jobs)
+        else:
+            pool = stack.enter_context(mp.get_context("fork").Pool(workers, initializer=_worker_signals))
+            # imap keeps results in episode order, so the data set is the same for any worker count
+            results = pool.imap(_collect_episodes, jobs)
+        for bx, by, be in results:
             xs += bx
             ys += by
             eps += be
