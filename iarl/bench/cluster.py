@@ -33,13 +33,13 @@ from pathlib import Path
 from iarl.process import learner_threads, spawn_iarl, stop_children, wait_listening
 
 
-def _free_port() -> int:
+def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
 
 
-def _metric(port: int, name: str) -> float | None:
+def metric_value(port: int, name: str) -> float | None:
     """A metric's value (the sum over its label sets) from one /metrics page; None if unreachable."""
     try:
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=2) as r:
@@ -80,9 +80,9 @@ class _Cluster:
     """Router, learner, N actors with their experts as processes over loopback; metrics on free ports."""
 
     def __init__(self, n_actors: int, learner_args: list[str], log_dir: Path, tag: str) -> None:
-        self.port = _free_port()
-        self.learner_mport = _free_port()
-        self.actor_mports = [_free_port() for _ in range(n_actors)]
+        self.port = free_port()
+        self.learner_mport = free_port()
+        self.actor_mports = [free_port() for _ in range(n_actors)]
         endpoint = f"tcp/127.0.0.1:{self.port}"
         run = f"bench-{tag}"
         common = ["--run", run, "--connect", endpoint]
@@ -118,13 +118,15 @@ class _Cluster:
             )
 
     def learner(self, name: str) -> float:
-        return _metric(self.learner_mport, name) or 0.0
+        return metric_value(self.learner_mport, name) or 0.0
 
     def flown(self) -> float:
-        return sum(_metric(p, "iarl_actor_frames_total") or 0.0 for p in self.actor_mports)
+        return sum(metric_value(p, "iarl_actor_frames_total") or 0.0 for p in self.actor_mports)
 
     def dropped_collided(self) -> float:
-        return sum(_metric(p, "iarl_actor_frames_dropped_collided_total") or 0.0 for p in self.actor_mports)
+        return sum(
+            metric_value(p, "iarl_actor_frames_dropped_collided_total") or 0.0 for p in self.actor_mports
+        )
 
     def wait_for_frames(self, deadline_s: float = 240.0) -> None:
         end = time.monotonic() + deadline_s

@@ -39,6 +39,7 @@ import urllib.request
 from pathlib import Path
 from typing import Any
 
+from iarl.bench.cluster import free_port, metric_value
 from iarl.process import spawn_iarl, stop_children, wait_listening
 
 ACTOR = "a0"
@@ -54,27 +55,6 @@ SLOW_CHUNK = 512
 SLOW_RCVBUF = 4096
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _metric(port: int, name: str) -> float | None:
-    """A metric's value (the sum over its label sets) from one /metrics page; None if unreachable."""
-    try:
-        with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=2) as r:
-            text = r.read().decode()
-    except OSError:
-        return None
-    total, seen = 0.0, False
-    for line in text.splitlines():
-        if line.startswith(name + " ") or line.startswith(name + "{"):
-            total += float(line.rsplit(" ", 1)[1])
-            seen = True
-    return total if seen else None
-
-
 def _actor_counters(port: int) -> dict[str, float] | None:
     """The actor's frames flown and its expert round trips (seconds, count), from its /metrics."""
     names = {
@@ -82,7 +62,7 @@ def _actor_counters(port: int) -> dict[str, float] | None:
         "expert_s": "iarl_actor_expert_latency_seconds_sum",
         "expert_n": "iarl_actor_expert_latency_seconds_count",
     }
-    out = {k: _metric(port, n) for k, n in names.items()}
+    out = {k: metric_value(port, n) for k, n in names.items()}
     return None if any(v is None for v in out.values()) else out  # type: ignore[return-value]
 
 
@@ -280,7 +260,7 @@ def run(args: Any) -> dict:
     scenarios.generate()
     ensure_default_gate(log=lambda m: print(m, file=sys.stderr))
     window = max(float(getattr(args, "seconds", 10.0)), 5.0)
-    port, web_port, actor_mport = (_free_port() for _ in range(3))
+    port, web_port, actor_mport = (free_port() for _ in range(3))
     endpoint = f"tcp/127.0.0.1:{port}"
     run_name = f"bench-console-{port}"
     common = ["--run", run_name, "--connect", endpoint]
