@@ -165,6 +165,15 @@ def _bench(args: argparse.Namespace) -> int:
 
         result = transport.run(args.seconds)
         text = lambda r: json.dumps(r, indent=2)  # noqa: E731
+    elif args.what == "priority":
+        from iarl.bench import priority
+
+        result = priority.run(max(args.seconds, 3.0))
+        text = lambda r: (  # noqa: E731
+            "share of one core left to a loop lowered by +10 against one as is: "
+            + ", ".join(f"{k} {v:.3f}" for k, v in r["share_of_lowered_loop"].items())
+            + f" (the kernel's weights give {r['expected_share_at_nice_10']:.3f}; autogroups {r['autogroups']})"
+        )
     elif args.what == "console":
         from iarl.bench import console
 
@@ -280,9 +289,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-trajectories", action="store_true", help="skip Figure 4 (it flies three policies)")
     p.set_defaults(_handler=_report)
 
-    p = verbs.add_parser("bench", help="benchmarks: sim, learner, transport, cluster, console")
+    p = verbs.add_parser("bench", help="benchmarks: sim, learner, transport, cluster, console, priority")
     p.add_argument(
-        "what", choices=("sim", "learner", "transport", "cluster", "console"), help="what to measure"
+        "what",
+        choices=("sim", "learner", "transport", "cluster", "console", "priority"),
+        help="what to measure",
     )
     p.add_argument(
         "--seconds",

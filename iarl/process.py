@@ -39,6 +39,34 @@ def learner_threads(actors: int, cores: int | None = None) -> int:
     return max(1, min(8, cores))
 
 
+AUTOGROUP_ENABLED = Path("/proc/sys/kernel/sched_autogroup_enabled")
+
+
+def lower_priority(nice: int, autogroup: Path = Path("/proc/self/autogroup")) -> bool:
+    """Run this process `nice` steps below its peers, and say whether the scheduler will honour it.
+
+    Under Linux's scheduler autogroups (`/proc/sys/kernel/sched_autogroup_enabled` = 1, most distributions'
+    default) CPU time is shared between sessions first and nice orders processes only within a session. Each
+    `iarl up` child has its own session (`spawn_iarl`), so `os.nice` alone would leave the evaluator an equal
+    share with the learner. A session leader therefore also lowers its autogroup, which holds only itself. A
+    process that is not a session leader (a user's shell started it) leaves the autogroup alone: lowering it
+    would lower the user's whole terminal. Returns True when the lower priority holds across sessions.
+    """
+    if nice <= 0:
+        return False
+    os.nice(nice)
+    enabled = AUTOGROUP_ENABLED.read_text().strip() != "0" if AUTOGROUP_ENABLED.exists() else False
+    if not enabled or not autogroup.exists():
+        return True  # no autogroups: plain nice already orders it against every process
+    if os.getsid(0) != os.getpid():
+        return False
+    try:
+        autogroup.write_text(f"{nice}\n")  # raising it needs no privilege; lowering it would
+    except OSError:
+        return False
+    return True
+
+
 def child_env(extra: Mapping[str, str] | None = None) -> dict[str, str]:
     """A child's environment: this process's, unbuffered output (its log is read while it runs), one OpenMP
     thread (each service sets its own torch threads; OpenMP's default of every core oversubscribes a small

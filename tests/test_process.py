@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+import pytest
 
 from iarl.process import child_env, spawn_iarl, stop_children, wait_listening
 
@@ -58,3 +61,46 @@ def test_wait_listening_gives_up_when_the_child_exits() -> None:
     assert not wait_listening(1, 10.0, gone)  # port 1: nothing listens
     assert time.monotonic() - t0 < 1.0
     gone.stdout.close()
+
+
+_REPORT_PRIORITY = (
+    "import os, sys; from pathlib import Path; from iarl.process import lower_priority;"
+    "held = lower_priority(int(sys.argv[1]));"
+    "group = Path('/proc/self/autogroup');"
+    "print(held, os.getpriority(os.PRIO_PROCESS, 0), group.read_text().split()[-1] if group.exists() else 'none')"
+)
+
+
+def _autogroups_on() -> bool:
+    flag = Path("/proc/sys/kernel/sched_autogroup_enabled")
+    return flag.exists() and flag.read_text().strip() != "0" and Path("/proc/self/autogroup").exists()
+
+
+def _report(nice: int, own_session: bool) -> tuple[str, int, str]:
+    out = subprocess.run(
+        [sys.executable, "-c", _REPORT_PRIORITY, str(nice)],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        start_new_session=own_session,
+        check=True,
+    ).stdout.split()
+    return out[0], int(out[1]), out[2]
+
+
+def test_lower_priority_in_its_own_session_lowers_its_autogroup_too() -> None:
+    base = os.getpriority(os.PRIO_PROCESS, 0)
+    held, nice, group_nice = _report(7, own_session=True)
+    assert held == "True"
+    assert nice == min(19, base + 7)
+    if _autogroups_on():
+        assert group_nice == "7"  # else plain nice would not order it against the learner's session
+
+
+def test_lower_priority_outside_its_own_session_leaves_the_callers_autogroup() -> None:
+    if not _autogroups_on():
+        pytest.skip("no scheduler autogroups here: plain nice is the whole story")
+    before = Path("/proc/self/autogroup").read_text().split()[-1]
+    held, _, group_nice = _report(7, own_session=False)
+    assert held == "False"  # the evaluator warns that its share is not the stated one
+    assert group_nice == before  # the caller's (this test's) session keeps its priority

@@ -18,6 +18,7 @@ import threading
 import time
 from pathlib import Path
 
+from iarl.process import lower_priority
 from services.common import (
     add_standard_args,
     limit_threads,
@@ -93,8 +94,12 @@ def main(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     limit_threads(1)
-    if args.nice:
-        os.nice(args.nice)
+    if args.nice and not lower_priority(args.nice):
+        log.warning(
+            "nice %+d holds within this process's session only: under scheduler autogroups the evaluator "
+            "still shares the cores equally with training (start it in its own session, as `iarl up` does)",
+            args.nice,
+        )
     from iarl import metrics
     from iarl.config import ModelConfig
     from iarl.evaluation import evaluate
