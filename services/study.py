@@ -45,6 +45,14 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     p.add_argument(
         "--eval-every", type=int, help="evaluate every k-th version (default: every 10,000 frames)"
     )
+    p.add_argument(
+        "--eval-nice",
+        type=int,
+        default=0,
+        help="the evaluator's niceness (default: 0). A study needs every 10,000-frame test, and the evaluator is "
+        "one thread: at an equal share it keeps both cores busy while training runs, where at +10 it would "
+        "skip tests or leave a backlog for one core at the end",
+    )
     p.add_argument("--max-pairs", type=int, default=0, help="stop after this many pairs (0 = all)")
     p.add_argument("--quiet", action="store_true", help="no live status line")
     return p
@@ -169,6 +177,8 @@ def _study(args: argparse.Namespace, stop: threading.Event) -> int:
                 str(total),
                 "--eval-scenes",
                 str(args.eval_scenes),
+                "--eval-nice",
+                str(args.eval_nice),
             ]
             + ["--run", name, "--runs-dir", str(root), "--port", str(args.port)]
             + (["--eval-every", str(args.eval_every)] if args.eval_every else [])

@@ -74,6 +74,13 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         type=int,
         help="evaluate every k-th weights version, and the final one (default: every 10,000 frames trained)",
     )
+    p.add_argument(
+        "--eval-nice",
+        type=int,
+        default=10,
+        help="niceness of the evaluator: 10 (default) tests in the time training leaves and skips versions it "
+        "cannot reach; 0 shares the cores equally, so every k-th version is tested while training runs",
+    )
     p.add_argument("--run", help="run name (default: <algo>-<preset>-<time>)")
     p.add_argument("--runs-dir", default="runs", help="parent of the run folder (default: runs)")
     p.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1 (default: 7447)")
@@ -275,6 +282,8 @@ def service_commands(
                 str(args.seed),
                 "--every",
                 str(eval_every(args)),
+                "--nice",
+                str(getattr(args, "eval_nice", 10)),
             ]
             + common
             + login("evaluator")
