@@ -259,7 +259,8 @@ def read_record(path: Path) -> list[dict]:
 
 
 class Tap:
-    """The test's own Zenoh client: every chunk and ack of the run, decoded, with arrival times."""
+    """The test's own Zenoh client: every chunk, ack and telemetry message of the run, decoded, with arrival
+    times."""
 
     def __init__(self, endpoint: str) -> None:
         from iarl.wire import codec, keys
@@ -271,9 +272,11 @@ class Tap:
         self.chunks: dict[str, dict[int, object]] = collections.defaultdict(dict)
         self.first_seen: dict[tuple[str, int], float] = {}
         self.acks: dict[str, list[tuple[float, int]]] = collections.defaultdict(list)
+        self.telemetry: dict[str, list[tuple[float, object]]] = collections.defaultdict(list)
         self._subs = [
             self.session.declare_subscriber(keys.traj_all(RUN), self._on_traj),
             self.session.declare_subscriber(f"{keys.run_prefix(RUN)}/ack/*", self._on_ack),
+            self.session.declare_subscriber(f"{keys.run_prefix(RUN)}/telemetry/*", self._on_telemetry),
         ]
 
     def _on_traj(self, sample) -> None:
@@ -287,6 +290,15 @@ class Tap:
         now = time.monotonic()
         with self.lock:
             self.acks[ack.actor].extend((now, s) for s in ack.seqs())
+
+    def _on_telemetry(self, sample) -> None:
+        tel = self.codec.decode_telemetry(sample.payload.to_bytes())
+        with self.lock:
+            self.telemetry[tel.actor].append((time.monotonic(), tel))
+
+    def telemetry_of(self, actor: str) -> list[tuple[float, object]]:
+        with self.lock:
+            return list(self.telemetry[actor])
 
     def of(self, actor: str) -> list:
         with self.lock:
@@ -459,6 +471,31 @@ def test_end_to_end_arms_flies_offboard_and_records_the_pilots_takeover_as_g1_wi
         return m is not None and (sample_value(m, "iarl_learner_chunks_accepted", actor="drone0") or 0) > 0
 
     wait_for(accepted, 30, "the learner to accept drone0's chunks", [cluster["procs"]["learner"]])
+
+
+@pytest.mark.slow
+def test_the_flight_is_on_the_pilot_consoles_telemetry_at_a_bounded_rate_with_the_pilots_sticks(
+    cluster, flight
+):
+    from iarl.wire.telemetry import PERIOD_S
+
+    tel = cluster["tap"].telemetry_of("drone0")
+    assert len(tel) > 20, "the MAVSDK actor put no telemetry for the pilot console"
+    msgs = [m for _, m in tel]
+    assert {m.backend for m in msgs} == {"mavsdk"} and {m.scenario for m in msgs} == {-1}  # no known map
+    span = tel[-1][0] - tel[0][0]
+    assert len(tel) <= span / PERIOD_S + 3  # the tap's bound, 10 Hz, whatever the actor's step rate
+    assert any(m.depth.max() > m.depth.min() for m in msgs)  # the camera's depth, not a blank image
+    sticks = np.array([e["a_ref_rc"] for e in read_record(flight["record"]) if e["type"] == "stick"])
+    piloted = [m for m in msgs if m.g == 1]
+    assert piloted and all(m.p == 1.0 for m in piloted)  # the radio's pilot, not a probability
+    moved = [m.a_ref for m in piloted if m.a_ref.any()]
+    assert moved and all(np.abs(sticks - a).max(axis=1).min() < 1e-4 for a in moved)
+    flown = [m for m in msgs if m.g == 0]
+    assert flown and not any(m.a_ref.any() for m in flown)  # no pilot input while the policy flies
+    # the position is the simulation's frame of the entry: the drone starts near the scene's start, flies on
+    assert max(m.interventions for m in msgs) >= len(piloted)
+    assert max(float(np.hypot(*(m.pos[:2] - msgs[0].pos[:2]))) for m in msgs) > 0.5
 
 
 @pytest.mark.slow

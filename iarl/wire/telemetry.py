@@ -36,11 +36,14 @@ def depth_to_uint8(depth: np.ndarray) -> np.ndarray:
 
 
 class TelemetryTap:
-    """The actor's side: `hook(recorder)` is an `on_transition` for `iarl.rollout.run_episode` that puts a
-    telemetry message at most every `period_s`.
+    """An actor's side: puts a telemetry message at most every `period_s`.
 
-    It never blocks and never raises into the flight loop: the publisher drops under congestion, and a
-    failure to encode or put is logged (once a minute at most) and the frame skipped.
+    `offer(build)` is the one way in: it costs one clock read when the rate bound says no, and calls `build()`
+    for the message only when one goes out. `hook(recorder)` is the simulated actor's `on_transition` for
+    `iarl.rollout.run_episode`; the real-drone actor calls `offer` from its own step
+    (services/actor/mavsdk_episodes.py). It never blocks and never raises into the flight loop: the publisher
+    drops under congestion, and a failure to build, encode or put is logged (once a minute at most) and the
+    frame skipped.
     """
 
     def __init__(
@@ -48,7 +51,7 @@ class TelemetryTap:
         session: Any,
         run: str,
         actor: str,
-        env: Any,
+        env: Any = None,
         backend: str = "sim",
         period_s: float = PERIOD_S,
         clock: Callable[[], float] = time.monotonic,
@@ -66,32 +69,40 @@ class TelemetryTap:
         self._last_error_log = -float("inf")
         self.sent = self.failed = 0
 
+    def offer(self, build: Callable[[], Telemetry], force: bool = False) -> bool:
+        """Put `build()` unless a message went out less than `period_s` ago (`force`: an episode's last step,
+        which the page must see). Returns whether one was sent."""
+        now = self.clock()
+        if now - self._last < self.period_s and not force:
+            return False  # the rate bound: the common case costs one clock read
+        self._last = now
+        try:
+            self.publisher.put(encode_telemetry(build()))
+        except Exception as e:  # a view must never take the actor down
+            self.failed += 1
+            if now - self._last_error_log > 60.0:
+                self._last_error_log = now
+                log.warning("telemetry frame not sent: %s", e)
+            return False
+        self.sent += 1
+        return True
+
     def hook(self, recorder: Any) -> Callable[[Any], None]:
-        """The `on_transition` of one episode: its reward and interventions are summed from zero; the episode
-        id, scenario and weights version are read from its chunk recorder when a message goes out."""
+        """The `on_transition` of one simulated episode: its reward and interventions are summed from zero; the
+        episode id, scenario and weights version are read from its chunk recorder when a message goes out."""
         sums = {"reward": 0.0, "interventions": 0}
 
         def on_transition(s: Any) -> None:
             sums["reward"] += float(s.r)
             sums["interventions"] += int(s.g)
-            now = self.clock()
-            if now - self._last < self.period_s and not (s.terminated or s.truncated):
-                return  # the rate bound: the common case costs one clock read
-            self._last = now
-            try:
-                self._put(s, recorder, sums)
-            except Exception as e:  # a view must never take the actor down
-                self.failed += 1
-                if now - self._last_error_log > 60.0:
-                    self._last_error_log = now
-                    log.warning("telemetry frame not sent: %s", e)
+            self.offer(lambda: self._sim_message(s, recorder, sums), force=s.terminated or s.truncated)
 
         return on_transition
 
-    def _put(self, s: Any, recorder: Any, sums: dict) -> None:
+    def _sim_message(self, s: Any, recorder: Any, sums: dict) -> Telemetry:
         st = self.env.privileged().state
         d = s.decision
-        msg = Telemetry(
+        return Telemetry(
             actor=self.actor,
             backend=self.backend,
             episode=int(recorder.episode),
@@ -110,8 +121,6 @@ class TelemetryTap:
             reward=sums["reward"],
             interventions=sums["interventions"],
         )
-        self.publisher.put(encode_telemetry(msg))
-        self.sent += 1
 
     def close(self) -> None:
         self.publisher.undeclare()

@@ -182,8 +182,10 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         # a signal must end quickly: fewer modules to tear down)
         import iarl.rollout  # noqa: F401
         import iarl.sim.env  # noqa: F401
+        from iarl.wire.telemetry import TelemetryTap
 
-        episodes = Episodes(args, runner, watcher, w.version, m, uplink.emit)
+        telemetry = TelemetryTap(session, args.run, args.actor, backend="mavsdk")  # the pilot console's view
+        episodes = Episodes(args, runner, watcher, w.version, m, uplink.emit, telemetry=telemetry)
         machine = MavsdkActor(
             args,
             stop,

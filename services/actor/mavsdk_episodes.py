@@ -41,13 +41,22 @@ class Episode:
     pending: Pending | None = None
     last_obs: dict | None = None
     interventions: int = 0
+    reward: float = 0.0  # the closed steps' r so far, for the pilot console's view
 
 
 class Episodes:
-    """The policy, its weights and the episodes it flies; `emit(chunk)` sends a finished chunk."""
+    """The policy, its weights and the episodes it flies; `emit(chunk)` sends a finished chunk, `telemetry`
+    (an `iarl.wire.telemetry.TelemetryTap`, or None) gets a view of each step for the pilot console."""
 
     def __init__(
-        self, args: argparse.Namespace, runner: Any, watcher: Any, version: int, m: dict, emit
+        self,
+        args: argparse.Namespace,
+        runner: Any,
+        watcher: Any,
+        version: int,
+        m: dict,
+        emit,
+        telemetry: Any = None,
     ) -> None:
         import numpy as np
 
@@ -62,6 +71,7 @@ class Episodes:
             m,
             emit,
         )
+        self.telemetry = telemetry
         self.np = np
         self.seq_len = SEQ_LEN
         self.sensors = Sensors(None, SimConfig())  # encode() only: the ranges come from the vehicle
@@ -118,6 +128,7 @@ class Episodes:
         ep.recorder.after_step(p.action, p.a_ref, p.g, r, terminated, truncated, p.logp, obs)
         ep.pending = None
         ep.steps += 1
+        ep.reward += float(r)
         self.m["frames"].inc()
         if p.g:
             self.m["interventions"].inc()
@@ -167,7 +178,37 @@ class Episodes:
         stored = a_ref if g else action
         ep.pending = Pending(np.asarray(stored, np.float32), a_ref, int(g), float(logp))
         ep.last_obs = obs
-        return np.clip(action, -1.0, 1.0)
+        flown = np.clip(action, -1.0, 1.0)
+        if self.telemetry is not None:
+            self.telemetry.offer(lambda: self._view(ep, state, obs, flown, a_ref, int(g)))
+        return flown
+
+    def _view(self, ep: Episode, state: Any, obs: dict, action: Any, a_ref: Any, g: int) -> Any:
+        """The step as the pilot console shows it, in the simulation's frame of the entry (scenario -1: a real
+        drone has no known map). The pilot on the radio is not a probability: p is g."""
+        from iarl.wire.codec import Telemetry
+        from iarl.wire.telemetry import depth_to_uint8
+
+        np = self.np
+        return Telemetry(
+            actor=self.args.actor,
+            backend="mavsdk",
+            episode=int(ep.recorder.episode),
+            step=ep.steps,
+            scenario=-1,
+            version=int(self.version),
+            t=time.time(),
+            pos=np.array([state.x, state.y, state.z]),
+            vel=np.array([state.vx, state.vy, state.vz]),
+            att=np.array([state.roll, state.pitch, state.yaw]),
+            depth=depth_to_uint8(obs["depth"]),
+            action=action,
+            a_ref=np.clip(a_ref, -1.0, 1.0),
+            g=g,
+            p=float(g),
+            reward=ep.reward,
+            interventions=ep.interventions + g,
+        )
 
     def relabel_pending(self, a_ref: Any) -> None:
         """The open step's setpoint was blocked by the pilot's switch: the step is the pilot's (g = 1)."""

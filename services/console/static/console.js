@@ -114,7 +114,9 @@ function frame(f) {
   drawMap(f);
   drawSticks(f);
   const who = $("who");
-  who.textContent = { policy: "policy flying", expert: "simulated expert flying", person: "person flying" }[f.who];
+  // a real drone's take-over is its pilot on the radio (the MAVSDK actor), never the simulated expert
+  const expertName = f.backend === "mavsdk" ? "pilot on the radio flying" : "simulated expert flying";
+  who.textContent = { policy: "policy flying", expert: expertName, person: "person flying" }[f.who];
   who.className = "who " + f.who;
   $("scene").textContent = f.scenario >= 0 ? String(f.scenario) : "real drone";
   $("s-version").textContent = f.version;
