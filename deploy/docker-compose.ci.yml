@@ -9,7 +9,7 @@
 # - local images only: the iarl image built by the script, and a STAND-IN for prom/prometheus built from
 #   Debian's prometheus package (scripts/build_base_images.sh), with prometheus.ci.yml (the same jobs and rules
 #   for loopback); Grafana has no Debian or PyPI build, so it is left out here (profile `grafana`) and checked
-#   statically by tests/test_deploy.py;
+#   statically by tests/test_deploy_monitoring.py;
 # - the sizes come from the compose file's own variables (the script sets the smoke budget).
 x-loopback-hosts: &loopback-hosts
   - "router:127.0.0.1"

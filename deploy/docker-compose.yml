@@ -5,7 +5,7 @@
 #
 # Grafana http://127.0.0.1:3000 (dashboard "IARL training"), Prometheus http://127.0.0.1:9090.
 # Every size is an environment variable with the paper's value as default (IARL_ITERATION_FRAMES=10000, ...);
-# see deploy/README.md. The services run the same `iarl` verbs as `iarl up`; tests/test_deploy.py runs these
+# see deploy/README.md. The services run the same `iarl` verbs as `iarl up`; tests/test_deploy_live.py runs these
 # very commands as local processes.
 #
 # Secure by default, as `iarl up`: the one-shot `secrets` service makes this cluster's logins, access rules and the
