@@ -9,8 +9,8 @@ Telemetry is a view, never data the system needs: the actor puts at most one mes
 (0.1 s, so at most 10 Hz whatever its step rate), with congestion control DROP and low priority, so a slow
 link or a slow console loses frames and never slows the actor (docs/architecture.md, "Wire").
 
-The schema (`Telemetry`, `encode_telemetry`, `decode_telemetry`) lives in `iarl.wire.codec` with the others;
-this module is the actor's side of it.
+The schema (`Telemetry`, `encode_telemetry`, `decode_telemetry`) lives in `iarl.wire.msg_telemetry` and is
+exported by `iarl.wire.codec` with the others; this module is the actor's side of it.
 """
 
 from __future__ import annotations
