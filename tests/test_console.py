@@ -27,7 +27,7 @@ from cluster_util import Proc, free_port, sample_value, scrape, wait_for, wait_p
 
 from iarl.config import DEPTH_H, DEPTH_W
 from iarl.wire import codec, keys
-from services.console.pilot import STALE_S, InputError, Pilot, StickInput, parse_input
+from services.console.pilot import STALE_S, InputError, Pilot, StickInput, parse_drawn, parse_input
 
 CHROMIUM = "/usr/bin/chromium"
 # without the background-networking flags Chromium phones home at start, which this closed network refuses
@@ -81,6 +81,22 @@ def test_input_is_validated_and_clamped_like_a_wire_message() -> None:
         with pytest.raises(InputError) as e:
             parse_input(text)
         assert e.value.reason == "bad_value", text
+
+
+def test_a_drawn_message_is_validated_and_other_types_pass_to_input() -> None:
+    assert parse_drawn(json.dumps({"type": "drawn", "n": 17})) == 17
+    assert parse_drawn(_msg()) is None  # an input message: parse_input judges it
+    assert parse_drawn("{") is None and parse_drawn("x" * 600) is None  # parse_input counts these
+    for text, reason in (
+        (json.dumps({"type": "drawn", "n": -1}), "bad_value"),
+        (json.dumps({"type": "drawn", "n": True}), "bad_value"),
+        (json.dumps({"type": "drawn", "n": "3"}), "bad_value"),
+        (json.dumps({"type": "drawn", "n": 1, "extra": 0}), "unknown_field"),
+        (json.dumps({"type": "drawn"}), "unknown_field"),
+    ):
+        with pytest.raises(InputError) as e:
+            parse_drawn(text)
+        assert e.value.reason == reason, text
 
 
 class FakeClock:
@@ -511,6 +527,63 @@ def _raw_ws_take_over(base: str, state, close: bool) -> dict:
     if not close:  # stale STALE_S after the hold message, which went out 0.1 s before "sent"
         assert 1000 * STALE_S - 150 <= result["end_ms"] <= 1000 * STALE_S + 150, result
     return result
+
+
+def _ws_frames(base: str, seconds: float, draw_s: float | None) -> list[tuple[float, dict]]:
+    """(arrival, frame) of every frame one raw WebSocket gets in `seconds`. `draw_s`: it says it drew each frame
+    that long after its arrival, as a slow page would (None: it never says, as a plain client)."""
+    import asyncio
+
+    import aiohttp
+
+    got: list[tuple[float, dict]] = []
+
+    async def go() -> None:
+        async with aiohttp.ClientSession() as s:
+            ws = await s.ws_connect(base.replace("http", "ws") + "/ws")
+            if draw_s is not None:  # as the page does on open: it will say what it drew
+                await ws.send_str(json.dumps({"type": "drawn", "n": 0}))
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                try:
+                    msg = await ws.receive(timeout=max(0.01, end - time.monotonic()))
+                except asyncio.TimeoutError:
+                    break
+                if msg.type != aiohttp.WSMsgType.TEXT:
+                    break
+                data = json.loads(msg.data)
+                if data.get("type") != "frame":
+                    continue
+                got.append((time.time(), data))
+                if draw_s is not None:
+                    await asyncio.sleep(draw_s)  # the page's slow script
+                    await ws.send_str(json.dumps({"type": "drawn", "n": data["n"]}))
+            await ws.close()
+
+    th = threading.Thread(target=lambda: asyncio.run(go()), daemon=True)
+    th.start()
+    th.join(timeout=seconds + 15)
+    return got
+
+
+@pytest.mark.slow
+def test_a_slow_page_gets_the_newest_frame_when_it_has_drawn_the_last_not_a_queue(cluster) -> None:
+    """A page that takes 0.5 s to draw a frame and says so gets about two frames a second, each as fresh as a
+    fast page's (the console's frame window), while a client that never says is sent frames at the actor's
+    telemetry rate."""
+    from services.console.main import FRAME_WINDOW
+
+    draw_s, seconds = 0.5, 6.0
+    slow = _ws_frames(cluster["base"], seconds, draw_s)
+    plain = _ws_frames(cluster["base"], 3.0, None)
+    assert len(plain) >= 10, f"a plain client got {len(plain)} frames in 3 s"  # ~10 Hz of telemetry
+    assert 4 <= len(slow) <= seconds / draw_s + FRAME_WINDOW + 1, len(slow)
+    # each frame it gets is the newest, not one queued behind its slow drawing: its age on arrival (from the
+    # actor's step) stays that of a fast client's, where a queue would grow by about 0.4 s per frame
+    ages = [arrived - f["t"] for arrived, f in slow]
+    plain_ages = [arrived - f["t"] for arrived, f in plain]
+    assert max(ages[2:]) < max(plain_ages) + draw_s + 0.3, (ages, plain_ages)
+    assert np.all(np.diff([f["n"] for _, f in slow]) > 0)  # the frames move on, skipping those it missed
 
 
 @pytest.mark.slow

@@ -12,7 +12,9 @@ The page is drawn from the actor's telemetry (`iarl/<run>/telemetry/<actor>`, ia
 it is ready for one, so a slow browser drops frames and never slows the console, let alone the actor. Ready
 means little of what was written to it is still waiting (`MAX_BACKLOG_BYTES`, asyncio's buffer and the
 socket's send queue): otherwise a slow link would be sent every frame and see them seconds late (measured by
-`iarl bench console`, docs/benchmarks.md).
+`iarl bench console`, docs/benchmarks.md). A page that says which frames it drew (ours does) also has at most
+`FRAME_WINDOW` frames sent and not yet drawn, so a page whose own script is slow gets the newest frame when it
+is ready rather than a queue inside the browser.
 
 `--watch` serves no expert key: the page only watches (e.g. an actor of `iarl up`, whose expert already runs).
 
@@ -54,7 +56,7 @@ from services.common import (
     setup_logging,
     start_metrics,
 )
-from services.console.pilot import STALE_S, InputError, Pilot, parse_input
+from services.console.pilot import STALE_S, InputError, Pilot, parse_drawn, parse_input
 
 try:  # the socket's send queue (Linux); elsewhere only asyncio's own buffer counts as a connection's backlog
     import fcntl
@@ -74,6 +76,11 @@ _RECENT_REPLIES = 1024  # answers remembered to tell the page who flew a telemet
 MAX_BACKLOG_BYTES = 4 * 1024
 HEARTBEAT_S = 5.0
 CONTROL_S = 0.25  # the control message (who flies, the last take-over) at least this often
+# A page that says which frames it drew ({"type": "drawn", "n": N}; ours does) has at most this many frames
+# sent and not yet drawn: a page whose own script is slow then gets the newest frame when it is ready, instead
+# of a queue inside the browser that the socket's backlog cannot show. A client that never says is bounded by
+# MAX_BACKLOG_BYTES alone. The page says it at once on open ({"type": "drawn", "n": 0}), before any frame queues.
+FRAME_WINDOW = 2
 SECURITY_HEADERS = {
     "Content-Security-Policy": "default-src 'self'; img-src 'self' data:; script-src 'self'; style-src 'self'; "
     "connect-src 'self'; frame-ancestors 'none'; base-uri 'none'; form-action 'none'",
@@ -569,9 +576,12 @@ async def _web(args, host: str, port: int, token: str | None, n_scenes: int, pil
 
     hub.on_change = lambda: loop.call_soon_threadsafe(wake_all)
 
-    async def send_loop(ws: web.WebSocketResponse, conn: int, transport, wake: asyncio.Event) -> None:
+    async def send_loop(
+        ws: web.WebSocketResponse, conn: int, transport, wake: asyncio.Event, flow: dict
+    ) -> None:
         await ws.send_str(json.dumps(config()))
         sent_frame, sent_eval, last_control, last_frame = 0, 0, 0.0, 0.0
+        sent_ns: collections.deque = collections.deque(maxlen=FRAME_WINDOW)  # the last frames sent
         while not ws.closed:
             # a new frame or evaluation wakes it (Hub.on_change); otherwise the control message is due
             with contextlib.suppress(asyncio.TimeoutError):
@@ -586,11 +596,15 @@ async def _web(args, host: str, port: int, token: str | None, n_scenes: int, pil
             # a client still taking earlier frames skips this one (counted as dropped when it gets the next);
             # the small control and eval messages still go
             ready = backlog_bytes(transport) <= MAX_BACKLOG_BYTES
+            if flow["drawn"] is not None:
+                in_flight = sum(n > flow["drawn"] for n in sent_ns)
+                ready = ready and in_flight < FRAME_WINDOW
             if frame is not None and frames != sent_frame and ready:
                 if sent_frame:
                     hub.browser_frames_dropped += max(0, frames - sent_frame - 1)
                 sent_frame, last_frame = frames, now
-                out.append(frame)
+                sent_ns.append(frames)
+                out.append({**frame, "n": frames})
             if ev is not None and evals != sent_eval:
                 sent_eval = evals
                 out.append({"type": "eval", **ev})
@@ -620,13 +634,19 @@ async def _web(args, host: str, port: int, token: str | None, n_scenes: int, pil
         conn = next(conn_ids)
         wake = asyncio.Event()
         wakes.add(wake)
-        sender = asyncio.create_task(send_loop(ws, conn, request.transport, wake))
+        flow: dict = {"drawn": None}  # the last frame the page drew (None: it does not say; FRAME_WINDOW)
+        sender = asyncio.create_task(send_loop(ws, conn, request.transport, wake, flow))
         try:
             async for msg in ws:
                 if msg.type != WSMsgType.TEXT:
                     m["input_rejects"].reject("bad_schema", f"{msg.type.name} frame")
                     continue
                 try:
+                    drawn = parse_drawn(msg.data)
+                    if drawn is not None:
+                        flow["drawn"] = max(drawn, flow["drawn"] or 0)
+                        wake.set()  # the page is ready: the newest frame goes now
+                        continue
                     inp = parse_input(msg.data)
                 except InputError as e:
                     m["input_rejects"].reject(e.reason, e.detail)

@@ -60,6 +60,26 @@ def _stick(x: object, name: str) -> float:
     return min(1.0, max(-1.0, x))
 
 
+def parse_drawn(text: str | bytes) -> int | None:
+    """A `{"type": "drawn", "n": N}` message (the page drew frame N), validated; None for any other type,
+    which `parse_input` then judges. The page sends one after each frame it draws, so the console sends it
+    another only when it is ready (services/console/main.py, "frame window")."""
+    if len(text) > MAX_INPUT_BYTES:
+        return None  # parse_input counts it as oversized
+    try:
+        msg = json.loads(text)
+    except (ValueError, UnicodeDecodeError):
+        return None
+    if not isinstance(msg, dict) or msg.get("type") != "drawn":
+        return None
+    if set(msg) != {"type", "n"}:
+        raise InputError("unknown_field", "a drawn message has exactly type and n")
+    n = msg["n"]
+    if not isinstance(n, int) or isinstance(n, bool) or not 0 <= n < 2**53:
+        raise InputError("bad_value", "n must be an integer in 0..2**53")
+    return n
+
+
 def parse_input(text: str | bytes) -> StickInput:
     """One `{"type": "input", ...}` message from the page, validated and clamped."""
     if len(text) > MAX_INPUT_BYTES:

@@ -26,7 +26,10 @@ const $ = (id) => document.getElementById(id);
 function connect() {
   const url = (location.protocol === "https:" ? "wss://" : "ws://") + location.host + "/ws";
   ws = new WebSocket(url);
-  ws.onopen = () => { $("link").textContent = "live"; $("link").className = "link up"; };
+  ws.onopen = () => {
+    $("link").textContent = "live"; $("link").className = "link up";
+    ws.send(JSON.stringify({ type: "drawn", n: 0 })); // this page says what it drew: the console paces frames
+  };
   ws.onclose = () => {
     $("link").textContent = "offline"; $("link").className = "link down";
     setTimeout(connect, 1000);
@@ -35,7 +38,11 @@ function connect() {
     let msg;
     try { msg = JSON.parse(ev.data); } catch { return; }
     if (msg.type === "hello") hello(msg);
-    else if (msg.type === "frame") frame(msg);
+    else if (msg.type === "frame") {
+      frame(msg);
+      // drawn: the console sends the next frame only now, so a slow page gets the newest, never a queue
+      if (ws.readyState === WebSocket.OPEN) ws.send(JSON.stringify({ type: "drawn", n: msg.n }));
+    }
     else if (msg.type === "eval") showEval(msg);
     else if (msg.type === "control") control(msg);
   };
