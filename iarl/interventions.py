@@ -35,6 +35,15 @@ class LineStats:
     onset_bearing_deg: list[float] = field(default_factory=list)  # nearest obstacle, body frame, 0 = ahead
     onset_side_wall: list[bool] = field(default_factory=list)
 
+    def record(self, state, geom, side_wall_kind: int, g: int, g_before: int) -> None:
+        """One step flown from `state`: its clearance, and the nearest obstacle if G took over here."""
+        dist, bearing, wall = _nearest(state, geom, side_wall_kind)
+        self.clearance.append(dist)
+        if g and not g_before:
+            self.onset_clearance.append(dist)
+            self.onset_bearing_deg.append(bearing)
+            self.onset_side_wall.append(wall)
+
     def summary(self, hfov_deg: float) -> dict:
         c = np.asarray(self.clearance)
         b = np.abs(np.asarray(self.onset_bearing_deg))
@@ -99,12 +108,7 @@ def fly(
                 prev["state"] = env.privileged().state
 
             def after(s, stats=stats, geom=geom, prev=prev) -> None:
-                d, bearing, wall = _nearest(prev["state"], geom, side_wall)
-                stats.clearance.append(d)
-                if s.g and not prev["g"]:
-                    stats.onset_clearance.append(d)
-                    stats.onset_bearing_deg.append(bearing)
-                    stats.onset_side_wall.append(wall)
+                stats.record(prev["state"], geom, side_wall, s.g, prev["g"])
                 prev["g"] = s.g
 
             ep = run_episode(
@@ -137,12 +141,7 @@ def _fly_reference(env, scene, geom, gate, seed: int, side_wall: int, stats: Lin
     while True:
         priv = env.privileged()
         d = judge.act(priv)
-        dist, bearing, wall = _nearest(priv.state, geom, side_wall)
-        stats.clearance.append(dist)
-        if d.g and not g_prev:
-            stats.onset_clearance.append(dist)
-            stats.onset_bearing_deg.append(bearing)
-            stats.onset_side_wall.append(wall)
+        stats.record(priv.state, geom, side_wall, d.g, g_prev)
         g_prev = d.g
         _, _r, terminated, truncated, info = env.step(d.a_ref if d.g else flyer.act(priv).a_ref)
         stats.steps += 1
@@ -155,6 +154,7 @@ def _fly_reference(env, scene, geom, gate, seed: int, side_wall: int, stats: Lin
 
 def main(argv: list[str] | None = None) -> int:
     from iarl.config import SimConfig
+    from iarl.report import load_weights_npz
 
     p = argparse.ArgumentParser(prog="python -m iarl.interventions", description=__doc__.split("\n\n")[0])
     p.add_argument("weights", help="a study pair's final_weights.npz (plain arrays; nothing is unpickled)")
@@ -170,8 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     path = Path(args.weights)
     if not path.is_file():
         raise SystemExit(f"iarl.interventions: no weights file {path}: pass a pair's final_weights.npz")
-    with np.load(path, allow_pickle=False) as z:
-        weights = {k: z[k].astype(np.float32) for k in z.files}
+    weights = load_weights_npz(path)
     picked = list(range(0, 90, 6)) if args.scenes == "train" else list(range(90, 100))
     hfov = SimConfig().hfov_deg
     result = {name: s.summary(hfov) for name, s in fly(weights, picked, args.seed).items()}

@@ -384,12 +384,15 @@ def expert_ir(gate_path: str, seed: int = 0) -> dict:
     return {"ir": float(np.mean(rates)), "scenes": len(test)}
 
 
-def load_final_weights(pair: Pair) -> dict | None:
-    path = pair.path / "final_weights.npz"
-    if not path.is_file():
-        return None
+def load_weights_npz(path: Path) -> dict[str, np.ndarray]:
+    """A pair's `final_weights.npz` (float16 on disk) as float32 tensors for `PolicyRunner.load_weights`."""
     with np.load(path, allow_pickle=False) as z:  # plain arrays only: nothing is unpickled
         return {k: z[k].astype(np.float32) for k in z.files}
+
+
+def load_final_weights(pair: Pair) -> dict | None:
+    path = pair.path / "final_weights.npz"
+    return load_weights_npz(path) if path.is_file() else None
 
 
 # --- the whole report ------------------------------------------------------------------------------------------
