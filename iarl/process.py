@@ -40,9 +40,31 @@ def learner_threads(actors: int, cores: int | None = None) -> int:
 
 
 AUTOGROUP_ENABLED = Path("/proc/sys/kernel/sched_autogroup_enabled")
+SELF_AUTOGROUP = Path("/proc/self/autogroup")
 
 
-def lower_priority(nice: int, autogroup: Path = Path("/proc/self/autogroup")) -> bool:
+def autogroup_nice(autogroup: Path = SELF_AUTOGROUP) -> int | None:
+    """The nice value of this process's scheduler autogroup, or None where the scheduler has no usable ones.
+
+    The file reads `/autogroup-N nice K`. Some kernels and sandboxes (containers, CI runners) have the file but
+    leave it empty or unwritable, and some have autogroups switched off: all of those are None, so a caller
+    falls back to plain nice.
+    """
+    if AUTOGROUP_ENABLED.exists() and AUTOGROUP_ENABLED.read_text().strip() == "0":
+        return None
+    try:
+        fields = autogroup.read_text().split()
+    except OSError:
+        return None
+    if len(fields) != 3 or fields[1] != "nice":
+        return None
+    try:
+        return int(fields[2])
+    except ValueError:
+        return None
+
+
+def lower_priority(nice: int, autogroup: Path = SELF_AUTOGROUP) -> bool:
     """Run this process `nice` steps below its peers, and say whether the scheduler will honour it.
 
     Under Linux's scheduler autogroups (`/proc/sys/kernel/sched_autogroup_enabled` = 1, most distributions'
@@ -55,9 +77,8 @@ def lower_priority(nice: int, autogroup: Path = Path("/proc/self/autogroup")) ->
     if nice <= 0:
         return False
     os.nice(nice)
-    enabled = AUTOGROUP_ENABLED.read_text().strip() != "0" if AUTOGROUP_ENABLED.exists() else False
-    if not enabled or not autogroup.exists():
-        return True  # no autogroups: plain nice already orders it against every process
+    if autogroup_nice(autogroup) is None:
+        return True  # no usable autogroups: plain nice already orders it against every process
     if os.getsid(0) != os.getpid():
         return False
     try:

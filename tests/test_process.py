@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from iarl.process import child_env, spawn_iarl, stop_children, wait_listening
+from iarl.process import autogroup_nice, child_env, spawn_iarl, stop_children, wait_listening
 
 
 def _python(code: str) -> subprocess.Popen:
@@ -64,16 +64,14 @@ def test_wait_listening_gives_up_when_the_child_exits() -> None:
 
 
 _REPORT_PRIORITY = (
-    "import os, sys; from pathlib import Path; from iarl.process import lower_priority;"
+    "import os, sys; from iarl.process import autogroup_nice, lower_priority;"
     "held = lower_priority(int(sys.argv[1]));"
-    "group = Path('/proc/self/autogroup');"
-    "print(held, os.getpriority(os.PRIO_PROCESS, 0), group.read_text().split()[-1] if group.exists() else 'none')"
+    "print(held, os.getpriority(os.PRIO_PROCESS, 0), autogroup_nice())"
 )
 
 
 def _autogroups_on() -> bool:
-    flag = Path("/proc/sys/kernel/sched_autogroup_enabled")
-    return flag.exists() and flag.read_text().strip() != "0" and Path("/proc/self/autogroup").exists()
+    return autogroup_nice() is not None
 
 
 def _report(nice: int, own_session: bool) -> tuple[str, int, str]:
@@ -100,7 +98,19 @@ def test_lower_priority_in_its_own_session_lowers_its_autogroup_too() -> None:
 def test_lower_priority_outside_its_own_session_leaves_the_callers_autogroup() -> None:
     if not _autogroups_on():
         pytest.skip("no scheduler autogroups here: plain nice is the whole story")
-    before = Path("/proc/self/autogroup").read_text().split()[-1]
+    before = str(autogroup_nice())
     held, _, group_nice = _report(7, own_session=False)
     assert held == "False"  # the evaluator warns that its share is not the stated one
     assert group_nice == before  # the caller's (this test's) session keeps its priority
+
+
+def test_autogroup_nice_reads_the_kernels_line_and_is_none_for_an_empty_or_odd_file(tmp_path: Path) -> None:
+    group = tmp_path / "autogroup"
+    group.write_text("/autogroup-1837 nice 4\n")
+    enabled = autogroup_nice(group) is not None  # None only where the kernel switched autogroups off
+    if enabled:
+        assert autogroup_nice(group) == 4
+    for odd in ("", "/autogroup-1837\n", "/autogroup-1837 nice x\n"):
+        group.write_text(odd)
+        assert autogroup_nice(group) is None  # a sandbox's empty file means plain nice, not a crash
+    assert autogroup_nice(tmp_path / "missing") is None

@@ -12,7 +12,8 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-from pathlib import Path
+
+from iarl.process import autogroup_nice
 
 _BUSY = """
 import os, sys, time
@@ -48,10 +49,9 @@ def _share(mode: str, seconds: float, core: int) -> float:
 def run(seconds: float) -> dict[str, object]:
     """The lowered loop's share of one core for each way of lowering it."""
     core = sorted(os.sched_getaffinity(0))[-1]
-    flag = Path("/proc/sys/kernel/sched_autogroup_enabled")
     shares = {mode: _share(mode, seconds, core) for mode in ("not_lowered", "nice", "lower_priority")}
     return {
-        "autogroups": flag.read_text().strip() != "0" if flag.exists() else False,
+        "autogroups": autogroup_nice() is not None,
         "seconds": seconds,
         "share_of_lowered_loop": shares,
         "expected_share_at_nice_10": EXPECTED_SHARE,
