@@ -59,8 +59,12 @@ def evaluate(
     seed: int = 0,
     should_stop: Callable[[], bool] | None = None,
     deterministic: bool = False,
+    pause: Callable[[], object] | None = None,
 ) -> EvalReport | None:
-    """Run both tests on `scenes`; None if `should_stop` interrupted it."""
+    """Run both tests on `scenes`; None if `should_stop` interrupted it. `pause()` runs before every step (the
+    evaluator waits there while the learner updates: iarl.flow.UpdateYield); the episode is simulated, so a
+    pause changes nothing it computes."""
+    before_step = (lambda _obs: pause()) if pause is not None else None
     nt: list[EpisodeStats] = []
     iat: list[EpisodeStats] = []
     for scene in scenes:
@@ -71,7 +75,14 @@ def evaluate(
             if fn is not None:
                 expert.reset(scene.index)
             episode = run_episode(
-                env, runner, fn, rng, scene=scene, deterministic=deterministic, should_stop=should_stop
+                env,
+                runner,
+                fn,
+                rng,
+                scene=scene,
+                deterministic=deterministic,
+                should_stop=should_stop,
+                before_step=before_step,
             )
             if should_stop is not None and should_stop():
                 return None  # interrupted mid-episode: no partial report

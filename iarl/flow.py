@@ -146,3 +146,44 @@ class GrantLedger:
                 self.frames_written_off += lost
                 self._on_written_off(lost)
                 h.granted = h.flown
+
+
+class UpdateYield:
+    """The evaluator's side of taking turns: it pauses while the learner updates, so the update has the cores.
+
+    The learner says "updating" on its status key when an update starts and "collecting" (or "done",
+    "stopped") once it is over (`services/learner/main.py`). Measured on 2 cores (docs/benchmarks.md, "The
+    learner's threads against a competitor"), a learner's 2 OpenMP threads next to one busy process ran 1.5 to
+    25 times slower than alone, while the phase it competes with (collection) leaves about a third of the
+    machine idle: so an evaluation step waits while an update runs and flies during collection. A learner
+    that says "updating" and then goes silent (it died or hangs) is waited for at most `max_wait_s` from its
+    last status; after that the evaluator goes on until the learner speaks again.
+    """
+
+    def __init__(self, max_wait_s: float = 120.0, clock: Callable[[], float] = time.monotonic) -> None:
+        self.max_wait_s, self.clock = max_wait_s, clock
+        self._lock = threading.Lock()
+        self._updating_since: float | None = None
+        self.waited_s = 0.0  # total time spent waiting (the evaluator exports it)
+
+    def on_status(self, state: str) -> None:
+        """One status message's state (Zenoh's thread)."""
+        with self._lock:
+            if state == "updating":
+                self._updating_since = self.clock()
+            else:
+                self._updating_since = None
+
+    def should_wait(self) -> bool:
+        with self._lock:
+            since = self._updating_since
+        return since is not None and self.clock() - since < self.max_wait_s
+
+    def wait(self, stop: threading.Event, poll_s: float = 0.05) -> float:
+        """Block while the learner updates (bounded by `max_wait_s` and `stop`); the seconds waited."""
+        t0 = self.clock()
+        while self.should_wait() and not stop.is_set():
+            stop.wait(poll_s)
+        waited = self.clock() - t0
+        self.waited_s += waited
+        return waited

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import os
 import threading
 import time
 
@@ -9,7 +11,7 @@ import pytest
 import zenoh
 from cluster_util import Proc, free_port, sample_value, try_scrape, wait_for, wait_port
 
-from iarl.flow import GrantLedger
+from iarl.flow import GrantLedger, UpdateYield
 from iarl.wire import codec, keys
 from iarl.wire.codec import GrantRequest
 
@@ -98,6 +100,39 @@ def test_grant_messages_round_trip_and_reject_bad_states() -> None:
     assert e.value.reason == "bad_value"
 
 
+def test_update_yield_waits_while_the_learner_updates_and_at_most_max_wait_after_its_last_word() -> None:
+    clock = Clock()
+    turns = UpdateYield(max_wait_s=120.0, clock=clock)
+    assert not turns.should_wait()  # nothing heard: a learner that never says is not waited for
+    turns.on_status("collecting")
+    assert not turns.should_wait()
+    clock.t = 10.0
+    turns.on_status("updating")
+    clock.t = 129.0
+    assert turns.should_wait()
+    clock.t = 130.5
+    assert not turns.should_wait()  # it said "updating" 120.5 s ago and nothing since: it died or hangs
+    turns.on_status("updating")  # a new update: wait again
+    assert turns.should_wait()
+    for state in ("collecting", "done", "stopped"):
+        turns.on_status("updating")
+        turns.on_status(state)
+        assert not turns.should_wait()
+
+
+def test_update_yield_wait_returns_at_stop_and_adds_up_what_it_waited() -> None:
+    turns = UpdateYield(max_wait_s=60.0)
+    stop = threading.Event()
+    turns.on_status("updating")
+    threading.Timer(0.3, lambda: turns.on_status("collecting")).start()
+    waited = turns.wait(stop, poll_s=0.01)
+    assert 0.25 <= waited < 5.0 and turns.waited_s == waited
+    turns.on_status("updating")
+    threading.Timer(0.2, stop.set).start()
+    assert turns.wait(stop, poll_s=0.01) < 5.0  # SIGINT is not held up by a learner mid-update
+    assert turns.wait(stop) == pytest.approx(0.0, abs=0.05)
+
+
 # --- real processes ------------------------------------------------------------------------------------------
 
 pytest_slow = pytest.mark.slow
@@ -112,6 +147,8 @@ class FakeLearner:
         from iarl.wire.session import open_session
 
         self.session = open_session("client", [endpoint], connect_timeout_s=5.0)
+        self.run = run
+        self.weights_queries = 0
         self.weights = codec.encode_weights(0, PolicyRunner(ModelConfig(), "chunk").export_weights())
         self.budget = 0  # frames each actor may fly in all
         self.requests = 0
@@ -126,6 +163,14 @@ class FakeLearner:
     def _on_weights(self, query: zenoh.Query) -> None:
         query.reply(query.key_expr, self.weights)
         query.drop()
+        with self.lock:
+            self.weights_queries += 1
+
+    def say(self, state: str) -> None:
+        """Put a learner status message, as the learner does when an update starts and ends."""
+        self.session.put(
+            keys.status(self.run, "learner"), json.dumps({"state": state, "version": 0}).encode()
+        )
 
     def _on_grant(self, query: zenoh.Query) -> None:
         req = codec.decode_grant_request(query.payload.to_bytes())
@@ -229,3 +274,55 @@ def test_learner_grants_a_late_actor_mid_iteration_and_counts_lag_drops(tmp_path
     finally:
         for p in reversed(procs):
             p.stop()
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process so far, from /proc (fields 14 and 15 of its stat line)."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _cpu_over(pid: int, seconds: float) -> float:
+    start = _cpu_s(pid)
+    time.sleep(seconds)
+    return _cpu_s(pid) - start
+
+
+@pytest_slow
+def test_the_evaluator_pauses_while_the_learner_says_it_updates_and_at_most_max_yield(tmp_path) -> None:
+    port, mport = free_port(), free_port()
+    endpoint, run = f"tcp/127.0.0.1:{port}", "flow3"
+    router = Proc("router", ["router", "--listen", endpoint], tmp_path)
+    procs = [router]
+    fake = None
+    try:
+        wait_port(port, 20, router)
+        fake = FakeLearner(endpoint, run)
+        argv = ["evaluator", "--run", run, "--connect", endpoint, "--nice", "0", "--max-yield", "6"]
+        argv += ["--out", str(tmp_path / "eval.jsonl"), "--metrics-port", str(mport)]
+        evaluator = Proc("evaluator", argv, tmp_path)
+        procs.append(evaluator)
+        # it asked for the latest weights, then flies the 10 test scenes twice (tens of seconds on 2 cores)
+        wait_for(lambda: fake.weights_queries > 0, 120, "the evaluator's weights query", procs)
+        assert _cpu_over(evaluator.pid, 1.5) > 0.5  # evaluating
+        fake.say("updating")
+        time.sleep(0.3)
+        paused = _cpu_over(evaluator.pid, 3.0)
+        assert paused < 0.3, f"the evaluator used {paused:.2f} s of CPU in 3 s while the learner updated"
+        time.sleep(3.5)  # the learner said nothing more: after --max-yield 6 s it goes on by itself
+        assert _cpu_over(evaluator.pid, 1.5) > 0.5
+        fake.say("updating")
+        time.sleep(0.3)
+        assert _cpu_over(evaluator.pid, 1.5) < 0.2
+        fake.say("collecting")  # the update is over: it resumes at once
+        time.sleep(0.2)
+        assert _cpu_over(evaluator.pid, 1.5) > 0.5
+        assert not (tmp_path / "eval.jsonl").exists()  # all of it happened inside the first evaluation
+        yielded = sample_value(try_scrape(mport) or {}, "iarl_eval_yield_seconds_total")
+        assert yielded is not None and 7.0 < yielded < 12.0  # about 6 s, then about 1.8 s
+    finally:
+        for p in reversed(procs):
+            p.stop()
+        if fake is not None:
+            fake.close()

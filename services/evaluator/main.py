@@ -3,8 +3,9 @@ test scenes. Results go to `iarl/<run>/eval`, to a JSON-lines file, and to Prome
 
 `--every k` evaluates versions divisible by k (in order; up to 4 wait, older ones are dropped and counted) and
 always the learner's final version, which it announces on its status key. The evaluator's share of the cores
-is a stated choice (docs/architecture.md, "Cores"): it runs at `--nice 10`, below the actors and the learner, so
-it uses the time they leave and never slows training; `iarl up` picks k so it tests every 10,000 frames, the
+is a stated choice (docs/architecture.md, "Cores"): it pauses between steps while the learner says it is
+updating (`--yield-to-updates`, iarl.flow.UpdateYield), and it runs at `--nice 10`, below the actors and the
+learner, so it uses the time collection leaves and never slows training; `iarl up` picks k so it tests every 10,000 frames, the
 paper's cadence (one test after each 10,000-frame training iteration).
 """
 
@@ -18,6 +19,7 @@ import threading
 import time
 from pathlib import Path
 
+from iarl.flow import UpdateYield
 from iarl.process import lower_priority
 from services.common import (
     add_standard_args,
@@ -40,6 +42,19 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         type=int,
         default=10,
         help="scheduling niceness added to this process: it runs below training (default: 10)",
+    )
+    p.add_argument(
+        "--yield-to-updates",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="pause between steps while the learner updates, so the update has the cores (default: on)",
+    )
+    p.add_argument(
+        "--max-yield",
+        type=float,
+        default=120.0,
+        metavar="SECONDS",
+        help="wait at most this long after the learner's last status said it is updating (default: 120)",
     )
     p.add_argument(
         "--out",
@@ -143,15 +158,25 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     session = open_zenoh(args)
     token = declare_alive(session, args.run, "evaluator", "evaluator")
     final = {"version": -1}
+    turns = UpdateYield(args.max_yield)
+    yielded = metrics.counter(
+        "iarl_eval_yield_seconds_total", "seconds the evaluator paused while the learner updated"
+    )
 
     def on_status(sample) -> None:
         # the learner says "done" with its last version: that one is evaluated even if k does not divide it
         try:
             data = json.loads(sample.payload.to_bytes()[:4096])
-            if data.get("state") == "done" and isinstance(data.get("version"), int):
+            if not isinstance(data, dict) or not isinstance(data.get("state"), str):
+                return
+            turns.on_status(data["state"])
+            if data["state"] == "done" and isinstance(data.get("version"), int):
                 final["version"] = data["version"]
         except (ValueError, TypeError, AttributeError):
             pass
+
+    def pause() -> None:
+        yielded.inc(turns.wait(stop))
 
     status_sub = session.declare_subscriber(keys.status(args.run, "learner"), on_status)
     # up to 4 validated versions wait, in order; older ones are dropped and counted as skipped
@@ -196,6 +221,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
                 seed=args.seed,
                 should_stop=stop.is_set,
                 deterministic=args.eval_policy == "mean",
+                pause=pause if args.yield_to_updates else None,
             )
             if report is None:
                 break
