@@ -318,13 +318,18 @@ class Status:
         self.start = time.monotonic()
         self._last_print = 0.0
         self.prefix = None  # a callable whose text leads the line (iarl study: the study's own progress)
+        self._first: tuple[float, int] | None = None  # (time, frames) of the learner's first status
 
     def line(self) -> str:
         with self.lock:
             s, ev = dict(self.learner), (self.evals[-1] if self.evals else None)
         frames = int(s.get("frames", 0)) + int(s.get("pending", 0))
-        elapsed = time.monotonic() - self.start
-        rate = frames / elapsed if elapsed > 0 else 0.0
+        now = time.monotonic()
+        if self._first is None and s:
+            # a resumed run starts at its checkpoint's frames: the rate counts this sitting's frames only
+            self._first = (now, frames)
+        since, base = self._first or (self.start, 0)
+        rate = (frames - base) / (now - since) if now - since > 1.0 else 0.0
         eta = (self.total - frames) / rate if rate > 0 else float("nan")
         ev_text = (
             f"v{ev['version']} IR {ev['ir']:.3f} collisions {ev['collision_rate_nt']:.0%}"

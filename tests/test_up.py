@@ -19,7 +19,7 @@ from cluster_util import Proc, free_port, wait_for
 from iarl.process import learner_threads
 from services.common import ServiceError
 from services.secrets import ensure_cluster_secrets
-from services.up import build_parser, console_url, service_commands
+from services.up import Status, build_parser, console_url, service_commands
 
 
 def test_learner_threads_take_every_core_because_actors_idle_during_updates() -> None:
@@ -38,6 +38,22 @@ def test_evaluator_tests_every_10000_frames_as_the_paper_and_runs_below_training
     args = build_parser().parse_args(["--preset", "quick", "--eval-every", "2"])
     cmds = {name: argv for name, argv, _ in service_commands(args, "r", tmp_path, "tcp/127.0.0.1:7447")}
     assert cmds["evaluator"][cmds["evaluator"].index("--every") + 1] == "2"
+
+
+def test_status_line_of_a_resumed_run_counts_this_sittings_frames_only(monkeypatch) -> None:
+    clock = {"t": 1000.0}
+    monkeypatch.setattr("services.up.time.monotonic", lambda: clock["t"])
+    status = Status(200_000, quiet=True)
+    clock["t"] = (
+        1030.0  # startup: the learner speaks 30 s after `iarl up`, from its checkpoint's 56,000 frames
+    )
+    status.learner = {"frames": 56_000, "pending": 0, "version": 28, "state": "collecting"}
+    assert "(0/s)" in status.line() and "ETA ?" in status.line()
+    clock["t"] = 1130.0
+    status.learner = {"frames": 60_000, "pending": 1_000, "version": 30, "state": "collecting"}
+    line = status.line()
+    assert "frames 61000/200000 (50/s)" in line  # 5,000 frames in 100 s, not 61,000 in 130 s
+    assert "ETA 2780s" in line
 
 
 def test_the_learner_gets_its_thread_count(tmp_path) -> None:
