@@ -174,6 +174,17 @@ def _bench(args: argparse.Namespace) -> int:
             + ", ".join(f"{k} {v:.3f}" for k, v in r["share_of_lowered_loop"].items())
             + f" (the kernel's weights give {r['expected_share_at_nice_10']:.3f}; autogroups {r['autogroups']})"
         )
+    elif args.what == "contention":
+        from iarl.bench import contention
+
+        result = contention.run(rounds=max(1, args.rounds), preset_name=args.preset)
+        text = lambda r: (  # noqa: E731
+            f"update samples/s (median of {r['rounds']} rounds; worst against alone): "
+            + ", ".join(
+                f"{k} {v:.0f} ({r['worst_against_alone'][k]:.2f})"
+                for k, v in r["median_samples_per_s"].items()
+            )
+        )
     elif args.what == "console":
         from iarl.bench import console
 
@@ -289,10 +300,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-trajectories", action="store_true", help="skip Figure 4 (it flies three policies)")
     p.set_defaults(_handler=_report)
 
-    p = verbs.add_parser("bench", help="benchmarks: sim, learner, transport, cluster, console, priority")
+    p = verbs.add_parser(
+        "bench", help="benchmarks: sim, learner, transport, cluster, console, priority, contention"
+    )
     p.add_argument(
         "what",
-        choices=("sim", "learner", "transport", "cluster", "console", "priority"),
+        choices=("sim", "learner", "transport", "cluster", "console", "priority", "contention"),
         help="what to measure",
     )
     p.add_argument(
@@ -300,6 +313,9 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=3.0,
         help="seconds per timed section (default: 3; bench console: per window, at least 5)",
+    )
+    p.add_argument(
+        "--rounds", type=int, default=3, help="rounds of each condition (bench contention; default: 3)"
     )
     p.add_argument(
         "--mode",

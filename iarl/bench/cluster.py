@@ -54,8 +54,10 @@ def metric_value(port: int, name: str) -> float | None:
     return total if seen else None
 
 
-def _update_alone(preset_name: str, threads: int, iteration_frames: int) -> dict:
-    """Isolated update throughput: samples/s of IARL.update on one iteration of synthetic chunks."""
+def update_rates(preset_name: str, threads: int, iteration_frames: int, rounds: int = 2) -> dict:
+    """IARL.update's samples/s on one iteration of synthetic chunks, `rounds` times, each from a fresh algorithm
+    (so every round computes the same thing), after a one-epoch warm-up (oneDNN picks its kernels on first use).
+    """
     import torch
 
     from iarl.algos.batch import Batch, synthetic_chunks
@@ -69,11 +71,15 @@ def _update_alone(preset_name: str, threads: int, iteration_frames: int) -> dict
         iteration_frames // SEQ_LEN, cfg, model_cfg.lstm_hidden, episode_len=400, actors=2, g_frac=0.05
     )
     batch = Batch.from_chunks(chunks, cfg)
-    algo = IARL(model_cfg, dataclasses.replace(cfg, epochs=1), seed=0)
-    algo.update(batch)  # warm-up: oneDNN picks its kernels on first use
-    algo = IARL(model_cfg, cfg, seed=0)
-    rates = [algo.update(batch)["samples_per_s"] for _ in range(2)]
-    return {"samples_per_s": max(rates), "epochs": cfg.epochs, "frames": batch.n_steps}
+    IARL(model_cfg, dataclasses.replace(cfg, epochs=1), seed=0).update(batch)
+    rates = [IARL(model_cfg, cfg, seed=0).update(batch)["samples_per_s"] for _ in range(rounds)]
+    return {"samples_per_s": rates, "epochs": cfg.epochs, "frames": batch.n_steps}
+
+
+def _update_alone(preset_name: str, threads: int, iteration_frames: int) -> dict:
+    """Isolated update throughput: the best of two rounds of `update_rates`."""
+    r = update_rates(preset_name, threads, iteration_frames, rounds=2)
+    return {**r, "samples_per_s": max(r["samples_per_s"])}
 
 
 class _Cluster:
