@@ -444,6 +444,17 @@ class Message:
     payload: bytes
 
 
+def direct(callback: Callable[[Any], Any], drop: Callable[[], Any] | None = None) -> zenoh.handlers.Callback:
+    """A zenoh callback run on zenoh's own thread, for callbacks that only copy bytes and never block.
+
+    zenoh-python's default (`indirect=True`) hands every item to a Python thread of the handler's own, and a
+    `get` makes a new handler, so each query started a thread: an expert round trip took 2.4-3.8 ms where the
+    direct callback takes 0.8-1.2 ms on the same 2 cores (docs/benchmarks.md, "Transport"). Every callback given
+    here offers to a bounded queue with `put_nowait`, replies with cached bytes, or copies a payload out.
+    """
+    return zenoh.handlers.Callback(callback, drop, indirect=False)
+
+
 def subscribe_to_queue(
     session: zenoh.Session,
     key_expr: str,
@@ -467,7 +478,7 @@ def subscribe_to_queue(
             return
         q.offer(Message(str(sample.key_expr), payload.to_bytes()))
 
-    return session.declare_subscriber(key_expr, on_sample)
+    return session.declare_subscriber(key_expr, direct(on_sample))
 
 
 def queryable_to_queue(session: zenoh.Session, key_expr: str, q: BoundedQueue) -> zenoh.Queryable:
@@ -476,7 +487,7 @@ def queryable_to_queue(session: zenoh.Session, key_expr: str, q: BoundedQueue) -
     The worker that takes a query from `q` answers with `query.reply(query.key_expr, payload)` and then calls
     `query.drop()`, which tells the querier no more replies are coming. `undeclare()` the queryable to stop.
     """
-    return session.declare_queryable(key_expr, q.offer)
+    return session.declare_queryable(key_expr, direct(q.offer))
 
 
 def serve_bytes(
@@ -491,7 +502,7 @@ def serve_bytes(
             query.reply(query.key_expr, data)
         query.drop()
 
-    return session.declare_queryable(key_expr, on_query)
+    return session.declare_queryable(key_expr, direct(on_query))
 
 
 # --- queries with a deadline -------------------------------------------------------------------------------------
@@ -532,7 +543,7 @@ def query(
     deadline = time.monotonic() + timeout_s
     session.get(
         selector,
-        zenoh.handlers.Callback(on_reply, on_done),
+        direct(on_reply, on_done),
         payload=payload,
         timeout=timeout_s,
         consolidation=zenoh.ConsolidationMode.NONE,  # deliver each reply at once, do not wait for the last one

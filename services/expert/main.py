@@ -67,7 +67,7 @@ def _serve(args: argparse.Namespace, stop: threading.Event) -> int:
     from iarl.sim.drone import DroneState
     from iarl.sim.env import Privileged
     from iarl.wire import codec, keys
-    from iarl.wire.session import BoundedQueue
+    from iarl.wire.session import BoundedQueue, direct
 
     check_name(args.actor, "actor")
     check_name(args.run, "run")
@@ -100,7 +100,7 @@ def _serve(args: argparse.Namespace, stop: threading.Event) -> int:
     # the callback only stamps and queues (never blocks zenoh's thread); the stamp lets the worker skip the
     # queries whose caller has already given up
     queryable = session.declare_queryable(
-        keys.expert(args.run, args.actor), lambda query: q.offer((time.monotonic(), query))
+        keys.expert(args.run, args.actor), direct(lambda query: q.offer((time.monotonic(), query)))
     )
     token = session.liveliness().declare_token(keys.alive(args.run, "expert", args.actor))
     log.info("serving %s (%s)", keys.expert(args.run, args.actor), args.expert_mode)

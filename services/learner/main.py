@@ -492,6 +492,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         BoundedQueue,
         declare_alive,
         declare_publisher,
+        direct,
         serve_bytes,
         subscribe_to_queue,
     )
@@ -578,7 +579,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         finally:
             query.drop()
 
-    grant_q = session.declare_queryable(keys.grant_all(args.run), on_grant_request)
+    grant_q = session.declare_queryable(keys.grant_all(args.run), direct(on_grant_request))
     status_key = keys.status(args.run, "learner")
     if args.queue_mb * 1024 * 1024 < codec.MAX_BYTES["traj"]:
         raise ServiceError(
