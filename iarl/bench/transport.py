@@ -218,6 +218,42 @@ def _weights_latency(pub_session: zenoh.Session, sub_session: zenoh.Session, n: 
     }
 
 
+def _query_round_trip(answer_session: zenoh.Session, ask_session: zenoh.Session, seconds: float) -> dict:
+    """An expert-sized query and reply (the actor's per-step round trip), with zenoh's callback run direct on
+    its own thread (as `wire.query` does) against its default handler thread; the two take turns in rounds."""
+    reply = b"r" * 64
+
+    def on_query(q: zenoh.Query) -> None:
+        q.reply(q.key_expr, reply)
+        q.drop()
+
+    key = f"{keys.run_prefix(RUN)}/expert/{ACTOR}"
+    qable = answer_session.declare_queryable(key, wire.direct(on_query))
+    time.sleep(0.3)
+    rounds: dict[str, list[float]] = {"direct": [], "indirect": []}
+    per_round = max(0.1, seconds / 12)
+    try:
+        for _ in range(6):
+            for mode in rounds:
+                lat: list[float] = []
+                end = time.monotonic() + per_round
+                while time.monotonic() < end:
+                    t0 = time.perf_counter()
+                    if wire.query(
+                        ask_session, key, timeout_s=2.0, payload=b"q" * 96, indirect=mode == "indirect"
+                    ):
+                        lat.append(time.perf_counter() - t0)
+                rounds[mode].append(statistics.median(lat) * 1e3 if lat else float("nan"))
+    finally:
+        qable.undeclare()
+    medians = {m: statistics.median(v) for m, v in rounds.items()}
+    return {
+        "round_medians_ms": rounds,
+        "median_ms": medians,
+        "indirect_over_direct": medians["indirect"] / medians["direct"],
+    }
+
+
 def run(seconds: float = 5.0) -> dict:
     """Measure chunk throughput (codec vs raw Zenoh) and weights-broadcast latency; return the figures."""
     port = wire.free_tcp_port()
@@ -254,6 +290,7 @@ def run(seconds: float = 5.0) -> dict:
         dec_us = (time.perf_counter() - t0) / reps * 1e6
 
         weights = _weights_latency(pub_s, sub_s, n=30, seconds=max(0.5, seconds * 0.2))
+        expert_query = _query_round_trip(pub_s, sub_s, max(1.0, seconds * 0.4))
     finally:
         for s in sessions:
             s.close()
@@ -269,4 +306,5 @@ def run(seconds: float = 5.0) -> dict:
         "codec": {**full, "encode_us": enc_us, "decode_us": dec_us},
         "ratio": full["chunks_per_s"] / raw["chunks_per_s"] if raw["chunks_per_s"] else None,
         "weights": weights,
+        "expert_query": expert_query,
     }

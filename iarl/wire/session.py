@@ -516,11 +516,14 @@ def query(
     *,
     timeout_s: float,
     payload: bytes | None = None,
+    indirect: bool = False,
 ) -> bytes | None:
     """Ask `selector` and return the payload of the first successful reply, or None when nobody answered
     within `timeout_s`, every queryable declined, or one replied with an error.
 
     The deadline is enforced here as well as by zenoh, and the query is cancelled once answered or late.
+    `indirect=True` takes zenoh-python's default handler thread instead of `direct` (`iarl bench transport`
+    compares the two).
     """
     if timeout_s <= 0:
         raise ValueError("timeout_s must be positive")
@@ -543,7 +546,7 @@ def query(
     deadline = time.monotonic() + timeout_s
     session.get(
         selector,
-        direct(on_reply, on_done),
+        zenoh.handlers.Callback(on_reply, on_done) if indirect else direct(on_reply, on_done),
         payload=payload,
         timeout=timeout_s,
         consolidation=zenoh.ConsolidationMode.NONE,  # deliver each reply at once, do not wait for the last one
