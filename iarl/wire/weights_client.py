@@ -46,7 +46,8 @@ class WeightsClient:
     `iarl.wire.signing.Verifier` of the learner's public key, or None to accept unsigned weights (an insecure
     cluster; a warning is logged once). keep: how many validated versions wait for the follower (the
     evaluator tests them in order; an actor only wants the newest); `on_skip` is called for each one pushed
-    out unseen. source: a queue the caller already subscribed to the weights key (then the client does not
+    out unseen; `wanted(version)`, when given, says which versions may wait at all (the evaluator's every k-th:
+    otherwise the versions it will not test push out, during one slow test, the next one it must). source: a queue the caller already subscribed to the weights key (then the client does not
     subscribe itself); session may then be None if `fetch` is not used.
     """
 
@@ -62,11 +63,12 @@ class WeightsClient:
         max_step: int = MAX_VERSION_STEP,
         keep: int = 1,
         on_skip: Callable[[], Any] | None = None,
+        wanted: Callable[[int], bool] | None = None,
         source: BoundedQueue | None = None,
     ) -> None:
         self.session, self.run, self.shapes = session, keys.check_name(run, "run name"), dict(shapes)
         self.rejects, self.stop, self.verifier, self.max_step = rejects, stop, verifier, max_step
-        self.on_skip = on_skip
+        self.on_skip, self._wanted = on_skip, wanted
         self._lock = threading.Lock()
         self._ready: collections.deque[codec.Weights] = collections.deque()
         self._keep = keep
@@ -143,6 +145,9 @@ class WeightsClient:
             skipped = 0
             with self._lock:
                 if self._ready and w.version <= self._ready[-1].version:
+                    continue
+                if self._wanted is not None and not self._wanted(w.version):
+                    self._newest_seen = max(self._newest_seen or 0, w.version)
                     continue
                 self._ready.append(w)
                 while len(self._ready) > self._keep:

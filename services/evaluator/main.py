@@ -179,9 +179,17 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         yielded.inc(turns.wait(stop))
 
     status_sub = session.declare_subscriber(keys.status(args.run, "learner"), on_status)
-    # up to 4 validated versions wait, in order; older ones are dropped and counted as skipped
+    # up to 4 validated versions it will test wait, in order; older ones are dropped and counted as skipped
     client = weights_client(
-        session, args.run, shapes, rejects, stop, learner_key=args.learner_key, keep=4, on_skip=skipped.inc
+        session,
+        args.run,
+        shapes,
+        rejects,
+        stop,
+        learner_key=args.learner_key,
+        keep=4,
+        on_skip=skipped.inc,
+        wanted=lambda v: v % args.every == 0 or v == final["version"],
     )
     pub = declare_publisher(session, keys.eval_results(args.run))
     last_version, n_evals = -1, 0
