@@ -455,6 +455,7 @@ def _up(args: argparse.Namespace, stop: threading.Event) -> int:
         learner = next(c for c in children if c.name == "learner")
         pending_url = console_url(args) if console is not None else None
         final_deadline = None
+        evals_at_deadline = 0
         while not stop.is_set():
             time.sleep(0.2)
             if pending_url and listening(args.console_port):
@@ -480,11 +481,14 @@ def _up(args: argparse.Namespace, stop: threading.Event) -> int:
                     f"the learner exited with code {rc}; last lines of {learner.log}:\n{tail(learner.log)}"
                 )
             if rc == 0:
-                if final_deadline is None:
-                    final_deadline = time.monotonic() + FINAL_EVAL_GRACE_S
-                    final_version = int(status.learner.get("version", -1))
                 with status.lock:
                     evaluated = {e["version"] for e in status.evals}
+                if final_deadline is None or len(evaluated) > evals_at_deadline:
+                    # the evaluator may still hold a backlog of tests (it pauses through updates): each test
+                    # it finishes gives it another grace period, so a working evaluator is never cut off
+                    final_deadline = time.monotonic() + FINAL_EVAL_GRACE_S
+                    evals_at_deadline = len(evaluated)
+                    final_version = int(status.learner.get("version", -1))
                 if final_version in evaluated or time.monotonic() > final_deadline:
                     break
         if stop.is_set():

@@ -1,7 +1,7 @@
 """`iarl evaluator`: the paper's Normal Test and Intervention Aided Test of each new weights version on the 10
 test scenes. Results go to `iarl/<run>/eval`, to a JSON-lines file, and to Prometheus gauges.
 
-`--every k` evaluates versions divisible by k (in order; up to 4 wait, older ones are dropped and counted) and
+`--every k` evaluates versions divisible by k (in order; up to 32 wait, older ones are dropped and counted) and
 always the learner's final version, which it announces on its status key. The evaluator's share of the cores
 is a stated choice (docs/architecture.md, "Cores"): it pauses between steps while the learner says it is
 updating (`--yield-to-updates`, iarl.flow.UpdateYield), and it runs at `--nice 10`, below the actors and the
@@ -179,7 +179,9 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         yielded.inc(turns.wait(stop))
 
     status_sub = session.declare_subscriber(keys.status(args.run, "learner"), on_status)
-    # up to 4 validated versions it will test wait, in order; older ones are dropped and counted as skipped
+    # up to 32 validated versions it will test wait, in order (64 MiB of the default model's weights); older ones
+    # are dropped and counted as skipped. A test that pauses through every update can take longer than the
+    # 10,000 frames between two tests: the backlog is tested once training ends, at the machine's full speed
     client = weights_client(
         session,
         args.run,
@@ -187,7 +189,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         rejects,
         stop,
         learner_key=args.learner_key,
-        keep=4,
+        keep=32,
         on_skip=skipped.inc,
         wanted=lambda v: v % args.every == 0 or v == final["version"],
     )
