@@ -8,7 +8,9 @@ lost. The evaluator therefore pauses while the learner updates (iarl.flow.Update
 
 Each condition runs the quick preset's update (one iteration of synthetic chunks, its epochs and minibatches,
 `iarl.bench.cluster.update_rates`) in a child process of its own session, as `iarl up` starts the learner; the
-competitor is a busy loop in another session, as the evaluator is. Conditions take turns, round by round.
+competitor is a busy loop in another session, as the evaluator is. Conditions take turns, round by round. On
+2 cores an update that takes about 20 s alone took over 5 minutes beside the busy loop (2026-12-17), so a full
+run of 3 rounds can take half an hour; `--rounds 1` is the short form.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import os
 import statistics
 import subprocess
 import sys
+import time
 
 from iarl.process import child_env
 
@@ -64,9 +67,17 @@ def run(rounds: int = 3, preset_name: str = "quick") -> dict[str, object]:
 
     frames = preset(preset_name).algo.iteration_frames
     rates: dict[str, list[float]] = {name: [] for name, *_ in CONDITIONS}
-    for _ in range(rounds):
+    for r in range(rounds):
         for name, threads, busy, extra in CONDITIONS:
+            t0 = time.monotonic()
             rates[name].append(_one(preset_name, threads, busy, extra, frames))
+            # one line per update: beside a busy process one can take minutes where it takes 20 s alone
+            print(
+                f"bench contention: round {r + 1}/{rounds} {name}: {rates[name][-1]:.0f} samples/s "
+                f"({time.monotonic() - t0:.0f} s)",
+                file=sys.stderr,
+                flush=True,
+            )
     medians = {k: statistics.median(v) for k, v in rates.items()}
     alone = medians["alone_2_threads"]
     return {
