@@ -152,10 +152,10 @@ class UpdateYield:
     """The evaluator's side of taking turns: it pauses while the learner updates, so the update has the cores.
 
     The learner says "updating" on its status key when an update starts and "collecting" (or "done",
-    "stopped") once it is over (`services/learner/main.py`). Measured on 2 cores (docs/benchmarks.md, "The
-    learner's threads against a competitor"), a learner's 2 OpenMP threads next to one busy process ran 1.5 to
-    25 times slower than alone, while the phase it competes with (collection) leaves about a third of the
-    machine idle: so an evaluation step waits while an update runs and flies during collection. A learner
+    "stopped") once it is over (`services/learner/main.py`). Measured on 2 cores (docs/benchmarks.md, "A slower
+    machine, and the evaluator beside the update"), the update's 2 OpenMP threads beside one busy process ran
+    at full speed or up to 22 times slower, and the study's updates beside a test at 0.15-0.24 of their rate,
+    while collection leaves about a third of the machine idle: so an evaluation step waits while an update runs and flies during collection. A learner
     that says "updating" and then goes silent (it died or hangs) is waited for at most `max_wait_s` from its
     last status; after that the evaluator goes on until the learner speaks again.
     """

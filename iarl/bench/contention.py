@@ -1,6 +1,6 @@
 """`iarl bench contention`: the learner's update next to one busy process, against the same update alone.
 
-Why it matters (docs/benchmarks.md, "The learner's threads against a competitor"): torch's CPU kernels run in
+Why it matters (docs/benchmarks.md, "A slower machine, and the evaluator beside the update"): torch's CPU kernels run in
 OpenMP parallel regions, and libgomp's waiting threads spin before they sleep. When one more runnable process
 shares the cores (an evaluator at an equal share, as `iarl study` runs it), a thread that holds a region's
 work can be descheduled while its partner spins at the barrier, and the update slows far more than the core it
