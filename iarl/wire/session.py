@@ -478,7 +478,9 @@ def subscribe_to_queue(
             return
         q.offer(Message(str(sample.key_expr), payload.to_bytes()))
 
-    return session.declare_subscriber(key_expr, direct(on_sample))
+    # zenoh's default handler thread, not `direct`: a flood of 4 MiB puts copied on zenoh's own threads grew
+    # the learner's memory past its bound (tests/test_security_live.py), and a chunk is not on a step's path
+    return session.declare_subscriber(key_expr, on_sample)
 
 
 def queryable_to_queue(session: zenoh.Session, key_expr: str, q: BoundedQueue) -> zenoh.Queryable:
