@@ -88,6 +88,15 @@ def lower_priority(nice: int, autogroup: Path = SELF_AUTOGROUP) -> bool:
     return True
 
 
+def cpu_seconds(pid: int) -> float:
+    """CPU seconds (user + system, all threads) a process has used so far; 0 where /proc is absent."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def child_env(extra: Mapping[str, str] | None = None) -> dict[str, str]:
     """A child's environment: this process's, unbuffered output (its log is read while it runs), one OpenMP
     thread (each service sets its own torch threads; OpenMP's default of every core oversubscribes a small

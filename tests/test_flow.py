@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
-import os
 import threading
 import time
 
@@ -12,6 +12,7 @@ import zenoh
 from cluster_util import Proc, free_port, sample_value, try_scrape, wait_for, wait_port
 
 from iarl.flow import GrantLedger, UpdateYield
+from iarl.process import cpu_seconds
 from iarl.wire import codec, keys
 from iarl.wire.codec import GrantRequest
 
@@ -193,16 +194,31 @@ class FakeLearner:
         self.session.close()
 
 
-@pytest_slow
-def test_an_actor_flies_exactly_its_grant_and_a_stalled_learner_stops_collection(tmp_path) -> None:
-    port, mport = free_port(), free_port()
-    endpoint, run = f"tcp/127.0.0.1:{port}", "flow1"
+@contextlib.contextmanager
+def _router_and_fake_learner(tmp_path, run: str):
+    """A real router and a FakeLearner on it; yields (endpoint, procs, fake); the test appends its own
+    processes to procs, and all of them are stopped, newest first, with the fake's session closed."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
     router = Proc("router", ["router", "--listen", endpoint], tmp_path)
     procs = [router]
     fake = None
     try:
         wait_port(port, 20, router)
         fake = FakeLearner(endpoint, run)
+        yield endpoint, procs, fake
+    finally:
+        for p in reversed(procs):
+            p.stop()
+        if fake is not None:
+            fake.close()
+
+
+@pytest_slow
+def test_an_actor_flies_exactly_its_grant_and_a_stalled_learner_stops_collection(tmp_path) -> None:
+    mport = free_port()
+    run = "flow1"
+    with _router_and_fake_learner(tmp_path, run) as (endpoint, procs, fake):
         fake.budget = 200
         actor_argv = ["actor", "--actor", "a0", "--algo", "ppo", "--run", run, "--connect", endpoint]
         actor = Proc("actor", [*actor_argv, "--metrics-port", str(mport)], tmp_path)
@@ -219,11 +235,6 @@ def test_an_actor_flies_exactly_its_grant_and_a_stalled_learner_stops_collection
         wait_for(lambda: fake.frames >= 300, 60, "the next 100 frames", procs)
         time.sleep(1.5)
         assert fake.frames == 300
-    finally:
-        for p in reversed(procs):
-            p.stop()
-        if fake is not None:
-            fake.close()
 
 
 @pytest_slow
@@ -276,29 +287,17 @@ def test_learner_grants_a_late_actor_mid_iteration_and_counts_lag_drops(tmp_path
             p.stop()
 
 
-def _cpu_s(pid: int) -> float:
-    """User + system CPU seconds of a process so far, from /proc (fields 14 and 15 of its stat line)."""
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
 def _cpu_over(pid: int, seconds: float) -> float:
-    start = _cpu_s(pid)
+    start = cpu_seconds(pid)
     time.sleep(seconds)
-    return _cpu_s(pid) - start
+    return cpu_seconds(pid) - start
 
 
 @pytest_slow
 def test_the_evaluator_pauses_while_the_learner_says_it_updates_and_at_most_max_yield(tmp_path) -> None:
-    port, mport = free_port(), free_port()
-    endpoint, run = f"tcp/127.0.0.1:{port}", "flow3"
-    router = Proc("router", ["router", "--listen", endpoint], tmp_path)
-    procs = [router]
-    fake = None
-    try:
-        wait_port(port, 20, router)
-        fake = FakeLearner(endpoint, run)
+    mport = free_port()
+    run = "flow3"
+    with _router_and_fake_learner(tmp_path, run) as (endpoint, procs, fake):
         argv = ["evaluator", "--run", run, "--connect", endpoint, "--nice", "0", "--max-yield", "6"]
         argv += ["--out", str(tmp_path / "eval.jsonl"), "--metrics-port", str(mport)]
         evaluator = Proc("evaluator", argv, tmp_path)
@@ -321,8 +320,3 @@ def test_the_evaluator_pauses_while_the_learner_says_it_updates_and_at_most_max_
         assert not (tmp_path / "eval.jsonl").exists()  # all of it happened inside the first evaluation
         yielded = sample_value(try_scrape(mport) or {}, "iarl_eval_yield_seconds_total")
         assert yielded is not None and 7.0 < yielded < 12.0  # about 6 s, then about 1.8 s
-    finally:
-        for p in reversed(procs):
-            p.stop()
-        if fake is not None:
-            fake.close()

@@ -40,7 +40,7 @@ from pathlib import Path
 from typing import Any
 
 from iarl.bench.cluster import free_port, metric_value
-from iarl.process import spawn_iarl, stop_children, wait_listening
+from iarl.process import cpu_seconds, spawn_iarl, stop_children, wait_listening
 
 ACTOR = "a0"
 ROUNDS = 6
@@ -64,15 +64,6 @@ def _actor_counters(port: int) -> dict[str, float] | None:
     }
     out = {k: metric_value(port, n) for k, n in names.items()}
     return None if any(v is None for v in out.values()) else out  # type: ignore[return-value]
-
-
-def _cpu_s(pid: int) -> float:
-    """CPU seconds (user + system, all threads) a process has used so far; 0 where /proc is absent."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return 0.0
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _pct(xs: list[float], p: float) -> float | None:
@@ -325,11 +316,11 @@ def run(args: Any) -> dict:
                         "console": procs["console"].pid,
                         "bench": os.getpid(),
                     }
-                    c0 = {k: _cpu_s(pid) for k, pid in pids.items()}
+                    c0 = {k: cpu_seconds(pid) for k, pid in pids.items()}
                     m0, t0, w0 = _actor_counters(actor_mport), time.time(), time.monotonic()
                     time.sleep(window)
                     m1, t1, w1 = _actor_counters(actor_mport), time.time(), time.monotonic()
-                    cpu = {k: _cpu_s(pid) - c0[k] for k, pid in pids.items()}
+                    cpu = {k: cpu_seconds(pid) - c0[k] for k, pid in pids.items()}
                     clients.stop()
                     if m0 is None or m1 is None:
                         raise fail("the actor's metrics went silent", "actor")
