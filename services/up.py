@@ -306,6 +306,23 @@ def eval_every(args: argparse.Namespace) -> int:
     return max(1, round(10_000 / frames))
 
 
+EVAL_FIELDS = ("version", "ir", "collision_rate_nt", "r_nt", "r_iat")
+
+
+def read_eval_rows(path: Path) -> list[dict]:
+    """The run's evaluation lines (eval.jsonl) that parse and carry the status line's fields; others skipped."""
+    rows = []
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            try:
+                row = json.loads(line)
+            except ValueError:
+                continue
+            if isinstance(row, dict) and all(isinstance(row.get(k), (int, float)) for k in EVAL_FIELDS):
+                rows.append(row)
+    return rows
+
+
 class Status:
     """The live one-line status, fed by the learner's status key and the evaluator's results."""
 
@@ -319,6 +336,12 @@ class Status:
         self._last_print = 0.0
         self.prefix = None  # a callable whose text leads the line (iarl study: the study's own progress)
         self._first: tuple[float, int] | None = None  # (time, frames) of the learner's first status
+
+    def resume_from(self, eval_path: Path) -> None:
+        """A resumed run shows its last test until the next one, not "no eval yet"."""
+        rows = read_eval_rows(eval_path)[-1:]
+        with self.lock:
+            self.evals = [{k: r[k] for k in EVAL_FIELDS} for r in rows] + self.evals
 
     def line(self) -> str:
         with self.lock:
@@ -423,6 +446,7 @@ def _up(args: argparse.Namespace, stop: threading.Event) -> int:
     )
     status = Status(total, args.quiet, insecure)
     status.prefix = getattr(args, "status_prefix", None)
+    status.resume_from(run_dir / "eval.jsonl")
     # metrics of every child on loopback only, including those whose flags do not say (IARL_METRICS_HOST)
     env = {"IARL_METRICS_HOST": "127.0.0.1"}
 
@@ -536,15 +560,7 @@ def _watch(endpoint: str, run: str, status: Status, secrets: ClusterSecrets | No
         except codec.WireError:
             return
         with status.lock:
-            status.evals.append(
-                {
-                    "version": e.version,
-                    "ir": e.ir,
-                    "collision_rate_nt": e.collision_rate_nt,
-                    "r_nt": e.r_nt,
-                    "r_iat": e.r_iat,
-                }
-            )
+            status.evals.append({k: getattr(e, k) for k in EVAL_FIELDS})
 
     session.declare_subscriber(keys.status(run, "learner"), on_status)
     session.declare_subscriber(keys.eval_results(run), on_eval)
@@ -560,14 +576,7 @@ def _stop_all(children: list[Child]) -> None:
 
 
 def _summary(run_dir: Path, status: Status, children: list[Child]) -> None:
-    rows = []
-    path = run_dir / "eval.jsonl"
-    if path.is_file():
-        for line in path.read_text().splitlines():
-            try:
-                rows.append(json.loads(line))
-            except ValueError:
-                continue
+    rows = read_eval_rows(run_dir / "eval.jsonl")
     print(f"run folder: {run_dir}")
     print(
         f"trained to version {status.learner.get('version', 0)} on {status.learner.get('frames', 0)} frames"
@@ -576,7 +585,7 @@ def _summary(run_dir: Path, status: Status, children: list[Child]) -> None:
         print("version  R_NT     R_IAT    IR      collisions(NT)  success(NT)")
         for r in rows:
             print(
-                f"{r['version']:>7}  {r['r_nt']:7.1f}  {r['r_iat']:7.1f}  {r['ir']:.3f}   {r['collision_rate_nt']:>13.0%}  {r['success_rate_nt']:>10.0%}"
+                f"{r['version']:>7}  {r['r_nt']:7.1f}  {r['r_iat']:7.1f}  {r['ir']:.3f}   {r['collision_rate_nt']:>13.0%}  {r.get('success_rate_nt', float('nan')):>10.0%}"
             )
     left = [c.name for c in children if c.proc.poll() is None]
     if left:

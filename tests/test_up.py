@@ -56,6 +56,27 @@ def test_status_line_of_a_resumed_run_counts_this_sittings_frames_only(monkeypat
     assert "ETA 2780s" in line
 
 
+def test_a_resumed_run_shows_its_last_test_until_the_next_and_skips_bad_lines(tmp_path) -> None:
+    from services.up import read_eval_rows
+
+    good = {"version": 40, "ir": 0.051, "collision_rate_nt": 0.2, "r_nt": 3100.0, "r_iat": 3200.0}
+    (tmp_path / "eval.jsonl").write_text(
+        json.dumps({**good, "version": 35, "ir": 0.06})
+        + "\n"
+        + json.dumps(good)
+        + "\n{not json\n"
+        + json.dumps({"version": 41, "ir": "high"})  # a field of the wrong type: skipped, not shown
+        + "\n"
+    )
+    rows = read_eval_rows(tmp_path / "eval.jsonl")
+    assert [r["version"] for r in rows] == [35, 40]
+    assert read_eval_rows(tmp_path / "missing.jsonl") == []
+    status = Status(200_000, quiet=True)
+    assert "no eval yet" in status.line()
+    status.resume_from(tmp_path / "eval.jsonl")
+    assert "eval v40 IR 0.051 collisions 20%" in status.line()
+
+
 def test_the_learner_gets_its_thread_count(tmp_path) -> None:
     args = build_parser().parse_args(["--preset", "smoke", "--actors", "2"])
     cmds = {name: argv for name, argv, _ in service_commands(args, "r", tmp_path, "tcp/127.0.0.1:7447")}
