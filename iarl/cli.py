@@ -177,7 +177,9 @@ def _bench(args: argparse.Namespace) -> int:
     elif args.what == "contention":
         from iarl.bench import contention
 
-        result = contention.run(rounds=max(1, args.rounds), preset_name=args.preset)
+        if args.frames is not None and args.frames < 25:
+            raise SystemExit("iarl bench: --frames must be at least 25 (one chunk)")
+        result = contention.run(rounds=max(1, args.rounds), preset_name=args.preset, frames=args.frames)
         text = lambda r: (  # noqa: E731
             f"update samples/s (median of {r['rounds']} rounds; worst against alone): "
             + ", ".join(
@@ -316,6 +318,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--rounds", type=int, default=3, help="rounds of each condition (bench contention; default: 3)"
+    )
+    p.add_argument(
+        "--frames",
+        type=int,
+        help="frames per update (bench contention; default: the preset's iteration, 2,000 for quick); "
+        "a few hundred keeps a full run short",
     )
     p.add_argument(
         "--mode",

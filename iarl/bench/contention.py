@@ -10,7 +10,7 @@ Each condition runs the quick preset's update (one iteration of synthetic chunks
 `iarl.bench.cluster.update_rates`) in a child process of its own session, as `iarl up` starts the learner; the
 competitor is a busy loop in another session, as the evaluator is. Conditions take turns, round by round. On
 2 cores an update that takes about 20 s alone took over 5 minutes beside the busy loop (2026-12-17), so a full
-run of 3 rounds can take half an hour; `--rounds 1` is the short form.
+run of 3 rounds can take half an hour; `--rounds 1` or `--frames 400` is the short form.
 """
 
 from __future__ import annotations
@@ -61,11 +61,12 @@ def _one(preset_name: str, threads: int, busy: bool, extra: dict, frames: int) -
     return float(json.loads(out.strip().splitlines()[-1])[0])
 
 
-def run(rounds: int = 3, preset_name: str = "quick") -> dict[str, object]:
-    """Samples/s of each condition, per round and the median, and each median against the update alone."""
+def run(rounds: int = 3, preset_name: str = "quick", frames: int | None = None) -> dict[str, object]:
+    """Samples/s of each condition, per round and the median, and each median against the update alone.
+    `frames`: per update (default: the preset's iteration); a smaller update keeps the slow conditions short."""
     from iarl.config import preset
 
-    frames = preset(preset_name).algo.iteration_frames
+    frames = frames or preset(preset_name).algo.iteration_frames
     rates: dict[str, list[float]] = {name: [] for name, *_ in CONDITIONS}
     for r in range(rounds):
         for name, threads, busy, extra in CONDITIONS:
@@ -84,6 +85,7 @@ def run(rounds: int = 3, preset_name: str = "quick") -> dict[str, object]:
         "preset": preset_name,
         "cores": os.cpu_count(),
         "rounds": rounds,
+        "frames": frames,
         "samples_per_s": rates,
         "median_samples_per_s": medians,
         "median_against_alone": {k: v / alone for k, v in medians.items()},
