@@ -62,6 +62,13 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     p.add_argument(
         "--expert", action="append", default=[], metavar="FIELD=VALUE", help="ExpertConfig override"
     )
+    p.add_argument(
+        "--sim",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="SimConfig override (the env and the reward: intervention_penalty is b in r_mix = r - b g)",
+    )
     p.add_argument("--gate", help="gate model file (default: the cached default G)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default: 1)")
     p.add_argument("--out", help="JSON-lines file, one line per iteration")
@@ -127,8 +134,10 @@ def main(args: argparse.Namespace) -> int:
     runner = PolicyRunner(ModelConfig(), algo_cfg.seq_mode)
     runner.load_weights(algo.export_weights())
     scenes = scen.split(scen.generate())[0]
-    env = NavigationEnv(scenes=scenes)
-    from iarl.config import ExpertConfig
+    from iarl.config import ExpertConfig, SimConfig
+
+    sim_cfg = dataclasses.replace(run_cfg.sim, **algo_overrides(args.sim, SimConfig, "--sim"))
+    env = NavigationEnv(cfg=sim_cfg, scenes=scenes)
 
     ecfg = dataclasses.replace(ExpertConfig(), **algo_overrides(args.expert, ExpertConfig, "--expert"))
     gate = GateModel(args.gate or ensure_default_gate(log=lambda m: print(m, file=sys.stderr)))
@@ -162,7 +171,7 @@ def main(args: argparse.Namespace) -> int:
             if not (drop_collided and stats.collision):
                 kept.extend(held)
         collect_s = time.monotonic() - t0
-        batch = Batch.from_chunks(kept, algo_cfg, run_cfg.sim.intervention_penalty)
+        batch = Batch.from_chunks(kept, algo_cfg, sim_cfg.intervention_penalty)
         stats = algo.update(batch) if kept else {"trained": 0.0}
         if stats.get("trained", True):
             version += 1

@@ -9,6 +9,7 @@ import sys
 import pytest
 
 from iarl.ablation import algo_overrides, summarize
+from iarl.config import SimConfig
 
 
 def test_summary_weights_ir_by_frames_flown_per_window(tmp_path) -> None:
@@ -57,15 +58,19 @@ def test_overrides_are_checked_against_the_config() -> None:
     }
     with pytest.raises(SystemExit, match="FIELD one of AlgoConfig"):
         algo_overrides(["alpah=10"])
+    assert algo_overrides(["intervention_penalty=25"], SimConfig, "--sim") == {"intervention_penalty": 25}
+    with pytest.raises(SystemExit, match="--sim 'penalty=25'.*SimConfig"):
+        algo_overrides(["penalty=25"], SimConfig, "--sim")
 
 
 def test_one_iteration_writes_a_line_with_training_statistics(tmp_path, default_gate) -> None:
     out = tmp_path / "a.jsonl"
     argv = ["ablate", "--preset", "smoke", "--total-frames", "100", "--set", "iteration_frames=100"]
-    argv += ["--out", str(out)]
+    argv += ["--sim", "max_steps=40", "--out", str(out)]  # the env takes --sim: no episode runs past 40 steps
     r = subprocess.run([sys.executable, "-m", "iarl.cli", *argv], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     (line,) = [json.loads(x) for x in out.read_text().splitlines()]
     assert line["version"] == 1 and line["frames"] >= 100  # whole episodes: at least the iteration's frames
     assert 0.0 <= line["behaviour_ir"] <= 1.0 and line["episodes"] >= 1
+    assert line["flown"] <= 40 * line["episodes"], line
     assert line["trained"] == 1.0 and "sigma" in line and "intervened_frac" in line
