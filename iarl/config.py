@@ -208,6 +208,12 @@ def preset(name: str) -> RunConfig:
 PRESETS = ("smoke", "quick", "paper")
 
 
+def dagger_period(algo_cfg: AlgoConfig, total_frames: int) -> int:
+    """DAgger's aggregation period, scaled with the run (the paper: 20 periods of 50,000 in 1M frames) so a
+    short run trains too; never shorter than an iteration. Each period ends in one refit, one weights version."""
+    return max(algo_cfg.iteration_frames, total_frames // max(1, algo_cfg.dagger_refits))
+
+
 def cache_dir() -> Path:
     """Where generated artefacts (scenes, the default gate model) are cached: $IARL_CACHE or ~/.cache/iarl."""
     return Path(os.environ.get("IARL_CACHE", Path.home() / ".cache" / "iarl"))

@@ -297,12 +297,21 @@ def service_commands(
 
 def eval_every(args: argparse.Namespace) -> int:
     """Evaluate every k-th version so the tests come every 10,000 frames trained, as the paper's do (one
-    after each 10,000-frame iteration); `--eval-every` overrides it."""
+    after each 10,000-frame iteration); DAgger, whose versions come once per aggregation period, is tested
+    after every refit, as the paper's is. `--eval-every` overrides it."""
     if getattr(args, "eval_every", None):
         return int(args.eval_every)
-    from iarl.config import preset
+    import dataclasses
 
-    frames = args.iteration_frames or preset(args.preset).algo.iteration_frames
+    from iarl.config import dagger_period, preset
+
+    cfg = preset(args.preset)
+    algo_cfg = dataclasses.replace(
+        cfg.algo, iteration_frames=args.iteration_frames or cfg.algo.iteration_frames
+    )
+    frames = algo_cfg.iteration_frames
+    if args.algo == "dagger":
+        frames = dagger_period(algo_cfg, args.total_frames or cfg.total_frames)
     return max(1, round(10_000 / frames))
 
 

@@ -38,6 +38,10 @@ def test_evaluator_tests_every_10000_frames_as_the_paper_and_runs_below_training
     args = build_parser().parse_args(["--preset", "quick", "--eval-every", "2"])
     cmds = {name: argv for name, argv, _ in service_commands(args, "r", tmp_path, "tcp/127.0.0.1:7447")}
     assert cmds["evaluator"][cmds["evaluator"].index("--every") + 1] == "2"
+    # DAgger makes one version per aggregation period (200,000 / 10 refits = 20,000 frames): test every one
+    args = build_parser().parse_args(["--preset", "quick", "--algo", "dagger", "--total-frames", "200000"])
+    cmds = {name: argv for name, argv, _ in service_commands(args, "r", tmp_path, "tcp/127.0.0.1:7447")}
+    assert cmds["evaluator"][cmds["evaluator"].index("--every") + 1] == "1"
 
 
 def test_status_line_of_a_resumed_run_counts_this_sittings_frames_only(monkeypatch) -> None:

@@ -155,7 +155,7 @@ def main(args: argparse.Namespace) -> int:
 
 
 def algo_config(args: argparse.Namespace):
-    from iarl.config import preset
+    from iarl.config import dagger_period, preset
 
     cfg = preset(args.preset)
     changes = {"algo": args.algo, "seq_mode": args.seq_mode, "device": args.device}
@@ -170,9 +170,7 @@ def algo_config(args: argparse.Namespace):
         changes["sl_epochs"] = args.epochs
     total = args.total_frames or cfg.total_frames
     algo_cfg = dataclasses.replace(cfg.algo, **changes)
-    # DAgger's aggregation period scales with the run (the paper: 20 periods of 50,000 in 1M frames), so a
-    # short run trains too; never shorter than an iteration
-    period = max(algo_cfg.iteration_frames, total // max(1, algo_cfg.dagger_refits))
+    period = dagger_period(algo_cfg, total)
     return dataclasses.replace(algo_cfg, dagger_aggregate_frames=period), total, cfg
 
 
