@@ -17,7 +17,7 @@ from iarl.config import ACTION_DIM, SEQ_LEN
 from iarl.expert.expert import Decision
 from iarl.policy.model import PolicyRunner
 from iarl.sim.env import NavigationEnv, Privileged, mixed_reward
-from iarl.trajectory import Chunk
+from iarl.trajectory import STEP_ARRAYS, Chunk
 
 # decides for one step from privileged state; None means no expert in the loop
 ExpertFn = Callable[[Privileged], Decision]
@@ -77,20 +77,7 @@ class ChunkRecorder:
                 "context_depth": ctx_d,
                 "context_features": ctx_f,
             }
-            self._rows = {
-                k: []
-                for k in (
-                    "depth",
-                    "features",
-                    "action",
-                    "a_ref",
-                    "g",
-                    "reward",
-                    "terminated",
-                    "truncated",
-                    "logp",
-                )
-            }
+            self._rows = {k: [] for k in STEP_ARRAYS}
         self._rows["depth"].append(obs["depth"])
         self._rows["features"].append(obs["features"])
 
