@@ -231,6 +231,8 @@ services:
     entrypoint: [iarl-login]
     command:
       - evaluator
+      - --algo
+      - ${IARL_ALGO:-iarl}
       - --out
       - /data/runs/${IARL_RUN:-iarl}/eval.jsonl
       - --scenes

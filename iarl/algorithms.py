@@ -18,6 +18,15 @@ class AlgorithmSpec:
     drops_collided: bool  # the paper's IARL rule: collided episodes are not trained on
     kwargs: dict = field(default_factory=dict)  # passed to the update class
     summary: str = ""
+    # The paper's RL and IARL optimise sigma with theta; SL and DAgger fit the mean by squared error, so their
+    # pi_theta is the regressor mu_theta and the untrained sigma of the shared Gaussian head is not theirs to
+    # fly: their actors and tests fly the mean (policy_mode), the others sample (docs/architecture.md, "Roles").
+    learns_sigma: bool = True
+
+    @property
+    def policy_mode(self) -> str:
+        """How pi_theta is flown, in training and in the tests: "sample" its Gaussian, or its "mean"."""
+        return "sample" if self.learns_sigma else "mean"
 
     @property
     def needs_expert(self) -> bool:
@@ -47,6 +56,7 @@ TABLE: dict[str, AlgorithmSpec] = {
             "always",
             False,
             summary="behaviour cloning on frames pi_ref flies",
+            learns_sigma=False,
         ),
         AlgorithmSpec(
             "dagger",
@@ -54,6 +64,7 @@ TABLE: dict[str, AlgorithmSpec] = {
             "never",
             False,
             summary="DAgger: pi_theta flies, a_ref recorded, aggregate and refit",
+            learns_sigma=False,
         ),
     )
 }
@@ -65,3 +76,14 @@ def spec(name: str) -> AlgorithmSpec:
         return TABLE[name]
     except KeyError:
         raise ValueError(f"unknown algorithm {name!r}: choose one of {', '.join(NAMES)}") from None
+
+
+def policy_mode(choice: str, algo: str | None) -> str:
+    """An --eval-policy choice: "sample" or "mean" as given; "auto" flies `algo` as its actors do (the mean for
+    SL and DAgger, samples otherwise; an unknown or missing algorithm samples)."""
+    if choice != "auto":
+        return choice
+    try:
+        return spec(str(algo)).policy_mode
+    except ValueError:
+        return "sample"

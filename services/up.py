@@ -282,6 +282,8 @@ def service_commands(
                 str(args.seed),
                 "--every",
                 str(eval_every(args)),
+                "--algo",
+                args.algo,
                 "--nice",
                 str(getattr(args, "eval_nice", 10)),
             ]

@@ -243,6 +243,8 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     # IARL drops collided episodes (the paper's ~5%), so its chunks wait for the episode's end; the others
     # publish each chunk as soon as it is cut, so what the learner granted reaches it before the actor asks
     # for more.
+    # SL's and DAgger's pi_theta is the regressor's mean (iarl.algorithms, learns_sigma)
+    flies_mean = algorithms.spec(args.algo).policy_mode == "mean"
     hold_episodes = (
         algorithms.spec(args.algo).drops_collided
         and not args.keep_collided
@@ -317,6 +319,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
                     expert,
                     rng,
                     scene=scene,
+                    deterministic=flies_mean,
                     recorder=recorder,
                     should_stop=stop.is_set,
                     before_step=before_step,

@@ -19,6 +19,7 @@ import threading
 import time
 from pathlib import Path
 
+from iarl import algorithms
 from iarl.flow import UpdateYield
 from iarl.process import lower_priority
 from services.common import (
@@ -94,9 +95,16 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     )
     p.add_argument(
         "--eval-policy",
-        choices=("sample", "mean"),
-        default="sample",
-        help="sample: fly pi_theta's Gaussian as in training (default, as the paper's tests); mean: its mean action",
+        choices=("auto", "sample", "mean"),
+        default="auto",
+        help="sample: fly pi_theta's Gaussian as in training; mean: its mean action; auto (default): as --algo's "
+        "actors fly it (the mean for SL and DAgger, whose pi_theta is the regressor; samples otherwise)",
+    )
+    p.add_argument(
+        "--algo",
+        choices=algorithms.NAMES,
+        default="iarl",
+        help="the algorithm being trained, for --eval-policy auto (default: iarl)",
     )
     add_standard_args(p)
     return p
@@ -230,7 +238,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
                 test_scenes,
                 seed=args.seed,
                 should_stop=stop.is_set,
-                deterministic=args.eval_policy == "mean",
+                deterministic=algorithms.policy_mode(args.eval_policy, args.algo) == "mean",
                 pause=pause if args.yield_to_updates else None,
             )
             if report is None:

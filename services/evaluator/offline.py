@@ -8,6 +8,7 @@ import sys
 import threading
 from pathlib import Path
 
+from iarl import algorithms
 from services.common import ServiceError, limit_threads, run_service
 
 
@@ -24,9 +25,10 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     p.add_argument("--scenes", type=int, default=10, help="how many of the 10 test scenes (default: 10)")
     p.add_argument(
         "--eval-policy",
-        choices=("sample", "mean"),
-        default="sample",
-        help="fly pi_theta's samples (default) or its mean",
+        choices=("auto", "sample", "mean"),
+        default="auto",
+        help="fly pi_theta's samples or its mean; auto (default): as the checkpoint's algorithm is flown "
+        "(the mean for SL and DAgger, samples otherwise)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of G's draws and the policy's samples")
     p.add_argument("--json", action="store_true", help="print the full report as JSON")
@@ -75,7 +77,7 @@ def _eval(args: argparse.Namespace, stop: threading.Event) -> int:
         expert,
         scenes,
         seed=args.seed,
-        deterministic=args.eval_policy == "mean",
+        deterministic=algorithms.policy_mode(args.eval_policy, ckpt.get("algo")) == "mean",
         should_stop=stop.is_set,  # Ctrl-C / SIGTERM end it within a step
     )
     env.close()
