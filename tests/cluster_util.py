@@ -103,3 +103,10 @@ def try_scrape(port: int) -> dict[str, list] | None:
         return scrape(port)
     except OSError:
         return None
+
+
+def granting_learner_argv(run_dir: Path, common: list[str]) -> list[str]:
+    """A DAgger learner that grants frames and never updates (its first refit is 100,000 frames away): what a
+    test of the actors' side needs from a learner."""
+    return ["learner", "--algo", "dagger", "--preset", "smoke", "--iteration-frames", "100000",
+            "--total-frames", "10000000", "--run-dir", str(run_dir), "--threads", "1", *common]  # fmt: skip

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cluster_util import Proc, free_port, sample_value, scrape, wait_for, wait_port
+from cluster_util import Proc, free_port, granting_learner_argv, sample_value, scrape, wait_for, wait_port
 
 from iarl.config import DEPTH_H, DEPTH_W
 from iarl.wire import codec, keys
@@ -297,9 +297,7 @@ def cluster(tmp_path_factory):
         wait_port(port, 20, procs["router"])
         procs["learner"] = Proc(
             "learner",
-            ["learner", "--algo", "dagger", "--preset", "smoke", "--iteration-frames", "100000",
-             "--total-frames", "10000000", "--run-dir", str(root / "run"), "--threads", "1",
-             "--metrics-port", str(mports["learner"]), *common],
+            granting_learner_argv(root / "run", ["--metrics-port", str(mports["learner"]), *common]),
             root,
         )  # fmt: skip
         procs["console"] = Proc(

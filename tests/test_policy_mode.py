@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from cluster_util import Proc, free_port, wait_for, wait_port
+from cluster_util import Proc, free_port, granting_learner_argv, wait_for, wait_port
 
 from iarl import algorithms
 from iarl.config import ACTION_DIM, AlgoConfig
@@ -56,8 +56,7 @@ def test_a_dagger_actor_flies_the_mean_and_a_ppo_actor_samples(tmp_path) -> None
         wait_port(port, 20, procs["router"])
         procs["learner"] = Proc(
             "learner",
-            ["learner", "--algo", "dagger", "--preset", "smoke", "--iteration-frames", "100000",
-             "--total-frames", "10000000", "--run-dir", str(tmp_path / "run"), "--threads", "1", *common],
+            granting_learner_argv(tmp_path / "run", common),
             tmp_path,
         )  # fmt: skip
         procs["expert0"] = Proc(
