@@ -240,11 +240,11 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         else None
     )
     credit = CreditClient(session, args.run, args.actor, stop, m)
+    # SL's and DAgger's pi_theta is the regressor's mean (iarl.algorithms, learns_sigma)
+    flies_mean = algorithms.spec(args.algo).policy_mode == "mean"
     # IARL drops collided episodes (the paper's ~5%), so its chunks wait for the episode's end; the others
     # publish each chunk as soon as it is cut, so what the learner granted reaches it before the actor asks
     # for more.
-    # SL's and DAgger's pi_theta is the regressor's mean (iarl.algorithms, learns_sigma)
-    flies_mean = algorithms.spec(args.algo).policy_mode == "mean"
     hold_episodes = (
         algorithms.spec(args.algo).drops_collided
         and not args.keep_collided
