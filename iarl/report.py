@@ -57,7 +57,8 @@ class Pair:
         return self.evals[-n:]
 
 
-def _jsonl(path: Path) -> list[dict]:
+def read_jsonl(path: Path) -> list[dict]:
+    """The lines of a JSON-lines file that parse; none for a missing file."""
     rows = []
     if path.is_file():
         for line in path.read_text().splitlines():
@@ -81,11 +82,11 @@ def load_pair(path: Path) -> Pair | None:
     if parsed is None:
         return None
     by_version: dict[int, dict] = {}
-    for row in _jsonl(path / "eval.jsonl"):
+    for row in read_jsonl(path / "eval.jsonl"):
         if isinstance(row.get("version"), int):
             by_version[row["version"]] = row
     frames_at = {0: 0}
-    for row in _jsonl(path / "versions.jsonl"):
+    for row in read_jsonl(path / "versions.jsonl"):
         if isinstance(row.get("version"), int) and isinstance(row.get("frames"), int):
             frames_at[row["version"]] = row["frames"]
     done_path = path / "done.json"

@@ -322,16 +322,13 @@ EVAL_FIELDS = ("version", "ir", "collision_rate_nt", "r_nt", "r_iat")
 
 def read_eval_rows(path: Path) -> list[dict]:
     """The run's evaluation lines (eval.jsonl) that parse and carry the status line's fields; others skipped."""
-    rows = []
-    if path.is_file():
-        for line in path.read_text().splitlines():
-            try:
-                row = json.loads(line)
-            except ValueError:
-                continue
-            if isinstance(row, dict) and all(isinstance(row.get(k), (int, float)) for k in EVAL_FIELDS):
-                rows.append(row)
-    return rows
+    from iarl.report import read_jsonl
+
+    return [
+        row
+        for row in read_jsonl(path)
+        if isinstance(row, dict) and all(isinstance(row.get(k), (int, float)) for k in EVAL_FIELDS)
+    ]
 
 
 class Status:

@@ -15,17 +15,17 @@ import statistics
 from datetime import datetime, timezone
 from pathlib import Path
 
-
-def _lines(path: Path) -> list[dict]:
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+from iarl.report import read_jsonl
 
 
 def overlap(run_dir: Path, after: float = 0.0, before: float = float("inf")) -> dict[str, object]:
     """Median samples/s of the updates that overlapped a test and of those that did not, in [after, before)."""
-    tests = [(e["time"] - e["seconds"], e["time"]) for e in _lines(run_dir / "eval.jsonl") if "seconds" in e]
+    tests = [
+        (e["time"] - e["seconds"], e["time"]) for e in read_jsonl(run_dir / "eval.jsonl") if "seconds" in e
+    ]
     beside: list[float] = []
     alone: list[float] = []
-    for v in _lines(run_dir / "versions.jsonl"):
+    for v in read_jsonl(run_dir / "versions.jsonl"):
         if "update_s" not in v or not after <= v["time"] < before:
             continue
         start, end = v["time"] - v["update_s"], v["time"]
