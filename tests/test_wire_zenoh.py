@@ -175,6 +175,46 @@ def test_full_queue_drops_instead_of_blocking(pair) -> None:
         sub.undeclare()
 
 
+class StalledQueue(BoundedQueue):
+    """A queue whose `offer` waits for `gate`: a consumer that has fallen behind (a learner mid-update on a slow
+    machine copies slower than a flood arrives)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.gate = threading.Event()
+
+    def offer(self, item) -> bool:
+        self.gate.wait(timeout=30.0)
+        return super().offer(item)
+
+
+def test_a_stalled_subscriber_holds_zenoh_back_instead_of_zenoh_buffering_for_it(pair) -> None:
+    """While the copying thread is stalled, zenoh keeps at most SUBSCRIBER_CHANNEL_SAMPLES samples for it: the
+    rest of a flood sent with drop-on-congestion is dropped upstream, not held in the subscriber's memory (zenoh's
+    default handler holds 256 samples, 1 GiB of 4 MiB chunks, outside every bound of ours)."""
+    a, b = pair
+    q = StalledQueue(1000, "drop_oldest")
+    sub = wire.subscribe_to_queue(b, keys.eval_results(RUN), q)
+    try:
+        q.gate.set()
+        put_until_seen(a, keys.eval_results(RUN), q, b"probe")
+        q.drain()
+        q.gate.clear()
+        n, size = 200, 1 << 20  # fewer than the 256 that zenoh's default handler would hold
+        for i in range(n):
+            wire.put(a, keys.eval_results(RUN), i.to_bytes(4, "big") * (size // 4), block=False)
+        time.sleep(1.0)  # the flood has either reached the subscriber's side or been dropped on the way
+        q.gate.set()
+        time.sleep(1.0)  # whatever zenoh and the sockets still hold drains into the queue
+        delivered = q.qsize()
+        print(f"{delivered} of {n} 1 MiB samples delivered through a stalled subscriber")
+        assert delivered < n // 2, delivered
+        assert delivered >= 1  # the newest still come through once the thread is back
+    finally:
+        q.gate.set()
+        sub.undeclare()
+
+
 def test_queryable_answers_and_deadlines(pair) -> None:
     a, b = pair
     latest: dict[str, bytes | None] = {"w": None}

@@ -31,6 +31,7 @@ import os
 import queue
 import re
 import socket
+import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -455,6 +456,11 @@ def direct(callback: Callable[[Any], Any], drop: Callable[[], Any] | None = None
     return zenoh.handlers.Callback(callback, drop, indirect=False)
 
 
+# samples zenoh may hold for a queue's copying thread: zenoh's default handler holds 256, which for 4 MiB chunks is
+# 1 GiB outside any bound of ours (a flood of 4 MiB puts grew the learner by 337 MiB on a slower machine)
+SUBSCRIBER_CHANNEL_SAMPLES = 2
+
+
 def subscribe_to_queue(
     session: zenoh.Session,
     key_expr: str,
@@ -463,24 +469,36 @@ def subscribe_to_queue(
     max_bytes: int | None = None,
     on_reject: Callable[[str, str], Any] | None = None,
 ) -> zenoh.Subscriber:
-    """Subscribe with a callback that only offers `Message(key, payload)` to `q`.
+    """Subscribe so that every sample becomes a `Message(key, payload)` offered to `q`, and nothing else holds it.
+
+    zenoh hands samples to a FIFO of `SUBSCRIBER_CHANNEL_SAMPLES`; a thread of this subscriber's own copies each
+    out and offers it to `q`, whose bounds (count and bytes) are then the only backlog: when the thread falls
+    behind, the full FIFO holds zenoh's receiver back instead of queueing in zenoh's memory. Copying on zenoh's own
+    threads instead (`direct`) grew the learner past its bound too, and a chunk is not on a step's path.
 
     `max_bytes`: larger payloads are not even copied out of zenoh; they are counted through
-    `on_reject("oversized", detail)` (e.g. `Rejections.reject`). A callback subscriber keeps running even if the
-    returned object is dropped (zenoh's background mode): `undeclare()` it to stop.
+    `on_reject("oversized", detail)` (e.g. `Rejections.reject`). The subscriber runs until `undeclare()` or
+    the session's close, whether or not the returned object is kept.
     """
+    sub = session.declare_subscriber(key_expr, zenoh.handlers.FifoChannel(SUBSCRIBER_CHANNEL_SAMPLES))
 
-    def on_sample(sample: zenoh.Sample) -> None:
-        payload = sample.payload
-        if max_bytes is not None and len(payload) > max_bytes:
-            if on_reject is not None:
-                on_reject("oversized", f"{len(payload)} bytes on {sample.key_expr}, limit {max_bytes}")
-            return
-        q.offer(Message(str(sample.key_expr), payload.to_bytes()))
+    handler = sub.handler  # received from apart from `sub`, which undeclare() borrows while recv() waits
 
-    # zenoh's default handler thread, not `direct`: a flood of 4 MiB puts copied on zenoh's own threads grew
-    # the learner's memory past its bound (tests/test_security_live.py), and a chunk is not on a step's path
-    return session.declare_subscriber(key_expr, on_sample)
+    def copy_out(_keep_declared: zenoh.Subscriber) -> None:  # a dropped Subscriber would undeclare itself
+        while True:
+            try:
+                sample = handler.recv()
+            except zenoh.ZError:  # undeclared, or the session closed
+                return
+            payload = sample.payload
+            if max_bytes is not None and len(payload) > max_bytes:
+                if on_reject is not None:
+                    on_reject("oversized", f"{len(payload)} bytes on {sample.key_expr}, limit {max_bytes}")
+                continue
+            q.offer(Message(str(sample.key_expr), payload.to_bytes()))
+
+    threading.Thread(target=copy_out, args=(sub,), name=f"sub {key_expr}", daemon=True).start()
+    return sub
 
 
 def queryable_to_queue(session: zenoh.Session, key_expr: str, q: BoundedQueue) -> zenoh.Queryable:
