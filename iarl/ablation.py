@@ -86,12 +86,17 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
 
 def summarize(paths: list[str], window: int) -> str:
     """Markdown table: per window of frames trained, each run's behaviour IR (frame-weighted), collisions
-    per episode while training, and its sigma and beta at the window's end."""
+    per episode while training, its sigma and beta at the window's end, and the mean imitation loss of the
+    incoming take-overs (before the update that trains on them; "-" in runs that did not record it)."""
     runs = {
         Path(p).stem: [json.loads(line) for line in Path(p).read_text().splitlines() if line] for p in paths
     }
     last = max((r[-1]["frames"] for r in runs.values() if r), default=0)
-    head = "| frames trained | " + " | ".join(f"{n}: IR, collisions, sigma, beta" for n in runs) + " |"
+    head = (
+        "| frames trained | "
+        + " | ".join(f"{n}: IR, collisions, sigma, beta, imitation in" for n in runs)
+        + " |"
+    )
     lines = [head, "|---|" + "---|" * len(runs)]
     for lo in range(0, int(last), window):
         cells = []
@@ -102,7 +107,10 @@ def summarize(paths: list[str], window: int) -> str:
                 continue
             ir = sum(r["behaviour_ir"] * r["flown"] for r in sel) / max(1, sum(r["flown"] for r in sel))
             coll = sum(r["collisions"] for r in sel) / max(1, sum(r["episodes"] for r in sel))
-            cells.append(f"{ir:.3f}, {coll:.0%}, {sel[-1].get('sigma', 0):.2f}, {sel[-1].get('beta', 0):g}")
+            incoming = [r["imitation_loss_incoming"] for r in sel if r.get("imitation_loss_incoming")]
+            imit = f"{sum(incoming) / len(incoming):.2f}" if incoming else "-"
+            sigma, beta = sel[-1].get("sigma", 0), sel[-1].get("beta", 0)
+            cells.append(f"{ir:.3f}, {coll:.0%}, {sigma:.2f}, {beta:g}, {imit}")
         lines.append(f"| {lo:,}-{lo + window:,} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -132,6 +132,13 @@ class AlgoConfig:
     loss_mean: str = (
         "all_steps"  # all_steps | per_term: what divides each sum of eq. IARL-PPO (iarl.algos.iarl)
     )
+    # Intervention replay (a deviation, off by default): the paper's imitation term sees an intervened step in
+    # the one iteration that collected it. With imitation_replay_frames > 0 the rows holding g = 1 steps are
+    # kept (float16, oldest out beyond this many frames, as DAgger keeps its aggregate), and every minibatch
+    # adds imitation_replay_rows of them, whose intervened steps enter the imitation term at the same weight
+    # as the minibatch's own (docs/results.md, "Intervention replay").
+    imitation_replay_frames: int = 0
+    imitation_replay_rows: int = 4
     sigma2_init: float = 1.8
     normalize_values: bool = True  # critic learns running-normalised targets (iarl.algos.value_norm)
     seq_mode: str = "chunk"  # chunk | window

@@ -22,6 +22,7 @@ def test_summary_weights_ir_by_frames_flown_per_window(tmp_path) -> None:
             "episodes": 4,
             "sigma": 1.3,
             "beta": 2,
+            "imitation_loss_incoming": 0.9,
         },
         {
             "frames": 8000,
@@ -31,6 +32,7 @@ def test_summary_weights_ir_by_frames_flown_per_window(tmp_path) -> None:
             "episodes": 4,
             "sigma": 1.2,
             "beta": 4,
+            "imitation_loss_incoming": 0.5,
         },
         {
             "frames": 12000,
@@ -45,9 +47,10 @@ def test_summary_weights_ir_by_frames_flown_per_window(tmp_path) -> None:
     path = tmp_path / "run.jsonl"
     path.write_text("".join(json.dumps(r) + "\n" for r in rows))
     table = summarize([str(path)], 10_000).splitlines()
-    # first window: (0.10 * 1000 + 0.02 * 3000) / 4000 = 0.040; 1 collision in 8 episodes; last sigma, beta
-    assert table[2] == "| 0-10,000 | 0.040, 12%, 1.20, 4 |"
-    assert table[3] == "| 10,000-20,000 | 0.050, 0%, 1.10, 8 |"
+    # first window: (0.10 * 1000 + 0.02 * 3000) / 4000 = 0.040; 1 collision in 8 episodes; last sigma, beta;
+    # the mean incoming imitation loss (0.9 + 0.5) / 2, and "-" where no line recorded one
+    assert table[2] == "| 0-10,000 | 0.040, 12%, 1.20, 4, 0.70 |"
+    assert table[3] == "| 10,000-20,000 | 0.050, 0%, 1.10, 8, - |"
 
 
 def test_overrides_are_checked_against_the_config() -> None:

@@ -24,6 +24,11 @@ IARL-Reward); V_hat_t is the n-step target of eq. ValueEstimate. Choices the pap
   of all targets seen, and V = s * V_phi + m; eq. ValueLoss is then in those units (iarl.algos.value_norm).
 * beta is adapted once per iteration from the mean KL over the batch's g = 0 steps, measured after the
   epochs, exactly as the PPO paper's adaptive-KL variant.
+
+Intervention replay (AlgoConfig.imitation_replay_frames > 0, not the paper's): the rows of past batches that
+hold g = 1 steps are kept, and each minibatch draws imitation_replay_rows of them; their intervened steps join
+the imitation sum (divided as the minibatch's own are), and nothing else of them enters a loss: their actions
+and advantages belong to older policies.
 """
 
 from __future__ import annotations
@@ -103,18 +108,68 @@ class IARL(Algorithm):
         # the critic learns normalised targets (see iarl.algos.value_norm); V in return units is
         # denormalize(value(s)) everywhere below
         self.value_norm = ValueNormalizer() if algo_cfg.normalize_values else None
+        self.replay: Batch | None = None  # past rows holding g = 1 steps (intervention replay)
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"policy": self.opt_pi, "value": self.opt_v}
 
     def extra_state(self) -> dict:
         norm = self.value_norm.state_dict() if self.value_norm is not None else None
-        return {"beta": self.beta, "alpha": self.alpha, "value_norm": norm}
+        replay = self.replay.state_dict() if self.replay is not None else None
+        return {"beta": self.beta, "alpha": self.alpha, "value_norm": norm, "replay": replay}
 
     def load_extra_state(self, state: dict) -> None:
         self.beta, self.alpha = float(state["beta"]), float(state["alpha"])
         if self.value_norm is not None and state.get("value_norm") is not None:
             self.value_norm.load_state_dict(state["value_norm"])
+        replay = state.get("replay")
+        self.replay = Batch.from_state_dict(replay) if replay is not None else None
+
+    def rollback_extra_state(self) -> dict:
+        # the replay by reference: an update replaces it by a new Batch and never writes into the old one
+        norm = self.value_norm.state_dict() if self.value_norm is not None else None
+        return {"beta": self.beta, "alpha": self.alpha, "value_norm": norm, "replay_ref": self.replay}
+
+    def load_rollback_extra_state(self, state: dict) -> None:
+        self.load_extra_state({k: v for k, v in state.items() if k != "replay_ref"})
+        self.replay = state["replay_ref"]
+
+    # --- intervention replay --------------------------------------------------------------------------
+
+    @property
+    def replay_frames(self) -> int:
+        return self.replay.n_steps if self.replay is not None else 0
+
+    def remember_interventions(self, b: Batch) -> None:
+        """Keep `b`'s rows that hold a g = 1 step (float16, on the CPU); the oldest go beyond the limit."""
+        limit = self.algo_cfg.imitation_replay_frames
+        if limit <= 0 or not self.uses_expert:
+            return
+        with_g = torch.zeros(b.n_rows, dtype=torch.bool, device=b.device)
+        with_g[b.row[b.g]] = True
+        if not bool(with_g.any()):
+            return
+        new = b.select(with_g.nonzero().squeeze(1)).to("cpu").with_depth_dtype(torch.float16)
+        kept = new if self.replay is None else Batch.concat([self.replay, new])
+        excess = kept.n_steps - limit
+        if excess > 0:  # the fewest leading (oldest) rows that cover the excess
+            first = int(torch.searchsorted(torch.cumsum(kept.lengths, 0), excess)) + 1
+            kept = kept.select(torch.arange(first, kept.n_rows))
+        self.replay = kept
+
+    def replay_rows(self) -> torch.Tensor | None:
+        """Rows of the replay for one minibatch, drawn uniformly with replacement (None when off or empty)."""
+        if self.replay is None or self.replay.n_rows == 0 or self.algo_cfg.imitation_replay_rows <= 0:
+            return None
+        n = self.algo_cfg.imitation_replay_rows
+        return torch.randint(self.replay.n_rows, (n,), generator=self.generator).sort().values
+
+    def replay_imitation(self, replay: Batch, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Sum over the rows' intervened steps of ||mu_theta(s) - a_ref||^2, and how many steps that is."""
+        inp, step = replay.inputs(rows)
+        mu, _ = self.policy(inp)
+        intervened = replay.g[step]
+        return ((mu - replay.a_ref[step]).pow(2).sum(-1) * intervened).sum(), intervened.sum().float()
 
     def values_of(self, inp: SeqInputs) -> torch.Tensor:
         """V(s) in return units."""
@@ -150,8 +205,15 @@ class IARL(Algorithm):
 
     # --- the update -----------------------------------------------------------------------------------
 
-    def losses(self, b: Batch, rows: torch.Tensor, t: IterationData) -> dict[str, torch.Tensor]:
-        """eq. IARL-PPO and eq. ValueLoss on one minibatch of rows (means over the minibatch's steps)."""
+    def losses(
+        self,
+        b: Batch,
+        rows: torch.Tensor,
+        t: IterationData,
+        replay: tuple[Batch, torch.Tensor] | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """eq. IARL-PPO and eq. ValueLoss on one minibatch of rows (means over the minibatch's steps);
+        `replay` (a Batch and its rows) adds those rows' intervened steps to the imitation sum."""
         inp, step = b.inputs(rows)
         on, intervened = t.on[step], ~t.on[step] & b.g[step]
         n0, n1 = on.sum().clamp(min=1), intervened.sum().clamp(min=1)
@@ -167,6 +229,11 @@ class IARL(Algorithm):
         surrogate_sum = -(t.adv[step] * ratio * on).sum()
         kl_sum = (gaussian_kl(t.old_mu[step], t.old_log_std, mu, log_std) * on).sum()
         imitation_sum = ((mu - b.a_ref[step]).pow(2).sum(-1) * intervened).sum()
+        n_replayed = torch.zeros((), device=step.device)
+        if replay is not None:
+            replay_sum, n_replayed = self.replay_imitation(*replay)
+            imitation_sum = imitation_sum + replay_sum
+            n1 = (intervened.sum() + n_replayed).clamp(min=1)
         d0, d1 = (n_all, n_all) if shared else (n0, n1)
         policy_loss = (surrogate_sum + self.beta * kl_sum) / d0 + self.alpha * imitation_sum / d1
         surrogate, kl, imitation = surrogate_sum / n0, kl_sum / n0, imitation_sum / n1
@@ -181,6 +248,7 @@ class IARL(Algorithm):
             "ratio_mean": (ratio * on).sum() / n0,
             "ratio": ratio,
             "step": step,
+            "replayed_steps": n_replayed,
         }
 
     def prepare(self, b: Batch) -> IterationData:
@@ -214,10 +282,14 @@ class IARL(Algorithm):
 
         # 5. epochs of minibatches of `minibatch` sequences
         keys = ("policy_loss", "surrogate", "kl_mb", "imitation_loss", "value_loss", "ratio_mean")
+        keys += ("replayed_steps",)
         sums: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
+        replay = self.replay.to(self.device) if self.replay is not None else None
         for _ in range(cfg.epochs):
             for rows in rows_in_minibatches(b.n_rows, cfg.minibatch, self.generator):
-                out = self.losses(b, rows.to(self.device), t)
+                picked = self.replay_rows()
+                from_replay = (replay, picked.to(self.device)) if picked is not None else None
+                out = self.losses(b, rows.to(self.device), t, from_replay)
                 # the two nets share no parameters: one backward fills both sets of gradients
                 self.opt_pi.zero_grad(set_to_none=True)
                 self.opt_v.zero_grad(set_to_none=True)
@@ -232,10 +304,19 @@ class IARL(Algorithm):
         beta_used = self.beta
         self.beta = adapt_beta(self.beta, d, cfg.d_targ)
 
+        self.remember_interventions(b)  # after the epochs: the replay holds past batches only
         self.iterations += 1
         self.frames += b.n_steps
         elapsed = time.perf_counter() - t_start
         stats = {k: float(torch.stack(v).mean()) if v else 0.0 for k, v in sums.items()}
+        # how well the weights before this update fit the take-overs they had not yet seen: what the imitation
+        # term carries from one batch to the next (imitation_loss is the fit on the batch being trained)
+        incoming = b.g & ~t.on
+        stats["imitation_loss_incoming"] = (
+            float((t.old_mu[incoming] - b.a_ref[incoming]).pow(2).sum(-1).mean())
+            if bool(incoming.any())
+            else 0.0
+        )
         var_t = float(t.target.var()) if b.n_steps > 1 else 0.0
         stats |= {
             "kl": d,
@@ -255,6 +336,7 @@ class IARL(Algorithm):
             "update_s": elapsed,
             "samples_per_s": cfg.epochs * b.n_steps / elapsed if elapsed > 0 else 0.0,
             "iteration": float(self.iterations),
+            "replay_frames": float(self.replay_frames),
             "trained": 1.0,
         }
         return stats
