@@ -18,6 +18,8 @@ class AlgorithmSpec:
     drops_collided: bool  # the paper's IARL rule: collided episodes are not trained on
     kwargs: dict = field(default_factory=dict)  # passed to the update class
     summary: str = ""
+    # AlgoConfig fields this method sets over the preset's (a method that is another's plus an option)
+    config: dict = field(default_factory=dict)
     # The paper's RL and IARL optimise sigma with theta; SL and DAgger fit the mean by squared error, so their
     # pi_theta is the regressor mu_theta and the untrained sigma of the shared Gaussian head is not theirs to
     # fly: their actors and tests fly the mean (policy_mode), the others sample (docs/architecture.md, "Roles").
@@ -46,6 +48,15 @@ TABLE: dict[str, AlgorithmSpec] = {
             True,
             {"alpha": 0.0},
             "IARL (No Imitation): alpha = 0",
+        ),
+        AlgorithmSpec(
+            "iarl-replay",
+            "iarl.algos.iarl:IARL",
+            "gated",
+            True,
+            summary="IARL (Imitation) with intervention replay, not the paper's: past take-overs stay in the "
+            "imitation term (AlgoConfig.imitation_replay_frames)",
+            config={"imitation_replay_frames": 50_000},
         ),
         AlgorithmSpec(
             "ppo", "iarl.algos.ppo:PPO", None, False, summary="RL: PPO with GAE, collisions as feedback"

@@ -28,6 +28,7 @@ PAPER_LABELS = {
     "ppo": "RL",
     "iarl-noim": "IARL (No Imitation)",
     "iarl": "IARL (Imitation)",
+    "iarl-replay": "IARL + replay (not the paper's)",
 }
 PAPER_NT_COLLISION = {"sl": 0.40, "dagger": 0.24, "ppo": 0.225, "iarl-noim": 0.42, "iarl": 0.0}
 LAST = 5  # evaluations averaged, as the paper does

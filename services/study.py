@@ -19,9 +19,10 @@ import time
 from pathlib import Path
 
 from iarl.algorithms import NAMES
+from iarl.report import PAPER_ORDER
 from services.common import ServiceError, run_service
 
-PAPER_ORDER = ("sl", "dagger", "ppo", "iarl-noim", "iarl")  # the paper's columns; other algorithms follow
+# the paper's columns by default; methods that are not the paper's (iarl-replay) run when named
 ALGOS = tuple(sorted(NAMES, key=lambda n: PAPER_ORDER.index(n) if n in PAPER_ORDER else len(PAPER_ORDER)))
 
 
@@ -32,7 +33,11 @@ def _csv(text: str) -> list[str]:
 def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     p = p or argparse.ArgumentParser(prog="iarl study", description=__doc__)
     p.add_argument("name", help="study name: results go to <results-dir>/<name>/")
-    p.add_argument("--algos", default=",".join(ALGOS), help=f"comma-separated (default: {','.join(ALGOS)})")
+    p.add_argument(
+        "--algos",
+        default=",".join(PAPER_ORDER),
+        help=f"comma-separated, of {','.join(ALGOS)} (default: the paper's {','.join(PAPER_ORDER)})",
+    )
     p.add_argument("--seeds", default="0,1,2", help="comma-separated seeds (default: 0,1,2)")
     p.add_argument("--preset", choices=("smoke", "quick", "paper"), default="quick", help="default: quick")
     p.add_argument("--total-frames", type=int, help="frames per pair (default: the preset's)")

@@ -145,3 +145,12 @@ def test_an_update_reports_how_the_weights_before_it_fit_its_take_overs() -> Non
     stats = algo.update(b)
     assert stats["imitation_loss_incoming"] == pytest.approx(want, rel=1e-5)
     assert stats["imitation_loss_incoming"] != pytest.approx(stats["imitation_loss"], rel=1e-3)  # not the fit
+
+
+def test_the_iarl_replay_method_is_iarl_with_the_replay_on() -> None:
+    algo = make_algorithm("iarl-replay", SMALL, small_cfg())
+    assert isinstance(algo, IARL) and algo.name == "iarl-replay" and algo.uses_expert
+    assert algo.algo_cfg.imitation_replay_frames == 50_000 and algo.alpha == small_cfg().alpha
+    algo.update(small_batch(n=6, seed=10))
+    assert algo.replay_frames > 0
+    assert make_algorithm("iarl", SMALL, small_cfg()).algo_cfg.imitation_replay_frames == 0  # the paper's

@@ -17,7 +17,14 @@ from services.up import build_parser, service_commands
 
 def test_the_table_says_who_flies_the_mean_and_auto_follows_it() -> None:
     modes = {name: algorithms.spec(name).policy_mode for name in algorithms.NAMES}
-    assert modes == {"iarl": "sample", "iarl-noim": "sample", "ppo": "sample", "sl": "mean", "dagger": "mean"}
+    assert modes == {
+        "iarl": "sample",
+        "iarl-noim": "sample",
+        "iarl-replay": "sample",
+        "ppo": "sample",
+        "sl": "mean",
+        "dagger": "mean",
+    }
     assert algorithms.policy_mode("auto", "dagger") == "mean"
     assert algorithms.policy_mode("auto", "ppo") == "sample"
     assert algorithms.policy_mode("sample", "dagger") == "sample"  # an explicit choice wins

@@ -27,12 +27,12 @@ def make_algorithm(
     name: str, model_cfg: ModelConfig | None = None, algo_cfg: AlgoConfig | None = None, seed: int = 0
 ) -> Algorithm:
     """Build an algorithm by name from the table (iarl.algorithms); `algo_cfg.algo` is set to `name` so
-    configs and checkpoints agree."""
+    configs and checkpoints agree, and the table's `config` fields are set over `algo_cfg`'s."""
     entry = spec(name)
     module, cls = entry.update.split(":")
     update_class = getattr(importlib.import_module(module), cls)
     model_cfg = model_cfg or ModelConfig()
-    algo_cfg = dataclasses.replace(algo_cfg or AlgoConfig(), algo=name)
+    algo_cfg = dataclasses.replace(algo_cfg or AlgoConfig(), algo=name, **entry.config)
     algo = update_class(model_cfg, algo_cfg, seed=seed, **entry.kwargs)
     algo.name = name
     return algo
