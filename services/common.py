@@ -96,6 +96,12 @@ def add_standard_args(p: argparse.ArgumentParser, metrics_default: int = 0) -> N
     )
 
 
+def recorded_args(args: argparse.Namespace) -> dict:
+    """The flags of a run as written into its config.json or study.json: values only, not the callables a
+    caller hands along (a study's status prefix) nor private entries."""
+    return {k: v for k, v in vars(args).items() if not callable(v) and not k.startswith("_")}
+
+
 def check_name(name: str, what: str) -> str:
     """A run/actor name from the command line: a bad one is the user's error, said in one line."""
     from iarl.wire import keys

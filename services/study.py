@@ -20,7 +20,7 @@ from pathlib import Path
 
 from iarl.algorithms import NAMES
 from iarl.report import PAPER_ORDER
-from services.common import ServiceError, run_service
+from services.common import ServiceError, recorded_args, run_service
 
 # the paper's columns by default; methods that are not the paper's (iarl-replay) run when named
 ALGOS = tuple(sorted(NAMES, key=lambda n: PAPER_ORDER.index(n) if n in PAPER_ORDER else len(PAPER_ORDER)))
@@ -132,7 +132,7 @@ def _study(args: argparse.Namespace, stop: threading.Event) -> int:
     root = Path(args.results_dir) / args.name
     root.mkdir(parents=True, exist_ok=True)
     pairs = pair_order(algos, seeds)
-    study_cfg = {k: v for k, v in vars(args).items() if not callable(v) and not k.startswith("_")}
+    study_cfg = recorded_args(args)
     (root / "study.json").write_text(
         json.dumps(study_cfg | {"pairs": [f"{a}-s{s}" for a, s in pairs]}, indent=2)
     )

@@ -21,6 +21,7 @@ starts the cluster with none of this, and its status line says so.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import socket
 import subprocess
@@ -33,7 +34,7 @@ from pathlib import Path
 from iarl import algorithms
 from iarl.process import learner_threads, spawn_iarl, stop_children, wait_listening
 from iarl.wire import acl
-from services.common import ServiceError, run_service
+from services.common import ServiceError, recorded_args, run_service
 from services.secrets import ClusterSecrets, ensure_cluster_secrets
 
 FINAL_EVAL_GRACE_S = 180.0
@@ -418,13 +419,17 @@ def _up(args: argparse.Namespace, stop: threading.Event) -> int:
                 f"port {args.console_port} on 127.0.0.1 is in use (another console?): pass --console-port N"
             )
     cfg = preset(args.preset)
+    # what the learner trains with: the preset plus the method's own settings (iarl-replay's replay)
+    cfg = dataclasses.replace(
+        cfg, algo=dataclasses.replace(cfg.algo, algo=args.algo, **algorithms.spec(args.algo).config)
+    )
     total = args.total_frames or cfg.total_frames
     run = args.run or f"{args.algo}-{args.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
     run_dir = Path(args.runs_dir) / run
     (run_dir / "logs").mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(
         json.dumps(
-            {"argv": sys.argv[1:], "args": vars(args) | {"run": run}, "config": to_dict(cfg)},
+            {"argv": sys.argv[1:], "args": recorded_args(args) | {"run": run}, "config": to_dict(cfg)},
             indent=2,
             default=str,
         )

@@ -89,7 +89,7 @@ def test_figures_are_written_and_not_empty(tmp_path) -> None:
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-@pytest.mark.parametrize("algo", ["iarl", "iarl-noim", "ppo", "sl", "dagger"])
+@pytest.mark.parametrize("algo", ["iarl", "iarl-noim", "iarl-replay", "ppo", "sl", "dagger"])
 def test_every_algorithm_trains_within_the_smoke_budget(algo: str) -> None:
     """The smoke preset's schedule makes each algorithm train (DAgger's period scales with the run)."""
     from iarl.algos import Batch, make_algorithm
@@ -137,6 +137,9 @@ def test_study_resumes_an_interrupted_pair_and_skips_a_finished_one(tmp_path) ->
         first.stop()
     assert not (pair / "done.json").exists()
     assert (pair / "checkpoints" / "latest.pt").is_file()
+    recorded = json.loads((pair / "config.json").read_text())
+    assert "status_prefix" not in recorded["args"]  # the study's callable is not a flag of the run
+    assert recorded["config"]["algo"]["algo"] == "ppo"
     frames_at_stop = study.pair_frames(pair)
     assert 500 <= frames_at_stop < 1000
 
