@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from iarl.algorithms import policy_mode
+
 # the paper's Table 1 (Normal-Test collision over the last five evaluations), in its column order
 PAPER_ORDER = ("sl", "dagger", "ppo", "iarl-noim", "iarl")
 PAPER_LABELS = {
@@ -236,10 +238,11 @@ class Flight:
 
 
 def fly_trajectories(
-    weights: dict, scene_indices: Sequence[int], gate_path: str, seed: int = 0
+    weights: dict, scene_indices: Sequence[int], gate_path: str, seed: int = 0, policy_mode: str = "sample"
 ) -> list[Flight]:
-    """Fly `weights` in the Intervention Aided Test (pi_theta sampled, the gated expert may take over) on the
-    given test scenes and record the top-down path and who flew each step."""
+    """Fly `weights` in the Intervention Aided Test (pi_theta flown as `policy_mode` says, "sample" or "mean",
+    as the method's own tests fly it; the gated expert may take over) on the given test scenes and record the
+    top-down path and who flew each step."""
     from iarl.config import ModelConfig
     from iarl.expert.expert import Expert
     from iarl.expert.gate import GateModel
@@ -269,6 +272,7 @@ def fly_trajectories(
             expert.act,
             np.random.default_rng([seed, index]),
             scene=scene,
+            deterministic=policy_mode == "mean",
             before_step=before_step,
             on_step=lambda g, _d, gs=gs: gs.append(int(g)),
         )
@@ -440,8 +444,11 @@ def write_report(
             pair = next((p for p in sorted(pairs, key=lambda p: p.seed) if p.algo == algo and p.done), None)
             weights = load_final_weights(pair) if pair else None
             if weights is not None:
-                log(f"flying {algo}-s{pair.seed}'s final weights on test scenes {FIG4_SCENES} for Figure 4")
-                flights[algo] = fly_trajectories(weights, FIG4_SCENES, gate_path)
+                mode = policy_mode("auto", algo)  # DAgger flies its mean, as in its tests
+                log(
+                    f"flying {algo}-s{pair.seed}'s final weights ({mode}) on test scenes {FIG4_SCENES} for Figure 4"
+                )
+                flights[algo] = fly_trajectories(weights, FIG4_SCENES, gate_path, policy_mode=mode)
         if flights:
             figures.append(figure_trajectories(flights, out))
             summary["figure4"] = {

@@ -89,6 +89,27 @@ def test_figures_are_written_and_not_empty(tmp_path) -> None:
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_figure_4_flies_each_method_as_its_tests_do(tmp_path, monkeypatch) -> None:
+    """DAgger's tests fly its mean (its sigma is never trained), so its Figure-4 line is the mean's too."""
+    for name in ("ppo-s0", "iarl-s0", "dagger-s0"):
+        _write_pair(tmp_path, name, [_row(v, 0.1, 0.1) for v in range(6)], 1000)
+        (tmp_path / name / "done.json").write_text(json.dumps({"algo": name[:-3], "frames": 5000}))
+    refs = {"ir": {"mean": 0.04, "min": 0.03, "max": 0.05, "n": 5}, "nt_collision": {"mean": 0.4}}
+    (tmp_path / "references.json").write_text(json.dumps({"untrained_ir": refs, "expert_ir": {"ir": 0.006}}))
+    flown: dict[str, str] = {}
+    xy = np.stack([np.full(20, 5.0), np.linspace(-1, 11, 20)], 1)
+
+    def fake_fly(weights, scenes, gate_path, seed=0, policy_mode="sample"):
+        flown[weights["algo"]] = policy_mode
+        return [report.Flight(s, xy, np.zeros(19, int), False, True) for s in scenes]
+
+    monkeypatch.setattr(report, "load_final_weights", lambda pair: {"algo": pair.algo})
+    monkeypatch.setattr(report, "fly_trajectories", fake_fly)
+    report.write_report(tmp_path, tmp_path / "out", gate_path="unused", log=lambda m: None)
+    assert flown == {"ppo": "sample", "iarl": "sample", "dagger": "mean"}
+    assert (tmp_path / "out" / "figure4_trajectories.png").stat().st_size > 10_000
+
+
 @pytest.mark.parametrize("algo", ["iarl", "iarl-noim", "iarl-replay", "ppo", "sl", "dagger"])
 def test_every_algorithm_trains_within_the_smoke_budget(algo: str) -> None:
     """The smoke preset's schedule makes each algorithm train (DAgger's period scales with the run)."""
