@@ -421,7 +421,11 @@ def write_report(
         raise FileNotFoundError(
             f"no <algo>-s<seed> folder with eval.jsonl under {root}: run `iarl study` first"
         )
-    summary = {"methods": summarize(pairs), "last_evaluations": LAST}
+    # the table compares finished pairs only (equal frame budgets); a pair under way is drawn in Figure 3 and
+    # listed under the runs, so the report shows its progress without putting its partial figures in the table
+    finished = [p for p in pairs if p.done is not None]
+    summary = {"methods": summarize(finished), "last_evaluations": LAST}
+    summary["in_progress"] = [f"{p.algo}-s{p.seed}" for p in pairs if p.done is None]
     refs_path = root / "references.json"
     refs = json.loads(refs_path.read_text()) if refs_path.is_file() else {}
     if gate_path is None:
@@ -441,7 +445,7 @@ def write_report(
     if trajectories:
         flights = {}
         for algo in FIG4_ALGOS:
-            pair = next((p for p in sorted(pairs, key=lambda p: p.seed) if p.algo == algo and p.done), None)
+            pair = next((p for p in sorted(finished, key=lambda p: p.seed) if p.algo == algo), None)
             weights = load_final_weights(pair) if pair else None
             if weights is not None:
                 mode = policy_mode("auto", algo)  # DAgger flies its mean, as in its tests
@@ -478,7 +482,8 @@ def write_report(
         "",
         "Runs: "
         + ", ".join(
-            f"{p.algo}-s{p.seed} ({len(p.evals)} evaluations, {'finished' if p.done else 'unfinished'})"
+            f"{p.algo}-s{p.seed} ({len(p.evals)} evaluations, "
+            f"{'finished' if p.done is not None else 'under way: in Figure 3, not in the table'})"
             for p in sorted(pairs, key=lambda p: (_order(p.algo), p.seed))
         ),
         "",

@@ -89,7 +89,9 @@ def test_figures_are_written_and_not_empty(tmp_path) -> None:
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_figure_4_flies_each_method_as_its_tests_do(tmp_path, monkeypatch) -> None:
+def test_figure_4_flies_each_method_as_its_tests_do_and_the_table_holds_finished_pairs(
+    tmp_path, monkeypatch
+) -> None:
     """DAgger's tests fly its mean (its sigma is never trained), so its Figure-4 line is the mean's too."""
     for name in ("ppo-s0", "iarl-s0", "dagger-s0"):
         _write_pair(tmp_path, name, [_row(v, 0.1, 0.1) for v in range(6)], 1000)
@@ -105,8 +107,12 @@ def test_figure_4_flies_each_method_as_its_tests_do(tmp_path, monkeypatch) -> No
 
     monkeypatch.setattr(report, "load_final_weights", lambda pair: {"algo": pair.algo})
     monkeypatch.setattr(report, "fly_trajectories", fake_fly)
-    report.write_report(tmp_path, tmp_path / "out", gate_path="unused", log=lambda m: None)
+    _write_pair(tmp_path, "sl-s0", [_row(v, 0.3, 0.5) for v in range(2)], 1000, done=False)  # under way
+    summary = report.write_report(tmp_path, tmp_path / "out", gate_path="unused", log=lambda m: None)
     assert flown == {"ppo": "sample", "iarl": "sample", "dagger": "mean"}
+    # a pair under way is not in the table (its budget is not the others'), but the report says it is running
+    assert set(summary["methods"]) == {"ppo", "iarl", "dagger"} and summary["in_progress"] == ["sl-s0"]
+    assert "sl-s0 (2 evaluations, under way" in (tmp_path / "out" / "report.md").read_text()
     assert (tmp_path / "out" / "figure4_trajectories.png").stat().st_size > 10_000
 
 
