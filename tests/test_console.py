@@ -383,14 +383,23 @@ def test_the_page_draws_the_flight_and_a_person_takes_over_and_hands_back(cluste
             _wait_text(page, "#who", "flying", 30)
 
             # (1) frames are drawn: depth view and map are not blank, and the page changes as the drone flies
-            time.sleep(1.0)
-            depth1, map1 = page.locator("#depth").screenshot(), page.locator("#map").screenshot()
             # blank = one fill colour. A depth frame of open space is a few grey levels (far walls clip at 10 m),
-            # so it needs less variety than the map, which draws obstacles, the drone, its trail and the goal
-            for name, png, min_colours in (("depth", depth1, 4), ("map", map1, 20)):
-                std, colours = _png_stats(png)
-                assert std > 10 and colours >= min_colours, (
-                    f"{name} view looks blank: std {std:.1f}, {colours} colours"
+            # so it needs less variety than the map, which draws obstacles, the drone, its trail and the goal.
+            # The map waits for its scene (fetched by the page), so both are polled up to a deadline
+            deadline = time.monotonic() + 15.0
+            while True:
+                time.sleep(0.5)
+                depth1, map1 = page.locator("#depth").screenshot(), page.locator("#map").screenshot()
+                views = [
+                    (name, *_png_stats(png), least)
+                    for name, png, least in (("depth", depth1, 4), ("map", map1, 20))
+                ]
+                blank = [v for v in views if not (v[1] > 10 and v[2] >= v[3])]
+                if not blank or time.monotonic() > deadline:
+                    break
+            for name, std, colours, _least in blank:
+                raise AssertionError(
+                    f"{name} view still looks blank after 15 s: std {std:.1f}, {colours} colours"
                 )
             shot1 = page.screenshot()
             time.sleep(1.5)
