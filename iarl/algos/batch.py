@@ -261,6 +261,11 @@ class Batch:
         flat["row"] = remap[flat["row"]]
         return replace(self, slot_step=new_steps, link_next=link, **per_row, **flat)
 
+    def without_oldest_frames(self, excess: int) -> Batch:
+        """The batch less the fewest leading (oldest) rows that hold at least `excess` frames."""
+        first = int(torch.searchsorted(torch.cumsum(self.lengths, 0), excess)) + 1
+        return self.select(torch.arange(first, self.n_rows))
+
     @staticmethod
     def concat(batches: Sequence[Batch]) -> Batch:
         """Rows of several batches of the same layout (links never cross batches)."""

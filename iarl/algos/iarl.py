@@ -152,9 +152,8 @@ class IARL(Algorithm):
         new = b.select(with_g.nonzero().squeeze(1)).to("cpu").with_depth_dtype(torch.float16)
         kept = new if self.replay is None else Batch.concat([self.replay, new])
         excess = kept.n_steps - limit
-        if excess > 0:  # the fewest leading (oldest) rows that cover the excess
-            first = int(torch.searchsorted(torch.cumsum(kept.lengths, 0), excess)) + 1
-            kept = kept.select(torch.arange(first, kept.n_rows))
+        if excess > 0:
+            kept = kept.without_oldest_frames(excess)
         self.replay = kept
 
     def replay_rows(self) -> torch.Tensor | None:

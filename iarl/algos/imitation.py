@@ -110,9 +110,7 @@ class DAgger(Supervised):
                 self.parts.pop(0)
                 excess -= oldest.n_steps
                 continue
-            # drop the fewest leading rows that cover the excess
-            k = int(torch.searchsorted(torch.cumsum(oldest.lengths, 0), excess)) + 1
-            self.parts[0] = oldest.select(torch.arange(k, oldest.n_rows))
+            self.parts[0] = oldest.without_oldest_frames(excess)
             break
 
     def _update(self, batch: Batch) -> dict[str, float]:
