@@ -167,7 +167,13 @@ def main(args: argparse.Namespace) -> int:
             scene = scenes[int(rng.integers(len(scenes)))]
             recorder.scenario = scene.index
             stats = run_episode(
-                env, runner, expert.act if uses_expert else None, rng, scene, recorder=recorder
+                env,
+                runner,
+                expert.act if uses_expert else None,
+                rng,
+                scene,
+                recorder=recorder,
+                action_repeat=algo_cfg.action_repeat,
             )
             seq += recorder.chunks
             episode += 1

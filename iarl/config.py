@@ -139,6 +139,13 @@ class AlgoConfig:
     # as the minibatch's own (docs/results.md, "Intervention replay").
     imitation_replay_frames: int = 0
     imitation_replay_rows: int = 4
+    # Action repeat (supplement Table S2: 4 "in RL and IARL"): pi_theta draws an action every action_repeat
+    # steps and the drone flies it until the next draw; the policy still sees every 10 Hz frame, and a step the
+    # expert flew ends the hold. Only the drawn steps enter the surrogate and the KL (Chunk.sampled). The paper
+    # does not say whether gamma and lambda are per step or per decision; with discount_per_decision they are
+    # per decision (per step gamma ** (1 / action_repeat)). Default 1, 10 Hz decisions: see README, deviations.
+    action_repeat: int = 1
+    discount_per_decision: bool = False
     sigma2_init: float = 1.8
     normalize_values: bool = True  # critic learns running-normalised targets (iarl.algos.value_norm)
     seq_mode: str = "chunk"  # chunk | window

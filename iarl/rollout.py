@@ -91,7 +91,9 @@ class ChunkRecorder:
         truncated: bool,
         logp: float,
         next_obs: dict,
+        sampled: bool | None = None,
     ) -> None:
+        """`sampled`: `action` is pi_theta's draw at this step (default: wherever the expert did not fly)."""
         rows = self._rows
         rows["action"].append(action)
         rows["a_ref"].append(a_ref)
@@ -100,6 +102,7 @@ class ChunkRecorder:
         rows["terminated"].append(terminated)
         rows["truncated"].append(truncated)
         rows["logp"].append(logp)
+        rows["sampled"].append(not g if sampled is None else sampled)
         self.t += 1
         if len(rows["reward"]) == SEQ_LEN or terminated or truncated:
             self._flush(next_obs)
@@ -128,6 +131,7 @@ class ChunkRecorder:
             terminated=np.array(r["terminated"], np.uint8),
             truncated=np.array(r["truncated"], np.uint8),
             logp=np.array(r["logp"], np.float32),
+            sampled=np.array(r["sampled"], np.uint8),
             next_depth=next_obs["depth"].astype(np.float32),
             next_features=next_obs["features"].astype(np.float32),
             state=self._start["state"],
@@ -151,8 +155,13 @@ def run_episode(
     on_step: Callable[[int, Decision | None], None] | None = None,
     before_step: Callable[[dict], None] | None = None,
     on_transition: Callable[[StepInfo], None] | None = None,
+    action_repeat: int = 1,
 ) -> EpisodeStats:
     """Fly one episode; `expert=None` is the Normal Test / pure RL, otherwise Algorithm 1's blend.
+
+    `action_repeat` k (AlgoConfig.action_repeat): pi_theta's draw (or its mean) is flown for k steps before
+    the next draw counts; the policy still runs on every frame, so its LSTM follows the whole flight, and a
+    step the expert flew ends the hold (pi_theta draws afresh when it gets control back).
 
     `before_step(obs)` runs before every step, before the expert is asked: the actor waits there for a grant
     of frames (iarl.flow) and swaps weights; it may raise InterruptedError to abandon the episode.
@@ -163,6 +172,9 @@ def run_episode(
     )
     runner.reset()
     stats = EpisodeStats(scenario=info["scenario"])
+    if action_repeat < 1:
+        raise ValueError(f"action_repeat must be at least 1, not {action_repeat}")
+    held, held_logp, hold_left = None, 0.0, 0  # the draw being flown, its log-prob, steps it still flies
     while True:
         if before_step is not None:
             before_step(obs)
@@ -172,6 +184,13 @@ def run_episode(
         action, logp, _mu = runner.step(obs["depth"], obs["features"], rng, deterministic=deterministic)
         g = decision.g if decision is not None else 0
         a_ref = decision.a_ref if decision is not None else _NO_REF
+        drew = hold_left == 0 and not g
+        if g:
+            hold_left = 0  # the expert's take-over ends the hold
+        elif drew:
+            held, held_logp, hold_left = action, logp, action_repeat - 1
+        else:
+            action, logp, hold_left = held, held_logp, hold_left - 1
         flown = a_ref if g else action
         next_obs, r, terminated, truncated, info = env.step(np.clip(flown, -1.0, 1.0))
         stats.steps += 1
@@ -183,7 +202,7 @@ def run_episode(
                 a_ref if g else action
             )  # a_mix as stored: a_ref where the expert flew, the raw sample otherwise
             recorder.after_step(
-                np.asarray(stored, np.float32), a_ref, g, r, terminated, truncated, logp, next_obs
+                np.asarray(stored, np.float32), a_ref, g, r, terminated, truncated, logp, next_obs, drew
             )
         if on_step is not None:
             on_step(g, decision)

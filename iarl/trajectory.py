@@ -95,6 +95,10 @@ STEP_ARRAYS: dict[str, tuple[str, tuple]] = {
     "terminated": ("uint8", ("T",)),  # collision or goal
     "truncated": ("uint8", ("T",)),  # 600-step time limit
     "logp": ("float32", ("T",)),  # behaviour log-prob of `action` under pi_theta of `version`
+    # 1 where `action` is pi_theta's draw at this very step; 0 where the drone flew on pi_theta's draw of an
+    # earlier step (action repeat, AlgoConfig.action_repeat) or the expert flew (g = 1). The policy-gradient
+    # terms run over these steps only: on the others the action was not chosen by pi_theta(.|s_t).
+    "sampled": ("uint8", ("T",)),
 }
 
 
@@ -122,6 +126,12 @@ class Chunk:
     # window mode: up to SEQ_LEN - 1 frames before t0 of the same episode, so the first windows are whole
     context_depth: np.ndarray = field(default_factory=lambda: np.zeros((0, DEPTH_H, DEPTH_W), np.float32))
     context_features: np.ndarray = field(default_factory=lambda: np.zeros((0, N_FEATURES), np.float32))
+    # see STEP_ARRAYS; None: every step the policy flew drew its own action (no action repeat)
+    sampled: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.sampled is None:
+            self.sampled = (np.asarray(self.g) == 0).astype(np.uint8)
 
     def __len__(self) -> int:
         return int(self.reward.shape[0])
@@ -163,7 +173,7 @@ class Chunk:
             if not np.all(np.isfinite(getattr(self, name))):
                 raise ChunkError("non_finite", f"{name} has non-finite values")
         # ranges after finiteness: NaN compares false and would slip through a range test
-        for name in ("g", "terminated", "truncated"):
+        for name in ("g", "terminated", "truncated", "sampled"):
             if np.any(getattr(self, name) > 1):
                 raise ChunkError("out_of_range", f"{name} must be 0 or 1")
         _within(self.reward, "reward", lim.reward_min, lim.reward_max)
@@ -177,6 +187,10 @@ class Chunk:
         if self.state.shape[0] == 4:  # rows (h_pi, c_pi, h_v, c_v)
             _within(self.state[0::2], "LSTM state h", -lim.state_h_max, lim.state_h_max)
             _within(self.state[1::2], "LSTM state c", -lim.state_c_max, lim.state_c_max)
+        if np.any((self.sampled == 1) & (self.g == 1)):
+            raise ChunkError(
+                "bad_value", "a step the expert flew (g = 1) cannot be pi_theta's draw (sampled = 1)"
+            )
 
 
 _FLOAT_ARRAYS = (

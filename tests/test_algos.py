@@ -250,10 +250,15 @@ def test_variants_masks() -> None:
     assert noim.alpha == 0.0 and noim.name == "iarl-noim"
     ppo = make_algorithm("ppo", SMALL, small_cfg())
     t = ppo.prepare(b)
-    assert bool(t.on.all())  # no expert: every valid step is on-policy
+    # no expert: g is never 1 in PPO's data, and every step that drew its action is on-policy
+    assert torch.equal(t.on, b.sampled) and bool(t.on.any())
     assert ppo.losses(b, torch.arange(b.n_rows), t)["imitation_loss"].item() == 0.0
     iarl = make_algorithm("iarl", SMALL, small_cfg())
     assert torch.equal(iarl.prepare(b).on, ~b.g)
+    # under action repeat only the step that drew an action carries a ratio, for PPO and IARL alike
+    held = dataclasses.replace(b, sampled=b.sampled & (torch.arange(b.n_steps) % 4 == 0))
+    assert torch.equal(ppo.prepare(held).on, held.sampled)
+    assert torch.equal(iarl.prepare(held).on, held.sampled & ~held.g)
     with pytest.raises(ValueError):
         make_algorithm("a3c", SMALL, small_cfg())
     with pytest.raises(ValueError, match="batch is for"):

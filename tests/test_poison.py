@@ -136,6 +136,17 @@ def test_action_flown_by_the_expert_is_inside_the_action_box() -> None:
     assert reason_of(_mutated(at_intervened_step)) == "out_of_range"
 
 
+def test_a_step_the_expert_flew_cannot_claim_a_policy_draw() -> None:
+    def drawn_and_intervened(a: dict) -> None:
+        i = int(np.flatnonzero(a["g"] == 0)[0])
+        a["g"][i] = 1  # a_ref-free step: the action stays the policy's, in the box, so only the flags clash
+        a["action"][i] = [0.5, 0.0]
+        a["sampled"][i] = 1
+
+    assert reason_of(_mutated(drawn_and_intervened)) == "bad_value"
+    assert reason_of(_mutated(_set("sampled", 2))) == "out_of_range"
+
+
 def test_rejections_are_counted_by_reason(caplog) -> None:
     rej = Rejections("traj_poison_test", logging.getLogger("test_poison"))
     payloads = [

@@ -34,7 +34,7 @@ from iarl.config import ACTION_DIM, DEPTH_H, DEPTH_W, N_FEATURES, SEQ_LEN, AlgoC
 from iarl.policy.model import SeqInputs, check_seq_mode, window_index
 from iarl.trajectory import Chunk
 
-FLAT_FIELDS = ("action", "a_ref", "g", "reward", "r_mix", "logp", "terminated", "truncated", "row")
+FLAT_FIELDS = ("action", "a_ref", "g", "reward", "r_mix", "logp", "terminated", "truncated", "sampled", "row")
 
 
 @dataclass
@@ -63,6 +63,7 @@ class Batch:
     logp: Tensor  # (n,) behaviour log-prob of `action`
     terminated: Tensor  # (n,) bool
     truncated: Tensor  # (n,) bool
+    sampled: Tensor  # (n,) bool: `action` is pi_theta's draw at this step (Chunk.sampled)
     row: Tensor  # (n,) long: the row of each step
 
     # --- construction ---------------------------------------------------------------------------------
@@ -165,6 +166,7 @@ class Batch:
             logp=torch.from_numpy(cat["logp"].astype(np.float32)),
             terminated=torch.from_numpy(cat["terminated"].astype(bool)),
             truncated=torch.from_numpy(cat["truncated"].astype(bool)),
+            sampled=torch.from_numpy(cat["sampled"].astype(bool)),
             row=torch.from_numpy(cat["row"]),
         )
 
@@ -301,9 +303,10 @@ class Batch:
     @classmethod
     def from_state_dict(cls, state: dict) -> Batch:
         m = state["meta"]
-        return cls(
-            mode=m["mode"], window=m["window"], ctx=m["ctx"], intervention_penalty=m["b"], **state["tensors"]
-        )
+        tensors = dict(state["tensors"])
+        # a replay saved before action repeat existed: every step the policy flew was its own draw
+        tensors.setdefault("sampled", ~tensors["g"])
+        return cls(mode=m["mode"], window=m["window"], ctx=m["ctx"], intervention_penalty=m["b"], **tensors)
 
 
 def synthetic_chunks(

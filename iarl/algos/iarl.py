@@ -65,7 +65,10 @@ def adapt_beta(beta: float, kl: float, d_targ: float) -> float:
 class IterationData:
     """What an iteration computes once, before its epochs (flat over the batch's valid steps)."""
 
-    on: torch.Tensor  # bool: flown by pi_theta (g = 0); the surrogate and KL run over these
+    on: (
+        torch.Tensor
+    )  # bool: pi_theta drew the action flown (Batch.sampled); the surrogate and KL run over these
+    imitated: torch.Tensor  # bool: the expert flew (g = 1) and the imitation term runs over these
     values: torch.Tensor  # V(s_t) before the update
     adv: torch.Tensor  # GAE advantages, normalised over `on`
     target: torch.Tensor  # n-step value targets
@@ -89,6 +92,17 @@ def compute_targets(
     adv = gae(r, v, nv, term, e, gamma=gamma, lam=lam)
     target = nstep_returns(r, nv, term, e, gamma=gamma)
     return torch.from_numpy(adv).to(values.device), torch.from_numpy(target).to(values.device)
+
+
+def step_discounts(cfg: AlgoConfig) -> tuple[float, float]:
+    """(gamma, lambda) per 10 Hz step: the configured ones, or with `discount_per_decision` their
+    action_repeat-th roots, so that one decision of action_repeat steps is discounted by gamma."""
+    if cfg.action_repeat < 1:
+        raise ValueError(f"action_repeat must be at least 1, not {cfg.action_repeat}")
+    if not cfg.discount_per_decision:
+        return cfg.gamma, cfg.lam
+    k = 1.0 / cfg.action_repeat
+    return cfg.gamma**k, cfg.lam**k
 
 
 class IARL(Algorithm):
@@ -214,7 +228,7 @@ class IARL(Algorithm):
         """eq. IARL-PPO and eq. ValueLoss on one minibatch of rows (means over the minibatch's steps);
         `replay` (a Batch and its rows) adds those rows' intervened steps to the imitation sum."""
         inp, step = b.inputs(rows)
-        on, intervened = t.on[step], ~t.on[step] & b.g[step]
+        on, intervened = t.on[step], t.imitated[step]
         n0, n1 = on.sum().clamp(min=1), intervened.sum().clamp(min=1)
         shared = self.algo_cfg.loss_mean == "all_steps"
         n_all = torch.tensor(float(step.shape[0]), device=step.device).clamp(min=1)
@@ -253,12 +267,16 @@ class IARL(Algorithm):
     def prepare(self, b: Batch) -> IterationData:
         """Steps 1-3 of an iteration: values, pi_theta', advantages and targets (no gradient)."""
         cfg = self.algo_cfg
-        # steps flown by pi_theta (g = 0) carry the surrogate and the KL; g = 1 steps the imitation term
-        on = ~b.g if self.uses_expert else torch.ones_like(b.g)
+        # steps where pi_theta drew the action flown (g = 0, and the first step of each hold under action
+        # repeat) carry the surrogate and the KL; g = 1 steps the imitation term
+        on = b.sampled & ~b.g if self.uses_expert else b.sampled.clone()
+        imitated = b.g.clone() if self.uses_expert else torch.zeros_like(b.g)
         # 1. values V(s_t), V(s_{T+1}) and pi_theta' = the weights before this update
         values, old_mu, boot = self.evaluate(b)
-        # 2. GAE advantages and n-step targets over each contiguous segment, with r_mix
-        adv, target = compute_targets(b, values, boot, cfg.gamma, cfg.lam)
+        # 2. GAE advantages and n-step targets over each contiguous segment, with r_mix; a held step's TD
+        # residual belongs to the draw that flies it, so the advantage of a draw sums its whole hold
+        gamma, lam = step_discounts(cfg)
+        adv, target = compute_targets(b, values, boot, gamma, lam)
         adv_raw_mean = float(adv.mean()) if b.n_steps else 0.0
         # 3. normalise advantages over the g = 0 steps
         if int(on.sum()) > 1:
@@ -270,7 +288,9 @@ class IARL(Algorithm):
             target_norm = self.value_norm.normalize(target)
         else:
             target_norm = target
-        return IterationData(on, values, adv, target, target_norm, old_mu, old_log_std, adv_raw_mean)
+        return IterationData(
+            on, imitated, values, adv, target, target_norm, old_mu, old_log_std, adv_raw_mean
+        )
 
     def _update(self, batch: Batch) -> dict[str, float]:
         cfg = self.algo_cfg
@@ -310,7 +330,7 @@ class IARL(Algorithm):
         stats = {k: float(torch.stack(v).mean()) if v else 0.0 for k, v in sums.items()}
         # how well the weights before this update fit the take-overs they had not yet seen: what the imitation
         # term carries from one batch to the next (imitation_loss is the fit on the batch being trained)
-        incoming = b.g & ~t.on
+        incoming = t.imitated
         stats["imitation_loss_incoming"] = (
             float((t.old_mu[incoming] - b.a_ref[incoming]).pow(2).sum(-1).mean())
             if bool(incoming.any())
@@ -329,7 +349,7 @@ class IARL(Algorithm):
             "value_norm_std": self.value_norm.std if self.value_norm is not None else 1.0,
             "frames": float(b.n_steps),
             "on_policy_frames": float(t.on.sum()),
-            "intervened_frac": float((~t.on).float().mean()),
+            "intervened_frac": float(b.g.float().mean()),
             "sequences": float(b.n_rows),
             "epochs": float(cfg.epochs),
             "update_s": elapsed,

@@ -57,7 +57,19 @@ FIELDS: dict[str, dict[str, str]] = {
     "traj": {
         **dict.fromkeys(("actor", "episode", "seq", "version", "scenario", "t0"), _S),
         **dict.fromkeys(
-            ("depth", "features", "action", "a_ref", "g", "reward", "terminated", "truncated", "logp"), _C
+            (
+                "depth",
+                "features",
+                "action",
+                "a_ref",
+                "g",
+                "reward",
+                "terminated",
+                "truncated",
+                "logp",
+                "sampled",
+            ),
+            _C,
         ),
         **dict.fromkeys(("next_depth", "next_features", "state", "context_depth", "context_features"), _C),
     },
