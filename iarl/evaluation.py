@@ -9,6 +9,7 @@ version's score is reproducible; `deterministic=True` flies the mean action inst
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -99,3 +100,102 @@ def evaluate(
         per_scene_nt=[_row(s) for s in nt],
         per_scene_iat=[_row(s) for s in iat],
     )
+
+
+# --- a final test of many episodes -----------------------------------------------------------------------------
+
+Z95 = 1.959964  # two-sided 95% quantile of the standard normal
+
+
+def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """95% Wilson score interval of a binomial proportion (it stays inside [0, 1] and is not empty at 0 or n)."""
+    if n <= 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def pooled_summary(reports: Sequence[EvalReport]) -> dict:
+    """Both tests of several evaluations of one weights version (e.g. seeds 0-4), pooled per test scene.
+
+    Each figure is the mean over scenes of the scene's mean over its episodes, as a single evaluation's is.
+    Normal-Test collisions come with a 95% Wilson interval over all the episodes (treating them as one binomial
+    sample is conservative: stratifying by scene only narrows it). IR comes with a 95% normal interval from
+    the stratified standard error, sqrt(sum_s var_s / k_s) / S, i.e. the noise of the episodes on this fixed
+    set of scenes, not the spread between scenes."""
+    if not reports:
+        raise ValueError("nothing to pool")
+    by_scene_nt: dict[int, list[dict]] = {}
+    by_scene_iat: dict[int, list[dict]] = {}
+    for rep in reports:
+        for row in rep.per_scene_nt:
+            by_scene_nt.setdefault(int(row["scene"]), []).append(row)
+        for row in rep.per_scene_iat:
+            by_scene_iat.setdefault(int(row["scene"]), []).append(row)
+
+    def scene_mean(by_scene: dict[int, list[dict]], key: str) -> float:
+        return float(np.mean([np.mean([float(r[key]) for r in rows]) for rows in by_scene.values()]))
+
+    n_nt = sum(len(rows) for rows in by_scene_nt.values())
+    collided = sum(bool(r["collision"]) for rows in by_scene_nt.values() for r in rows)
+    lo, hi = wilson_interval(collided, n_nt)
+    ir = scene_mean(by_scene_iat, "ir")
+    var = sum(
+        float(np.var([r["ir"] for r in rows], ddof=1)) / len(rows) if len(rows) > 1 else 0.0
+        for rows in by_scene_iat.values()
+    )
+    se = math.sqrt(var) / len(by_scene_iat)
+    return {
+        "evaluations": len(reports),
+        "scenes": len(by_scene_nt),
+        "episodes_per_test": n_nt,
+        "nt_collision": {"rate": scene_mean(by_scene_nt, "collision"), "lo": lo, "hi": hi, "episodes": n_nt},
+        "ir": {"mean": ir, "se": se, "lo": max(0.0, ir - Z95 * se), "hi": ir + Z95 * se},
+        "iat_collision": scene_mean(by_scene_iat, "collision"),
+        "nt_success": scene_mean(by_scene_nt, "success"),
+        "r_nt": scene_mean(by_scene_nt, "reward"),
+        "r_iat": scene_mean(by_scene_iat, "reward_mix"),
+    }
+
+
+def evaluate_seeds(
+    runner: PolicyRunner,
+    version: int,
+    seeds: Sequence[int],
+    gate_path: str,
+    n_scenes: int = 10,
+    deterministic: bool = False,
+    should_stop: Callable[[], bool] | None = None,
+    progress: Callable[[int, EvalReport], None] | None = None,
+) -> list[EvalReport] | None:
+    """Both tests on the first `n_scenes` test scenes, once per seed (the seed of G's draws and of the policy's
+    samples, as a live evaluation with `--seed` uses it); None if `should_stop` interrupted it."""
+    from iarl.expert.gate import GateModel
+
+    scenes = scen.split(scen.generate())[1][:n_scenes]
+    env = NavigationEnv(scenes=scenes)
+    gate = GateModel(gate_path)
+    reports: list[EvalReport] = []
+    try:
+        for seed in seeds:
+            expert = Expert(gate=gate, mode="gated", seed=int(seed))
+            rep = evaluate(
+                runner,
+                version,
+                env,
+                expert,
+                scenes,
+                seed=int(seed),
+                deterministic=deterministic,
+                should_stop=should_stop,
+            )
+            if rep is None:
+                return None
+            reports.append(rep)
+            if progress is not None:
+                progress(int(seed), rep)
+    finally:
+        env.close()
+    return reports

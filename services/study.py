@@ -5,7 +5,8 @@ keeping `config.json`, `eval.jsonl`, `versions.jsonl`, the checkpoint and the lo
 budget gets `done.json` and `final_weights.npz` (float16, about 1 MB) and is skipped from then on; an
 interrupted pair resumes from its checkpoint (the learner continues the version count, the evaluator appends),
 so a study spans as many sittings as it needs. Pairs run seed-major (every method of seed 0, then seed 1, ...),
-so a first full table exists as early as possible. One line shows pairs done, the current pair's progress and
+so a first full table exists as early as possible. A finished pair's final weights then fly both tests once per
+evaluation seed 0..K-1 (`--final-episodes`, `final_eval.json`), so the table's final figures carry intervals. One line shows pairs done, the current pair's progress and
 an ETA for the whole study. `iarl report results/NAME` turns it into the paper's table and figures.
 """
 
@@ -22,6 +23,7 @@ from iarl.algorithms import NAMES
 from iarl.report import PAPER_ORDER
 from services.common import ServiceError, recorded_args, run_service
 
+FINAL_TEST = "final_eval.json"  # a finished pair's final weights, both tests, several episodes per scene
 # the paper's columns by default; methods that are not the paper's (iarl-replay) run when named
 ALGOS = tuple(sorted(NAMES, key=lambda n: PAPER_ORDER.index(n) if n in PAPER_ORDER else len(PAPER_ORDER)))
 
@@ -57,6 +59,13 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         help="the evaluator's niceness (default: 0). A study needs every 10,000-frame test, and the evaluator is "
         "one thread: at an equal share it keeps both cores busy while training runs, where at +10 it would "
         "skip tests or leave a backlog for one core at the end",
+    )
+    p.add_argument(
+        "--final-episodes",
+        type=int,
+        default=5,
+        help="a finished pair's final weights fly both tests this many times per test scene (evaluation seeds "
+        f"0..K-1) into {FINAL_TEST}, so the table's final figures have error bars (default: 5; 0: none)",
     )
     p.add_argument("--max-pairs", type=int, default=0, help="stop after this many pairs (0 = all)")
     p.add_argument("--quiet", action="store_true", help="no live status line")
@@ -112,6 +121,90 @@ def export_final_weights(pair_dir: Path, algo: str, seed: int) -> Path:
     return out
 
 
+def final_test(
+    pair_dir: Path,
+    algo: str,
+    episodes: int,
+    stop: threading.Event,
+    n_scenes: int = 10,
+    quiet: bool = False,
+) -> bool:
+    """Fly the pair's final weights in both tests on the first `n_scenes` test scenes (those of its live tests)
+    with evaluation seeds 0..episodes-1 and write FINAL_TEST (`iarl.evaluation.pooled_summary` and every
+    evaluation); False if interrupted."""
+    import torch
+
+    from iarl.algorithms import policy_mode
+    from iarl.config import ModelConfig
+    from iarl.evaluation import evaluate_seeds, pooled_summary
+    from iarl.expert.gate_fit import ensure_default_gate
+    from iarl.policy.model import PolicyRunner
+    from iarl.report import load_weights_npz, read_jsonl
+
+    config_path = pair_dir / "config.json"
+    config = json.loads(config_path.read_text()) if config_path.is_file() else {}
+    versions = read_jsonl(pair_dir / "versions.jsonl")
+    version = max((int(v["version"]) for v in versions if isinstance(v.get("version"), int)), default=0)
+    mode = policy_mode("auto", algo)
+    runner = PolicyRunner(
+        ModelConfig(),
+        config.get("seq_mode", "chunk"),
+        weights=load_weights_npz(pair_dir / "final_weights.npz"),
+    )
+    gate = str(ensure_default_gate(log=lambda m: print(m, file=sys.stderr)))
+    t0 = time.monotonic()
+
+    def progress(seed: int, rep) -> None:
+        if not quiet:
+            print(
+                f"iarl study: final test of {pair_dir.name} ({mode}), seed {seed + 1}/{episodes}: IR {rep.ir:.3f}, "
+                f"Normal-Test collisions {rep.collision_rate_nt:.0%} ({time.monotonic() - t0:.0f} s)",
+                file=sys.stderr,
+            )
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # batch-1 inference: a second thread only waits at every op's barrier
+    try:
+        reports = evaluate_seeds(
+            runner,
+            version,
+            range(episodes),
+            gate,
+            n_scenes=n_scenes,
+            deterministic=mode == "mean",
+            should_stop=stop.is_set,
+            progress=progress,
+        )
+    finally:
+        torch.set_num_threads(threads)
+    if reports is None:
+        return False
+    result = {
+        "algo": algo,
+        "version": version,
+        "policy_mode": mode,
+        "eval_seeds": list(range(episodes)),
+        "wall_s": time.monotonic() - t0,
+        "summary": pooled_summary(reports),
+        "reports": [r.to_dict() for r in reports],
+    }
+    (pair_dir / FINAL_TEST).write_text(json.dumps(result, indent=1))
+    return True
+
+
+def _final_tested(pair_dir: Path, algo: str, args: argparse.Namespace, stop: threading.Event) -> bool:
+    """The pair's final test exists or has just been flown (True), or was interrupted (False)."""
+    if args.final_episodes <= 0 or (pair_dir / FINAL_TEST).is_file():
+        return True
+    if final_test(pair_dir, algo, args.final_episodes, stop, args.eval_scenes, args.quiet):
+        return True
+    print(
+        f"iarl study: stopped in {pair_dir.name}'s final test; run the same command to fly it",
+        file=sys.stderr,
+    )
+    return False
+
+
 def main(args: argparse.Namespace) -> int:
     return run_service("study", lambda stop: _study(args, stop))
 
@@ -146,6 +239,8 @@ def _study(args: argparse.Namespace, stop: threading.Event) -> int:
         name = f"{algo}-s{seed}"
         pair_dir = root / name
         if (pair_dir / "done.json").is_file():
+            if not _final_tested(pair_dir, algo, args, stop):
+                return 130
             continue
         orphans = set_aside_orphans(pair_dir)
         if orphans:
@@ -217,6 +312,8 @@ def _study(args: argparse.Namespace, stop: threading.Event) -> int:
                 {"algo": algo, "seed": seed, "frames": frames, "wall_s_last_sitting": time.monotonic() - t0}
             )
         )
+        if not _final_tested(pair_dir, algo, args, stop):
+            return 130
     done = sum((root / f"{a}-s{s}" / "done.json").is_file() for a, s in pairs)
     print(f"iarl study {args.name}: {done}/{len(pairs)} pairs done; `iarl report {root}` writes the report")
     return 0

@@ -152,7 +152,8 @@ def test_study_rejects_an_unknown_algorithm(tmp_path, capsys) -> None:
 @pytest.mark.slow
 def test_study_resumes_an_interrupted_pair_and_skips_a_finished_one(tmp_path) -> None:
     argv = ["study", "t", "--algos", "ppo", "--seeds", "0", "--preset", "smoke", "--total-frames", "1000"]
-    argv += ["--iteration-frames", "500", "--actors", "1", "--eval-scenes", "1", "--quiet"]
+    argv += ["--iteration-frames", "500", "--actors", "1", "--eval-scenes", "1", "--final-episodes", "2"]
+    argv += ["--quiet"]
     argv += ["--results-dir", str(tmp_path), "--port", str(free_port())]
     pair = tmp_path / "t" / "ppo-s0"
     first = Proc("study1", argv, tmp_path)
@@ -184,6 +185,10 @@ def test_study_resumes_an_interrupted_pair_and_skips_a_finished_one(tmp_path) ->
     assert versions == sorted(set(versions))  # the version count continued, never restarted
     with np.load(pair / "final_weights.npz") as z:
         assert z.files and all(np.isfinite(z[k]).all() for k in z.files)
+    final = json.loads((pair / "final_eval.json").read_text())  # both tests, once per evaluation seed
+    assert final["eval_seeds"] == [0, 1] and len(final["reports"]) == 2
+    assert final["summary"]["episodes_per_test"] == 2 and final["policy_mode"] == "sample"
+    assert final["version"] == versions[-1]
 
     t0 = time.monotonic()
     third = subprocess.run(
@@ -192,6 +197,74 @@ def test_study_resumes_an_interrupted_pair_and_skips_a_finished_one(tmp_path) ->
     assert third.returncode == 0 and "1/1 pairs done" in third.stdout
     assert "pair 1/1" not in third.stderr  # nothing was started
     assert time.monotonic() - t0 < 60
+
+
+def _report(version: int, per_scene: dict[int, list[tuple[bool, float]]]) -> dict:
+    """An EvalReport dict: per scene, (Normal-Test collision, IAT episode IR)."""
+    nt = [
+        {
+            "scene": s,
+            "reward": 10.0,
+            "reward_mix": 9.0,
+            "steps": 100,
+            "ir": 0.0,
+            "collision": c,
+            "success": not c,
+        }
+        for s, rows in per_scene.items()
+        for c, _ in rows
+    ]
+    iat = [
+        {
+            "scene": s,
+            "reward": 10.0,
+            "reward_mix": 9.0,
+            "steps": 100,
+            "ir": ir,
+            "collision": False,
+            "success": True,
+        }
+        for s, rows in per_scene.items()
+        for _, ir in rows
+    ]
+    return {"version": version, "r_nt": 10.0, "r_iat": 9.0, "ir": 0.0, "collision_rate_nt": 0.0,
+            "success_rate_nt": 1.0, "collision_rate_iat": 0.0, "n_scenes": len(per_scene),
+            "per_scene_nt": nt, "per_scene_iat": iat}  # fmt: skip
+
+
+def test_wilson_interval_against_published_values() -> None:
+    from iarl.evaluation import wilson_interval
+
+    lo, hi = wilson_interval(5, 10)
+    assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)
+    lo, hi = wilson_interval(0, 50)  # no collision in 50 episodes still leaves up to 7.1%
+    assert lo == 0.0 and hi == pytest.approx(1.959964**2 / (50 + 1.959964**2), abs=1e-6)
+
+
+def test_final_tests_pool_per_scene_and_reach_the_table(tmp_path) -> None:
+    from iarl.evaluation import EvalReport, pooled_summary
+
+    # two evaluations (seeds) of scenes 90 and 91: scene 90 collides once of 2, scene 91 never;
+    # IRs per scene: 90 -> 0.02, 0.04 (mean 0.03, var 0.0002); 91 -> 0.01, 0.01 (mean 0.01, var 0)
+    a = _report(7, {90: [(True, 0.02)], 91: [(False, 0.01)]})
+    b = _report(7, {90: [(False, 0.04)], 91: [(False, 0.01)]})
+    pooled = pooled_summary([EvalReport(**a), EvalReport(**b)])
+    assert pooled["episodes_per_test"] == 4 and pooled["scenes"] == 2
+    assert pooled["nt_collision"]["rate"] == pytest.approx(0.25)  # (1/2 + 0/2) / 2
+    assert pooled["ir"]["mean"] == pytest.approx(0.02)  # (0.03 + 0.01) / 2
+    assert pooled["ir"]["se"] == pytest.approx(np.sqrt(0.0002 / 2) / 2)  # sqrt(sum var_s / k_s) / S
+    assert pooled["ir"]["lo"] == pytest.approx(0.02 - 1.959964 * np.sqrt(0.0001) / 2)
+
+    _write_pair(tmp_path, "iarl-s0", [_row(v, 0.1, 0.1) for v in range(6)], 1000)
+    (tmp_path / "iarl-s0" / "final_eval.json").write_text(
+        json.dumps({"eval_seeds": [0, 1], "summary": pooled, "reports": [a, b]})
+    )
+    _write_pair(tmp_path, "ppo-s0", [_row(v, 0.3, 0.3) for v in range(6)], 1000)  # no final test yet
+    s = report.summarize(report.load_study(tmp_path))
+    assert s["iarl"]["final_test"]["pooled"] == pooled and "final_test" not in s["ppo"]
+    table = report.table_markdown(s)
+    assert "25% [5, 70] (4 ep.)" in table  # Wilson 1 of 4: [4.6%, 69.9%]
+    assert "2.0% [1.0, 3.0] (4 ep.)" in table  # 0.02 -+ 1.96 x 0.005
 
 
 def test_report_cli_says_what_is_missing(tmp_path) -> None:

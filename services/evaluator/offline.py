@@ -31,6 +31,14 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         "(the mean for SL and DAgger, samples otherwise)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of G's draws and the policy's samples")
+    p.add_argument(
+        "--episodes-per-scene",
+        type=int,
+        default=1,
+        metavar="K",
+        help="fly both tests K times per scene, with seeds SEED..SEED+K-1, and report the pooled figures with "
+        "95%% intervals (default: 1, one evaluation as the live evaluator flies it)",
+    )
     p.add_argument("--json", action="store_true", help="print the full report as JSON")
     return p
 
@@ -52,6 +60,8 @@ def _eval(args: argparse.Namespace, stop: threading.Event) -> int:
     from iarl.sim import scenarios as scen
     from iarl.sim.env import NavigationEnv
 
+    if args.episodes_per_scene < 1:
+        raise ServiceError(f"--episodes-per-scene must be at least 1, not {args.episodes_per_scene}")
     path = Path(args.checkpoint)
     if not path.is_file():
         raise ServiceError(f"checkpoint {path} not found: the learner writes <run-dir>/checkpoints/latest.pt")
@@ -70,6 +80,10 @@ def _eval(args: argparse.Namespace, stop: threading.Event) -> int:
     scenes = scen.split(scen.generate())[1][: args.scenes]
     env = NavigationEnv(scenes=scenes)
     version = int(ckpt["extra"].get("version", 0))
+    deterministic = algorithms.policy_mode(args.eval_policy, ckpt.get("algo")) == "mean"
+    if args.episodes_per_scene > 1:
+        env.close()
+        return _pooled(args, runner, version, str(gate.path), deterministic, stop)
     report = evaluate(
         runner,
         version,
@@ -77,7 +91,7 @@ def _eval(args: argparse.Namespace, stop: threading.Event) -> int:
         expert,
         scenes,
         seed=args.seed,
-        deterministic=algorithms.policy_mode(args.eval_policy, ckpt.get("algo")) == "mean",
+        deterministic=deterministic,
         should_stop=stop.is_set,  # Ctrl-C / SIGTERM end it within a step
     )
     env.close()
@@ -90,5 +104,45 @@ def _eval(args: argparse.Namespace, stop: threading.Event) -> int:
         print(
             f"version {report.version}: R_NT {report.r_nt:.1f}, R_IAT {report.r_iat:.1f}, IR {report.ir:.3f}, "
             f"Normal-Test collisions {report.collision_rate_nt:.0%}, success {report.success_rate_nt:.0%} over {report.n_scenes} scenes"
+        )
+    return 0
+
+
+def _pooled(
+    args: argparse.Namespace, runner, version: int, gate_path: str, deterministic: bool, stop: threading.Event
+) -> int:
+    """--episodes-per-scene K > 1: K evaluations pooled per scene (iarl.evaluation.pooled_summary)."""
+    from iarl.evaluation import evaluate_seeds, pooled_summary
+
+    seeds = range(args.seed, args.seed + args.episodes_per_scene)
+
+    def progress(seed: int, rep) -> None:
+        print(
+            f"seed {seed}: IR {rep.ir:.3f}, Normal-Test collisions {rep.collision_rate_nt:.0%}",
+            file=sys.stderr,
+        )
+
+    reports = evaluate_seeds(
+        runner,
+        version,
+        seeds,
+        gate_path,
+        n_scenes=args.scenes,
+        deterministic=deterministic,
+        should_stop=stop.is_set,
+        progress=progress,
+    )
+    if reports is None:
+        print("iarl eval: interrupted", file=sys.stderr)
+        return 130
+    summary = pooled_summary(reports)
+    if args.json:
+        print(json.dumps({"summary": summary, "reports": [r.to_dict() for r in reports]}, indent=2))
+    else:
+        c, ir = summary["nt_collision"], summary["ir"]
+        print(
+            f"version {version}, {summary['episodes_per_test']} episodes per test ({args.episodes_per_scene} per "
+            f"scene): IR {ir['mean']:.3f} [{ir['lo']:.3f}, {ir['hi']:.3f}], Normal-Test collisions "
+            f"{c['rate']:.0%} [{c['lo']:.0%}, {c['hi']:.0%}], success {summary['nt_success']:.0%} (95% intervals)"
         )
     return 0
