@@ -144,6 +144,7 @@ class AlgoConfig:
     # expert flew ends the hold. Only the drawn steps enter the surrogate and the KL (Chunk.sampled). The paper
     # does not say whether gamma and lambda are per step or per decision; with discount_per_decision they are
     # per decision (per step gamma ** (1 / action_repeat)). Default 1, 10 Hz decisions: see README, deviations.
+    # Only `iarl ablate` flies it (the actors and the evaluator of a cluster run fly one decision per step).
     action_repeat: int = 1
     discount_per_decision: bool = False
     sigma2_init: float = 1.8

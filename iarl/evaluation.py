@@ -117,20 +117,24 @@ def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, floa
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def pooled_summary(reports: Sequence[EvalReport]) -> dict:
+def pooled_summary(reports: Sequence[EvalReport], nt_deterministic: bool = False) -> dict:
     """Both tests of several evaluations of one weights version (e.g. seeds 0-4), pooled per test scene.
 
     Each figure is the mean over scenes of the scene's mean over its episodes, as a single evaluation's is.
     Normal-Test collisions come with a 95% Wilson interval over all the episodes (treating them as one binomial
     sample is conservative: stratifying by scene only narrows it). IR comes with a 95% normal interval from
     the stratified standard error, sqrt(sum_s var_s / k_s) / S, i.e. the noise of the episodes on this fixed
-    set of scenes, not the spread between scenes."""
+    set of scenes, not the spread between scenes; it is None (no interval) unless every scene has two episodes.
+
+    `nt_deterministic`: the policy flies its mean, so without an expert's draws a scene's Normal-Test episode is
+    the same whatever the seed; only the first evaluation's Normal Test counts, so copies do not narrow the
+    interval."""
     if not reports:
         raise ValueError("nothing to pool")
     by_scene_nt: dict[int, list[dict]] = {}
     by_scene_iat: dict[int, list[dict]] = {}
-    for rep in reports:
-        for row in rep.per_scene_nt:
+    for i, rep in enumerate(reports):
+        for row in rep.per_scene_nt if i == 0 or not nt_deterministic else ():
             by_scene_nt.setdefault(int(row["scene"]), []).append(row)
         for row in rep.per_scene_iat:
             by_scene_iat.setdefault(int(row["scene"]), []).append(row)
@@ -141,18 +145,23 @@ def pooled_summary(reports: Sequence[EvalReport]) -> dict:
     n_nt = sum(len(rows) for rows in by_scene_nt.values())
     collided = sum(bool(r["collision"]) for rows in by_scene_nt.values() for r in rows)
     lo, hi = wilson_interval(collided, n_nt)
+    if not by_scene_nt or not by_scene_iat:
+        raise ValueError("the evaluations hold no scene")
     ir = scene_mean(by_scene_iat, "ir")
-    var = sum(
-        float(np.var([r["ir"] for r in rows], ddof=1)) / len(rows) if len(rows) > 1 else 0.0
-        for rows in by_scene_iat.values()
-    )
-    se = math.sqrt(var) / len(by_scene_iat)
+    se = None
+    if all(len(rows) > 1 for rows in by_scene_iat.values()):
+        var = sum(
+            float(np.var([r["ir"] for r in rows], ddof=1)) / len(rows) for rows in by_scene_iat.values()
+        )
+        se = math.sqrt(var) / len(by_scene_iat)
+    ir_lo, ir_hi = (max(0.0, ir - Z95 * se), min(1.0, ir + Z95 * se)) if se is not None else (None, None)
     return {
         "evaluations": len(reports),
         "scenes": len(by_scene_nt),
         "episodes_per_test": n_nt,
+        "episodes_iat": sum(len(rows) for rows in by_scene_iat.values()),
         "nt_collision": {"rate": scene_mean(by_scene_nt, "collision"), "lo": lo, "hi": hi, "episodes": n_nt},
-        "ir": {"mean": ir, "se": se, "lo": max(0.0, ir - Z95 * se), "hi": ir + Z95 * se},
+        "ir": {"mean": ir, "se": se, "lo": ir_lo, "hi": ir_hi},
         "iat_collision": scene_mean(by_scene_iat, "collision"),
         "nt_success": scene_mean(by_scene_nt, "success"),
         "r_nt": scene_mean(by_scene_nt, "reward"),

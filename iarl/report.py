@@ -96,7 +96,10 @@ def load_pair(path: Path) -> Pair | None:
     done_path = path / "done.json"
     done = json.loads(done_path.read_text()) if done_path.is_file() else None
     final_path = path / "final_eval.json"
-    final = json.loads(final_path.read_text()) if final_path.is_file() else None
+    try:
+        final = json.loads(final_path.read_text()) if final_path.is_file() else None
+    except ValueError:
+        final = None  # unreadable: as if not flown (the study writes it whole, so only a hand edit does this)
     evals = [by_version[v] for v in sorted(by_version)]
     return Pair(parsed[0], parsed[1], path, evals, frames_at, done, final)
 
@@ -141,10 +144,18 @@ def final_test_summary(pairs: Sequence[Pair]) -> dict:
     from iarl.evaluation import EvalReport, pooled_summary
 
     reports = [EvalReport(**r) for p in pairs for r in p.final["reports"]]
+    pooled = pooled_summary(reports)
+    deterministic = any(p.final.get("policy_mode") == "mean" for p in pairs)
+    if deterministic:  # the Normal Test of a mean-flying policy: each seed's first, not its copies
+        firsts = pooled_summary([EvalReport(**p.final["reports"][0]) for p in pairs])
+        pooled |= {k: firsts[k] for k in ("nt_collision", "nt_success", "r_nt", "episodes_per_test")}
     return {
         "per_seed": {str(p.seed): p.final["summary"] for p in pairs},
         "episodes_per_scene": [len(p.final["eval_seeds"]) for p in pairs],
-        "pooled": pooled_summary(reports),
+        "policy_mode": "mean" if deterministic else "sample",
+        # one binomial sample over every seed's episodes: the interval is the episodes' noise on these
+        # scenes; the spread between seeds is in per_seed and in the last-five rows
+        "pooled": pooled,
     }
 
 
@@ -197,12 +208,11 @@ def _fmt_final(final: dict | None, key: str) -> str:
         return "-"
     pooled = final["pooled"]
     f = pooled[key]
-    value = f["rate"] if key == "nt_collision" else f["mean"]
-    digits = 0 if key == "nt_collision" else 1
-    return (
-        f"{100 * value:.{digits}f}% [{100 * f['lo']:.{digits}f}, {100 * f['hi']:.{digits}f}] "
-        f"({pooled['episodes_per_test']} ep.)"
-    )
+    nt = key == "nt_collision"
+    value, digits = (f["rate"], 0) if nt else (f["mean"], 1)
+    n = pooled["episodes_per_test"] if nt else pooled.get("episodes_iat", pooled["episodes_per_test"])
+    interval = f" [{100 * f['lo']:.{digits}f}, {100 * f['hi']:.{digits}f}]" if f.get("lo") is not None else ""
+    return f"{100 * value:.{digits}f}%{interval} ({n} ep.)"
 
 
 # --- figures -------------------------------------------------------------------------------------------------

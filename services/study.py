@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import threading
 import time
@@ -146,11 +147,8 @@ def final_test(
     versions = read_jsonl(pair_dir / "versions.jsonl")
     version = max((int(v["version"]) for v in versions if isinstance(v.get("version"), int)), default=0)
     mode = policy_mode("auto", algo)
-    runner = PolicyRunner(
-        ModelConfig(),
-        config.get("seq_mode", "chunk"),
-        weights=load_weights_npz(pair_dir / "final_weights.npz"),
-    )
+    seq_mode = config.get("args", {}).get("seq_mode", "chunk")  # the pair's own `iarl up` flags
+    runner = PolicyRunner(ModelConfig(), seq_mode, weights=load_weights_npz(pair_dir / "final_weights.npz"))
     gate = str(ensure_default_gate(log=lambda m: print(m, file=sys.stderr)))
     t0 = time.monotonic()
 
@@ -185,10 +183,14 @@ def final_test(
         "policy_mode": mode,
         "eval_seeds": list(range(episodes)),
         "wall_s": time.monotonic() - t0,
-        "summary": pooled_summary(reports),
+        "seq_mode": seq_mode,
+        "summary": pooled_summary(reports, nt_deterministic=mode == "mean"),
         "reports": [r.to_dict() for r in reports],
     }
-    (pair_dir / FINAL_TEST).write_text(json.dumps(result, indent=1))
+    # written whole or not at all: a cut-off file would count as flown and never be flown again
+    tmp = pair_dir / (FINAL_TEST + ".tmp")
+    tmp.write_text(json.dumps(result, indent=1))
+    os.replace(tmp, pair_dir / FINAL_TEST)
     return True
 
 
@@ -196,7 +198,14 @@ def _final_tested(pair_dir: Path, algo: str, args: argparse.Namespace, stop: thr
     """The pair's final test exists or has just been flown (True), or was interrupted (False)."""
     if args.final_episodes <= 0 or (pair_dir / FINAL_TEST).is_file():
         return True
-    if final_test(pair_dir, algo, args.final_episodes, stop, args.eval_scenes, args.quiet):
+    try:
+        if final_test(pair_dir, algo, args.final_episodes, stop, args.eval_scenes, args.quiet):
+            return True
+    except (OSError, ValueError, KeyError) as e:  # e.g. final_weights.npz missing or unreadable
+        # one pair's final test must not hold the study's training back; the next run tries it again
+        print(
+            f"iarl study: {pair_dir.name}'s final test failed ({e}); skipping it this time", file=sys.stderr
+        )
         return True
     print(
         f"iarl study: stopped in {pair_dir.name}'s final test; run the same command to fly it",
@@ -221,6 +230,8 @@ def _study(args: argparse.Namespace, stop: threading.Event) -> int:
         )
     if not seeds:
         raise ServiceError("--seeds names no seed: pass e.g. --seeds 0,1")
+    if args.final_episodes == 1:
+        raise ServiceError("--final-episodes 1 gives no error bar: pass 0 (no final test) or at least 2")
     total = args.total_frames or preset(args.preset).total_frames
     root = Path(args.results_dir) / args.name
     root.mkdir(parents=True, exist_ok=True)

@@ -147,6 +147,14 @@ def test_a_step_the_expert_flew_cannot_claim_a_policy_draw() -> None:
     assert reason_of(_mutated(_set("sampled", 2))) == "out_of_range"
 
 
+def test_a_chunk_from_before_action_repeat_decodes_with_every_policy_step_a_draw() -> None:
+    chunk = small_chunks(1)[0]
+    msg = msgpack.unpackb(encode_chunk(chunk), raw=False)
+    del msg["sampled"]  # as an older actor's spool holds it
+    old = decode_chunk(msgpack.packb(msg, use_bin_type=True), hidden=SMALL.lstm_hidden)
+    np.testing.assert_array_equal(old.sampled, (chunk.g == 0).astype(np.uint8))
+
+
 def test_rejections_are_counted_by_reason(caplog) -> None:
     rej = Rejections("traj_poison_test", logging.getLogger("test_poison"))
     payloads = [

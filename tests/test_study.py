@@ -267,6 +267,33 @@ def test_final_tests_pool_per_scene_and_reach_the_table(tmp_path) -> None:
     assert "2.0% [1.0, 3.0] (4 ep.)" in table  # 0.02 -+ 1.96 x 0.005
 
 
+def test_a_mean_flying_policys_copied_normal_tests_do_not_narrow_the_interval(tmp_path) -> None:
+    from iarl.evaluation import EvalReport, pooled_summary, wilson_interval
+
+    # flown by its mean, a scene's Normal Test is the same episode under every seed: 2 scenes, not 6 episodes
+    same = [_report(4, {90: [(True, 0.02 * k)], 91: [(False, 0.01)]}) for k in (1, 2, 3)]
+    pooled = pooled_summary([EvalReport(**r) for r in same], nt_deterministic=True)
+    assert pooled["episodes_per_test"] == 2 and pooled["episodes_iat"] == 6
+    assert pooled["nt_collision"]["rate"] == pytest.approx(0.5)
+    assert pooled["nt_collision"]["hi"] == pytest.approx(wilson_interval(1, 2)[1])
+    # one episode per scene leaves no variance to estimate: no IR interval rather than one of zero width
+    single = pooled_summary([EvalReport(**same[0])])
+    assert single["ir"]["se"] is None and single["ir"]["lo"] is None
+
+    _write_pair(tmp_path, "dagger-s0", [_row(v, 0.1, 0.1) for v in range(6)], 1000)
+    final = {"eval_seeds": [0, 1, 2], "policy_mode": "mean", "summary": pooled, "reports": same}
+    (tmp_path / "dagger-s0" / "final_eval.json").write_text(json.dumps(final))
+    s = report.summarize(report.load_study(tmp_path))
+    assert s["dagger"]["final_test"]["pooled"]["episodes_per_test"] == 2
+    assert "50% [" in report.table_markdown(s) and "(2 ep.)" in report.table_markdown(s)
+
+
+def test_study_refuses_a_final_test_without_an_error_bar(tmp_path, capsys) -> None:
+    args = study.build_parser().parse_args(["t", "--results-dir", str(tmp_path), "--final-episodes", "1"])
+    assert study.main(args) == 2
+    assert "--final-episodes 1" in capsys.readouterr().err
+
+
 def test_report_cli_says_what_is_missing(tmp_path) -> None:
     r = subprocess.run(
         [sys.executable, "-m", "iarl.cli", "report", str(tmp_path / "nope")],

@@ -273,8 +273,8 @@ class IARL(Algorithm):
         imitated = b.g.clone() if self.uses_expert else torch.zeros_like(b.g)
         # 1. values V(s_t), V(s_{T+1}) and pi_theta' = the weights before this update
         values, old_mu, boot = self.evaluate(b)
-        # 2. GAE advantages and n-step targets over each contiguous segment, with r_mix; a held step's TD
-        # residual belongs to the draw that flies it, so the advantage of a draw sums its whole hold
+        # 2. GAE advantages and n-step targets over each contiguous segment, with r_mix; under action repeat a
+        # draw's advantage takes its held steps' TD residuals at (gamma lambda)^l, as GAE takes any later step's
         gamma, lam = step_discounts(cfg)
         adv, target = compute_targets(b, values, boot, gamma, lam)
         adv_raw_mean = float(adv.mean()) if b.n_steps else 0.0

@@ -18,6 +18,9 @@ from iarl.wire.fields import WireError, check_actor, encode_array, get_array, ge
 from iarl.wire.keys import NAME_RE
 
 _CHUNK_INTS = ("episode", "seq", "version", "scenario", "t0")
+# step arrays added to traj v1 after it shipped: a chunk spooled by an older actor (a drone's spool on disk)
+# lacks them and gets the Chunk's default (`sampled`: every step the policy flew drew its own action)
+OPTIONAL_STEP_ARRAYS = frozenset({"sampled"})
 # arrays of a chunk outside STEP_ARRAYS; all float32 (the encoder casts them)
 _CHUNK_EXTRA = ("next_depth", "next_features", "state", "context_depth", "context_features")
 
@@ -71,9 +74,10 @@ def decode_chunk(
         raise WireError("bad_shape", f"reward: shape {reward.shape}, want (T,) with T in 1..{SEQ_LEN}")
     arrays: dict[str, np.ndarray] = {"reward": reward}
     for name, (dtype, shape) in STEP_ARRAYS.items():
-        if name != "reward":
-            want = tuple(t if d == "T" else d for d in shape)
-            arrays[name] = get_array(msg, name, dtype=dtype, shape=want)
+        if name == "reward" or (name in OPTIONAL_STEP_ARRAYS and name not in msg):
+            continue
+        want = tuple(t if d == "T" else d for d in shape)
+        arrays[name] = get_array(msg, name, dtype=dtype, shape=want)
     arrays["next_depth"] = get_array(msg, "next_depth", dtype="float32", shape=(DEPTH_H, DEPTH_W))
     arrays["next_features"] = get_array(msg, "next_features", dtype="float32", shape=(N_FEATURES,))
     state = get_array(msg, "state", dtype="float32", shape=(None, None))
