@@ -162,6 +162,11 @@ def pooled_summary(reports: Sequence[EvalReport], nt_deterministic: bool = False
         "episodes_iat": sum(len(rows) for rows in by_scene_iat.values()),
         "nt_collision": {"rate": scene_mean(by_scene_nt, "collision"), "lo": lo, "hi": hi, "episodes": n_nt},
         "ir": {"mean": ir, "se": se, "lo": ir_lo, "hi": ir_hi},
+        # the seed-to-seed spread of one version: each evaluation's own figures, as a live test reports them
+        "per_evaluation": {
+            "ir": [float(rep.ir) for rep in reports],
+            "nt_collision": [float(rep.collision_rate_nt) for rep in reports],
+        },
         "iat_collision": scene_mean(by_scene_iat, "collision"),
         "nt_success": scene_mean(by_scene_nt, "success"),
         "r_nt": scene_mean(by_scene_nt, "reward"),
