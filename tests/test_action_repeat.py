@@ -110,10 +110,10 @@ def test_held_steps_carry_no_ratio(name: str) -> None:
         algo = make_algorithm(name, SMALL, small_cfg(), seed=0)
         t = algo.prepare(batch)
         out = algo.losses(batch, torch.arange(batch.n_rows), t)
-        losses.append(float(out["policy_loss"]))
+        losses.append(out["policy_loss"].item())
     assert losses[0] == losses[1]
     # and the drawn steps do carry it
     moved = dataclasses.replace(b, logp=torch.where(b.sampled, b.logp - 0.5, b.logp))
     algo = make_algorithm(name, SMALL, small_cfg(), seed=0)
     out = algo.losses(moved, torch.arange(moved.n_rows), algo.prepare(moved))
-    assert float(out["policy_loss"]) != losses[0]
+    assert out["policy_loss"].item() != losses[0]

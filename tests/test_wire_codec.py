@@ -85,6 +85,7 @@ ARRAY_FIELDS = (
     "terminated",
     "truncated",
     "logp",
+    "sampled",
     "next_depth",
     "next_features",
     "state",

@@ -7,6 +7,8 @@ schema's fields. A new schema is added here first: a schema without a `FIELDS` e
 
 from __future__ import annotations
 
+from iarl.trajectory import STEP_ARRAYS
+
 MiB = 1024 * 1024
 
 SCHEMA_VERSIONS: dict[str, int] = {
@@ -56,21 +58,7 @@ _S, _C = "scalar", "container"
 FIELDS: dict[str, dict[str, str]] = {
     "traj": {
         **dict.fromkeys(("actor", "episode", "seq", "version", "scenario", "t0"), _S),
-        **dict.fromkeys(
-            (
-                "depth",
-                "features",
-                "action",
-                "a_ref",
-                "g",
-                "reward",
-                "terminated",
-                "truncated",
-                "logp",
-                "sampled",
-            ),
-            _C,
-        ),
+        **dict.fromkeys(STEP_ARRAYS, _C),  # the chunk's per-step arrays (iarl.trajectory)
         **dict.fromkeys(("next_depth", "next_features", "state", "context_depth", "context_features"), _C),
     },
     # run and sig: the learner's Ed25519 signature over (run, version, hash), see `weights_signed_bytes`
