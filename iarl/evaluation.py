@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -117,6 +117,13 @@ def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, floa
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+def distinct_normal_tests(reports: Sequence[EvalReport]) -> list[EvalReport]:
+    """The evaluations of a policy flown by its mean, its copied Normal Tests left out: without an expert's
+    draws a scene's Normal-Test episode is the same under every seed, so only the first evaluation keeps its
+    Normal Test (an evaluation with no Normal-Test rows adds nothing to `pooled_summary`'s Normal-Test figures)."""
+    return [rep if i == 0 else replace(rep, per_scene_nt=[]) for i, rep in enumerate(reports)]
+
+
 def pooled_summary(reports: Sequence[EvalReport], nt_deterministic: bool = False) -> dict:
     """Both tests of several evaluations of one weights version (e.g. seeds 0-4), pooled per test scene.
 
@@ -126,15 +133,20 @@ def pooled_summary(reports: Sequence[EvalReport], nt_deterministic: bool = False
     the stratified standard error, sqrt(sum_s var_s / k_s) / S, i.e. the noise of the episodes on this fixed
     set of scenes, not the spread between scenes; it is None (no interval) unless every scene has two episodes.
 
-    `nt_deterministic`: the policy flies its mean, so without an expert's draws a scene's Normal-Test episode is
-    the same whatever the seed; only the first evaluation's Normal Test counts, so copies do not narrow the
-    interval."""
+    `nt_deterministic`: the policy flies its mean; its copied Normal Tests are left out
+    (`distinct_normal_tests`), so copies do not narrow the interval."""
     if not reports:
         raise ValueError("nothing to pool")
+    per_evaluation = {
+        "ir": [float(rep.ir) for rep in reports],
+        "nt_collision": [float(rep.collision_rate_nt) for rep in reports],
+    }
+    if nt_deterministic:
+        reports = distinct_normal_tests(reports)
     by_scene_nt: dict[int, list[dict]] = {}
     by_scene_iat: dict[int, list[dict]] = {}
-    for i, rep in enumerate(reports):
-        for row in rep.per_scene_nt if i == 0 or not nt_deterministic else ():
+    for rep in reports:
+        for row in rep.per_scene_nt:
             by_scene_nt.setdefault(int(row["scene"]), []).append(row)
         for row in rep.per_scene_iat:
             by_scene_iat.setdefault(int(row["scene"]), []).append(row)
@@ -163,10 +175,7 @@ def pooled_summary(reports: Sequence[EvalReport], nt_deterministic: bool = False
         "nt_collision": {"rate": scene_mean(by_scene_nt, "collision"), "lo": lo, "hi": hi, "episodes": n_nt},
         "ir": {"mean": ir, "se": se, "lo": ir_lo, "hi": ir_hi},
         # the seed-to-seed spread of one version: each evaluation's own figures, as a live test reports them
-        "per_evaluation": {
-            "ir": [float(rep.ir) for rep in reports],
-            "nt_collision": [float(rep.collision_rate_nt) for rep in reports],
-        },
+        "per_evaluation": per_evaluation,
         "iat_collision": scene_mean(by_scene_iat, "collision"),
         "nt_success": scene_mean(by_scene_nt, "success"),
         "r_nt": scene_mean(by_scene_nt, "reward"),

@@ -141,14 +141,14 @@ def summarize(pairs: Sequence[Pair]) -> dict:
 
 def final_test_summary(pairs: Sequence[Pair]) -> dict:
     """The final weights' tests of one method's seeds (final_eval.json), per seed and pooled over them."""
-    from iarl.evaluation import EvalReport, pooled_summary
+    from iarl.evaluation import EvalReport, distinct_normal_tests, pooled_summary
 
-    reports = [EvalReport(**r) for p in pairs for r in p.final["reports"]]
-    pooled = pooled_summary(reports)
     deterministic = any(p.final.get("policy_mode") == "mean" for p in pairs)
-    if deterministic:  # the Normal Test of a mean-flying policy: each seed's first, not its copies
-        firsts = pooled_summary([EvalReport(**p.final["reports"][0]) for p in pairs])
-        pooled |= {k: firsts[k] for k in ("nt_collision", "nt_success", "r_nt", "episodes_per_test")}
+    reports = []
+    for p in pairs:  # each seed's own evaluations: a mean-flying policy's Normal Test counts once per seed
+        mine = [EvalReport(**r) for r in p.final["reports"]]
+        reports += distinct_normal_tests(mine) if deterministic else mine
+    pooled = pooled_summary(reports)
     return {
         "per_seed": {str(p.seed): p.final["summary"] for p in pairs},
         "episodes_per_scene": [len(p.final["eval_seeds"]) for p in pairs],

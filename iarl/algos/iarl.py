@@ -65,9 +65,7 @@ def adapt_beta(beta: float, kl: float, d_targ: float) -> float:
 class IterationData:
     """What an iteration computes once, before its epochs (flat over the batch's valid steps)."""
 
-    on: (
-        torch.Tensor
-    )  # bool: pi_theta drew the action flown (Batch.sampled); the surrogate and KL run over these
+    on: torch.Tensor  # bool: pi_theta drew the action flown (Batch.sampled); surrogate and KL run here
     imitated: torch.Tensor  # bool: the expert flew (g = 1) and the imitation term runs over these
     values: torch.Tensor  # V(s_t) before the update
     adv: torch.Tensor  # GAE advantages, normalised over `on`

@@ -76,14 +76,13 @@ def _eval(args: argparse.Namespace, stop: threading.Event) -> int:
         if args.gate
         else GateModel(ensure_default_gate(log=lambda m: print(m, file=sys.stderr)))
     )
+    version = int(ckpt["extra"].get("version", 0))
+    deterministic = algorithms.policy_mode(args.eval_policy, ckpt.get("algo")) == "mean"
+    if args.episodes_per_scene > 1:  # evaluate_seeds builds its own env and experts
+        return _pooled(args, runner, version, str(gate.path), deterministic, stop)
     expert = Expert(gate=gate, mode="gated", seed=args.seed)
     scenes = scen.split(scen.generate())[1][: args.scenes]
     env = NavigationEnv(scenes=scenes)
-    version = int(ckpt["extra"].get("version", 0))
-    deterministic = algorithms.policy_mode(args.eval_policy, ckpt.get("algo")) == "mean"
-    if args.episodes_per_scene > 1:
-        env.close()
-        return _pooled(args, runner, version, str(gate.path), deterministic, stop)
     report = evaluate(
         runner,
         version,
@@ -135,14 +134,14 @@ def _pooled(
     if reports is None:
         print("iarl eval: interrupted", file=sys.stderr)
         return 130
-    summary = pooled_summary(reports)
+    summary = pooled_summary(reports, nt_deterministic=deterministic)
     if args.json:
         print(json.dumps({"summary": summary, "reports": [r.to_dict() for r in reports]}, indent=2))
     else:
         c, ir = summary["nt_collision"], summary["ir"]
         print(
-            f"version {version}, {summary['episodes_per_test']} episodes per test ({args.episodes_per_scene} per "
-            f"scene): IR {ir['mean']:.3f} [{ir['lo']:.3f}, {ir['hi']:.3f}], Normal-Test collisions "
+            f"version {version}, {summary['episodes_per_test']} distinct Normal-Test and {summary['episodes_iat']} "
+            f"Intervention-Aided-Test episodes: IR {ir['mean']:.3f} [{ir['lo']:.3f}, {ir['hi']:.3f}], Normal-Test collisions "
             f"{c['rate']:.0%} [{c['lo']:.0%}, {c['hi']:.0%}], success {summary['nt_success']:.0%} (95% intervals)"
         )
     return 0
