@@ -74,6 +74,9 @@ class WeightsClient:
         self._keep = keep
         self.held: int | None = None  # the version the follower has taken (None: none yet)
         self._newest_seen: int | None = None
+        # the newest version `wanted` turned away, kept aside: the evaluator's final version may be one it
+        # learns was final only after the broadcast (and after the learner, which could resend it, is gone)
+        self._passed_over: codec.Weights | None = None
         if verifier is None:
             log.warning(
                 "weights of run %s are loaded unsigned (no --learner-key): anyone who can publish on %s "
@@ -148,6 +151,7 @@ class WeightsClient:
                     continue
                 if self._wanted is not None and not self._wanted(w.version):
                     self._newest_seen = max(self._newest_seen or 0, w.version)
+                    self._passed_over = w
                     continue
                 self._ready.append(w)
                 while len(self._ready) > self._keep:
@@ -183,6 +187,15 @@ class WeightsClient:
         with self._lock:
             w = self._ready.popleft() if self._ready else None
         return None if w is None else self.take(w)
+
+    def passed_over(self, version: int) -> codec.Weights | None:
+        """The broadcast of `version` if it was the newest one `wanted` turned away (then taken), else None."""
+        with self._lock:
+            w = self._passed_over
+            if w is None or w.version != version or (self.held is not None and w.version <= self.held):
+                return None
+            self._passed_over = None
+        return self.take(w)
 
     def query_latest(self, timeout_s: float = 1.0) -> codec.Weights | None:
         """Ask `weights/latest` once; a validated newer version, or None."""

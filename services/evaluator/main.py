@@ -221,7 +221,8 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
                         if seen is not None and seen.version == final["version"]:
                             w = seen  # taken before the learner said it was the last: evaluate it now
                         else:
-                            w = client.query_latest(timeout_s=1.0)
+                            # turned away before "done" said it was the last, or still with the learner
+                            w = client.passed_over(final["version"]) or client.query_latest(timeout_s=1.0)
                     if w is None:
                         stop.wait(0.2)
                         continue

@@ -491,6 +491,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         declare_alive,
         declare_publisher,
         direct,
+        put,
         serve_bytes,
         subscribe_to_queue,
     )
@@ -611,7 +612,8 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     def send_acks() -> None:
         nonlocal last_ack
         for actor, payload in ack_messages(ingest.take_acks()):
-            session.put(keys.ack(args.run, actor), payload)
+            # reliable and blocking: a dropped ack makes the actor resend its chunk (or wait its grant out)
+            put(session, keys.ack(args.run, actor), payload)
         last_ack = time.monotonic()
 
     def publish_status(state: str) -> None:
@@ -624,7 +626,9 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             "fps": collection.fps(time.monotonic()),
             "iteration": algo.iterations,
         }
-        session.put(status_key, json.dumps(status).encode())
+        # blocking, unlike a default put: "done" right after the final weights' 2 MB broadcast was dropped
+        # from a full link queue, and an evaluator that never hears it never tests the final version
+        put(session, status_key, json.dumps(status).encode())
 
     # Sample Factory's learner-worker shape: take what arrived, let Ingest judge it, and train once flow control
     # says the iteration is formed; acks and status go out on their clocks in between
@@ -665,7 +669,11 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             # version's broadcast was lost whenever the learner exited right after it. Send it again and
             # keep answering weights/latest a moment, so the evaluator and late actors get it.
             weights_pub.put(learner.weights)
-            stop.wait(args.linger)
+            linger_end = time.monotonic() + args.linger
+            while not stop.wait(min(1.0, max(0.0, linger_end - time.monotonic()))):
+                if time.monotonic() >= linger_end:
+                    break
+                publish_status("done")  # said again through the linger: one lost message does not decide it
     finally:
         sub.undeclare()
         grant_q.undeclare()
