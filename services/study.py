@@ -4,7 +4,8 @@ Each pair is an `iarl up` run (the same services, the same flow control) in `res
 keeping `config.json`, `eval.jsonl`, `versions.jsonl`, the checkpoint and the logs. A pair that reached its
 budget gets `done.json` and `final_weights.npz` (float16, about 1 MB) and is skipped from then on; an
 interrupted pair resumes from its checkpoint (the learner continues the version count, the evaluator appends),
-so a study spans as many sittings as it needs. Pairs run seed-major (every method of seed 0, then seed 1, ...),
+so a study spans as many sittings as it needs. A larger `--total-frames` than a pair finished at extends it from its
+checkpoint (the earlier budget's done.json, final weights and final test kept as `*.at<frames>.*`). Pairs run seed-major (every method of seed 0, then seed 1, ...),
 so a first full table exists as early as possible. A finished pair's final weights then fly both tests once per
 evaluation seed 0..K-1 (`--final-episodes`, `final_eval.json`), so the table's final figures carry intervals. One line shows pairs done, the current pair's progress and
 an ETA for the whole study. `iarl report results/NAME` turns it into the paper's table and figures.
@@ -105,6 +106,43 @@ def set_aside_orphans(pair_dir: Path) -> list[Path]:
             path.replace(target)
             moved.append(target)
     return moved
+
+
+def finished_frames(pair_dir: Path) -> int | None:
+    """The frames its done.json says the pair finished at; None if it has not finished. A done.json that does
+    not parse counts as finished at any budget (0 would send the pair back to training and lose its record)."""
+    path = pair_dir / "done.json"
+    if not path.is_file():
+        return None
+    try:
+        return int(json.loads(path.read_text())["frames"])
+    except (OSError, ValueError, TypeError, KeyError):
+        return sys.maxsize
+
+
+def pair_done(pair_dir: Path, total: int) -> bool:
+    """The pair reached `total` frames; one that finished below it is a budget to extend."""
+    frames = finished_frames(pair_dir)
+    return frames is not None and frames >= total
+
+
+def reopen_to_extend(pair_dir: Path, total: int) -> int:
+    """A pair finished below `total` goes on from its checkpoint: its done.json, final weights and final test
+    are renamed `*.at<frames>.*`, so the record of the earlier budget stays beside the longer run's. Returns the
+    frames it had finished at; ServiceError if there is no checkpoint to continue (it would start from zero)."""
+    frames = finished_frames(pair_dir)
+    assert frames is not None and frames < total
+    if not (pair_dir / "checkpoints" / "latest.pt").is_file():
+        raise ServiceError(
+            f"{pair_dir.name} finished at {frames} frames and has no checkpoint to go on to {total} from "
+            "(checkpoints stay out of git): extend it where it was trained, or ask for its own budget"
+        )
+    for name in ("done.json", "final_weights.npz", FINAL_TEST):
+        path = pair_dir / name
+        if path.is_file():
+            stem, _, ext = name.partition(".")
+            path.replace(pair_dir / f"{stem}.at{frames}.{ext}")
+    return frames
 
 
 def export_final_weights(pair_dir: Path, algo: str, seed: int) -> Path:
@@ -249,10 +287,13 @@ def _study(args: argparse.Namespace, stop: threading.Event) -> int:
             break
         name = f"{algo}-s{seed}"
         pair_dir = root / name
-        if (pair_dir / "done.json").is_file():
+        if pair_done(pair_dir, total):
             if not _final_tested(pair_dir, algo, args, stop):
                 return 130
             continue
+        if finished_frames(pair_dir) is not None:
+            was = reopen_to_extend(pair_dir, total)
+            print(f"iarl study: {name} finished at {was} frames; extending it to {total}", file=sys.stderr)
         orphans = set_aside_orphans(pair_dir)
         if orphans:
             print(
@@ -260,9 +301,9 @@ def _study(args: argparse.Namespace, stop: threading.Event) -> int:
                 f"(old lines kept as {', '.join(p.name for p in orphans)})",
                 file=sys.stderr,
             )
-        done_before = sum((root / f"{a}-s{s}" / "done.json").is_file() for a, s in pairs)
+        done_before = sum(pair_done(root / f"{a}-s{s}", total) for a, s in pairs)
         frames_before = pair_frames(pair_dir)
-        remaining_pairs = [(a, s) for a, s in pairs if not (root / f"{a}-s{s}" / "done.json").is_file()]
+        remaining_pairs = [(a, s) for a, s in pairs if not pair_done(root / f"{a}-s{s}", total)]
 
         def prefix(
             frames: int,
@@ -325,6 +366,6 @@ def _study(args: argparse.Namespace, stop: threading.Event) -> int:
         )
         if not _final_tested(pair_dir, algo, args, stop):
             return 130
-    done = sum((root / f"{a}-s{s}" / "done.json").is_file() for a, s in pairs)
+    done = sum(pair_done(root / f"{a}-s{s}", total) for a, s in pairs)
     print(f"iarl study {args.name}: {done}/{len(pairs)} pairs done; `iarl report {root}` writes the report")
     return 0

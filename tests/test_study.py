@@ -16,6 +16,7 @@ from cluster_util import Proc, free_port, wait_for
 
 from iarl import report
 from services import study
+from services.common import ServiceError
 
 
 def _write_pair(root, name: str, rows: list[dict], frames_per_version: int, done: bool = True) -> None:
@@ -197,6 +198,34 @@ def test_study_resumes_an_interrupted_pair_and_skips_a_finished_one(tmp_path) ->
     assert third.returncode == 0 and "1/1 pairs done" in third.stdout
     assert "pair 1/1" not in third.stderr  # nothing was started
     assert time.monotonic() - t0 < 60
+
+    # a larger budget extends the finished pair from its checkpoint; the earlier budget's record stays
+    longer = [*argv[: argv.index("--total-frames") + 1], "1500", *argv[argv.index("--total-frames") + 2 :]]
+    fourth = subprocess.run(
+        [sys.executable, "-m", "iarl.cli", *longer], capture_output=True, text=True, timeout=300
+    )
+    assert fourth.returncode == 0, fourth.stderr[-3000:]
+    assert f"finished at {done['frames']} frames; extending it to 1500" in fourth.stderr
+    assert json.loads((pair / f"done.at{done['frames']}.json").read_text()) == done
+    assert json.loads((pair / f"final_eval.at{done['frames']}.json").read_text()) == final
+    assert (pair / f"final_weights.at{done['frames']}.npz").is_file()
+    assert json.loads((pair / "done.json").read_text())["frames"] >= 1500
+    more = [json.loads(line)["version"] for line in (pair / "versions.jsonl").read_text().splitlines()]
+    assert more[: len(versions)] == versions and more[-1] > versions[-1]  # went on, not from version 0
+    assert json.loads((pair / "final_eval.json").read_text())["version"] == more[-1]
+
+
+def test_extending_a_finished_pair_without_its_checkpoint_is_one_line_and_keeps_its_record(tmp_path) -> None:
+    pair = tmp_path / "ppo-s0"
+    pair.mkdir()
+    (pair / "done.json").write_text(json.dumps({"algo": "ppo", "seed": 0, "frames": 200_000}))
+    (pair / "eval.jsonl").write_text('{"version": 0}\n')
+    assert study.pair_done(pair, 200_000) and not study.pair_done(pair, 300_000)
+    with pytest.raises(ServiceError, match="no checkpoint to go on to 300000 from"):
+        study.reopen_to_extend(pair, 300_000)
+    assert (pair / "done.json").is_file() and (pair / "eval.jsonl").is_file()  # nothing renamed or lost
+    (pair / "done.json").write_text("{not json")  # unreadable: finished at any budget, never retrained
+    assert study.pair_done(pair, 10**9)
 
 
 def _report(version: int, per_scene: dict[int, list[tuple[bool, float]]]) -> dict:
