@@ -214,11 +214,29 @@ def start_metrics(port: int, host: str | None = None) -> None:
             raise ServiceError(str(e)) from None
 
 
-def stop_on_signals() -> threading.Event:
-    """An event set by SIGINT or SIGTERM: loops poll it and wind down cleanly."""
-    stop = threading.Event()
+class StopEvent(threading.Event):
+    """Set by the first SIGINT or SIGTERM: loops poll it and wind down cleanly. `now` is set too by SIGTERM or
+    by a second SIGINT: a service that winds down in stages (`iarl up` lets its evaluator finish the tests it
+    owes after a Ctrl-C) skips to the end then, as a supervisor's SIGTERM expects."""
 
-    def handler(_signum, _frame) -> None:
+    def __init__(self) -> None:
+        super().__init__()
+        self.now = threading.Event()
+
+
+def stop_now(stop: threading.Event) -> bool:
+    """Whether a stop asks for no staged wind-down (SIGTERM, a second Ctrl-C, or a plain Event that is set)."""
+    now = getattr(stop, "now", None)
+    return stop.is_set() if now is None else now.is_set()
+
+
+def stop_on_signals() -> StopEvent:
+    """A StopEvent set by SIGINT or SIGTERM."""
+    stop = StopEvent()
+
+    def handler(signum, _frame) -> None:
+        if signum == signal.SIGTERM or stop.is_set():
+            stop.now.set()
         stop.set()
 
     signal.signal(signal.SIGINT, handler)

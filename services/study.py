@@ -126,18 +126,48 @@ def pair_done(pair_dir: Path, total: int) -> bool:
     return frames is not None and frames >= total
 
 
-def reopen_to_extend(pair_dir: Path, total: int) -> int:
-    """A pair finished below `total` goes on from its checkpoint: its done.json, final weights and final test
-    are renamed `*.at<frames>.*`, so the record of the earlier budget stays beside the longer run's. Returns the
-    frames it had finished at; ServiceError if there is no checkpoint to continue (it would start from zero)."""
+# the run's flags that shape training: a pair continues only under the flags it was trained with
+EXTEND_KEEPS = ("algo", "preset", "seq_mode", "iteration_frames", "actors", "seed")
+# DAgger's aggregation period is the budget over its refits (iarl.config.dagger_period): a longer budget would
+# change the period half-way, so a DAgger pair is not extended
+NOT_EXTENDED = ("dagger",)
+
+
+def extension_refusal(pair_dir: Path, total: int, run_args: dict) -> str | None:
+    """Why the finished pair cannot go on to `total` frames (one line), or None: it needs its checkpoint (it
+    would start from zero), a budget-independent schedule, and the flags it was trained with."""
     frames = finished_frames(pair_dir)
-    assert frames is not None and frames < total
+    if frames is None or frames >= total:
+        return None
     if not (pair_dir / "checkpoints" / "latest.pt").is_file():
-        raise ServiceError(
+        return (
             f"{pair_dir.name} finished at {frames} frames and has no checkpoint to go on to {total} from "
             "(checkpoints stay out of git): extend it where it was trained, or ask for its own budget"
         )
-    for name in ("done.json", "final_weights.npz", FINAL_TEST):
+    if run_args.get("algo") in NOT_EXTENDED:
+        return (
+            f"{pair_dir.name} finished at {frames} frames and cannot be extended: its aggregation period is "
+            "set by the budget; run it at the new budget in a study of its own name"
+        )
+    try:
+        recorded = json.loads((pair_dir / "config.json").read_text())["args"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return f"{pair_dir.name} has no readable config.json to check its flags against: cannot extend it"
+    changed = [k for k in EXTEND_KEEPS if k in run_args and recorded.get(k) != run_args[k]]
+    if changed:
+        was = ", ".join(f"{k} {recorded.get(k)!r} (now {run_args[k]!r})" for k in changed)
+        return f"{pair_dir.name} was trained with {was}: extend it with the same flags"
+    return None
+
+
+def reopen_to_extend(pair_dir: Path, total: int) -> int:
+    """A pair finished below `total` goes on from its checkpoint: its final test, final weights and done.json
+    are renamed `*.at<frames>.*` (done.json last: a sitting cut off between the renames still sees a finished
+    pair, never one whose old final test stands for the new weights), so the record of the earlier budget stays
+    beside the longer run's. Returns the frames it had finished at. Check `extension_refusal` first."""
+    frames = finished_frames(pair_dir)
+    assert frames is not None and frames < total
+    for name in (FINAL_TEST, "final_weights.npz", "done.json"):
         path = pair_dir / name
         if path.is_file():
             stem, _, ext = name.partition(".")
@@ -232,9 +262,23 @@ def final_test(
     return True
 
 
+def final_test_is_current(pair_dir: Path) -> bool:
+    """The pair's final test exists and flew its last weights version (not an earlier budget's)."""
+    from iarl.report import read_jsonl
+
+    try:
+        flown = json.loads((pair_dir / FINAL_TEST).read_text())["version"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+    versions = [
+        r["version"] for r in read_jsonl(pair_dir / "versions.jsonl") if isinstance(r.get("version"), int)
+    ]
+    return flown == max(versions, default=0)
+
+
 def _final_tested(pair_dir: Path, algo: str, args: argparse.Namespace, stop: threading.Event) -> bool:
     """The pair's final test exists or has just been flown (True), or was interrupted (False)."""
-    if args.final_episodes <= 0 or (pair_dir / FINAL_TEST).is_file():
+    if args.final_episodes <= 0 or final_test_is_current(pair_dir):
         return True
     try:
         if final_test(pair_dir, algo, args.final_episodes, stop, args.eval_scenes, args.quiet):
@@ -279,6 +323,14 @@ def _study(args: argparse.Namespace, stop: threading.Event) -> int:
         json.dumps(study_cfg | {"pairs": [f"{a}-s{s}" for a, s in pairs]}, indent=2)
     )
 
+    # every pair to extend is checked before any trains: not hours into the study at the second pair
+    for algo, seed in pairs:
+        flags = {"algo": algo, "seed": seed, "preset": args.preset, "seq_mode": args.seq_mode}
+        flags |= {"actors": args.actors, "iteration_frames": args.iteration_frames}
+        refusal = extension_refusal(root / f"{algo}-s{seed}", total, flags)
+        if refusal:
+            raise ServiceError(refusal)
+
     started = time.monotonic()
     trained_here = {"frames": 0}  # frames trained in this sitting, for the whole study's ETA
     ran = 0
@@ -291,7 +343,7 @@ def _study(args: argparse.Namespace, stop: threading.Event) -> int:
             if not _final_tested(pair_dir, algo, args, stop):
                 return 130
             continue
-        if finished_frames(pair_dir) is not None:
+        if finished_frames(pair_dir) is not None:  # checked for every pair before any trained, above
             was = reopen_to_extend(pair_dir, total)
             print(f"iarl study: {name} finished at {was} frames; extending it to {total}", file=sys.stderr)
         orphans = set_aside_orphans(pair_dir)

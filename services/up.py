@@ -34,7 +34,7 @@ from pathlib import Path
 from iarl import algorithms
 from iarl.process import learner_threads, spawn_iarl, stop_children, wait_listening
 from iarl.wire import acl
-from services.common import ServiceError, recorded_args, run_service
+from services.common import ServiceError, recorded_args, run_service, stop_now
 from services.secrets import ClusterSecrets, ensure_cluster_secrets
 
 FINAL_EVAL_GRACE_S = 180.0
@@ -490,9 +490,8 @@ def _up(args: argparse.Namespace, stop: threading.Event) -> int:
                 file=sys.stderr,
             )
         learner = next(c for c in children if c.name == "learner")
+        evaluator = next(c for c in children if c.name == "evaluator")
         pending_url = console_url(args) if console is not None else None
-        final_deadline = None
-        evals_at_deadline = 0
         while not stop.is_set():
             time.sleep(0.2)
             if pending_url and listening(args.console_port):
@@ -518,18 +517,15 @@ def _up(args: argparse.Namespace, stop: threading.Event) -> int:
                     f"the learner exited with code {rc}; last lines of {learner.log}:\n{tail(learner.log)}"
                 )
             if rc == 0:
-                with status.lock:
-                    evaluated = {e["version"] for e in status.evals}
-                if final_deadline is None or len(evaluated) > evals_at_deadline:
-                    # the evaluator may still hold a backlog of tests (it pauses through updates): each test
-                    # it finishes gives it another grace period, so a working evaluator is never cut off
-                    final_deadline = time.monotonic() + FINAL_EVAL_GRACE_S
-                    evals_at_deadline = len(evaluated)
-                    final_version = int(status.learner.get("version", -1))
-                if final_version in evaluated or time.monotonic() > final_deadline:
-                    break
+                # trained to the budget: the evaluator still owes the final version (and any backlog)
+                wait_for_tests(status, int(status.learner.get("version", -1)), evaluator, stop)
+                break
         if stop.is_set():
             exit_code = 130
+            if not stop_now(stop):
+                # a run stopped while its final test was under way owes that one, not only the k-th versions
+                every = 1 if learner.proc.poll() == 0 else eval_every(args)
+                drain_evaluator(children, status, every, evaluator, stop, run_dir / "versions.jsonl")
     finally:
         if session is not None:
             session.close()
@@ -578,6 +574,59 @@ def _watch(endpoint: str, run: str, status: Status, secrets: ClusterSecrets | No
     session.declare_subscriber(keys.status(run, "learner"), on_status)
     session.declare_subscriber(keys.eval_results(run), on_eval)
     return session
+
+
+def wait_for_tests(status: Status, target: int, evaluator: Child, abort: threading.Event) -> bool:
+    """Wait until the evaluator has tested version `target` (it tests in order, so everything it owes up to it).
+    It may hold a backlog (it pauses through updates): each test it finishes renews FINAL_EVAL_GRACE_S, so a
+    working evaluator is never cut off, and a silent one is given up on. False if given up or aborted."""
+    deadline, seen = 0.0, -1
+    while not abort.is_set() and evaluator.proc.poll() is None:
+        with status.lock:
+            evaluated = {e["version"] for e in status.evals}
+        if evaluated and max(evaluated) >= target:
+            return True
+        if len(evaluated) > seen:
+            deadline, seen = time.monotonic() + FINAL_EVAL_GRACE_S, len(evaluated)
+        elif time.monotonic() > deadline:
+            return False
+        status.show()
+        time.sleep(0.2)
+    return False
+
+
+def drain_evaluator(
+    children: list[Child],
+    status: Status,
+    every: int,
+    evaluator: Child,
+    stop: threading.Event,
+    versions_path: Path,
+) -> None:
+    """After a Ctrl-C: stop training at once, and let the evaluator finish the tests of versions already
+    trained (every k-th up to the last), which a resumed run could not give back (the checkpoint holds only
+    the newest weights; its evaluator skips versions already tested). A second Ctrl-C or SIGTERM ends it."""
+    from iarl.report import read_jsonl
+
+    if evaluator.proc.poll() is not None:
+        return
+    # training stops first, so the last version is the learner's last checkpoint (its versions.jsonl line), not
+    # a status message that an update finishing meanwhile would leave behind
+    training = [c for c in children if c.name not in ("router", "evaluator")]
+    stop_children([c.proc for c in training], STOP_GRACE_S)
+    versions = [r["version"] for r in read_jsonl(versions_path) if isinstance(r.get("version"), int)]
+    last = max(versions, default=-1)
+    owed = last - last % every if last >= 0 else -1
+    with status.lock:
+        tested = max((e["version"] for e in status.evals), default=-1)
+    if owed <= tested:
+        return
+    status.announce(
+        f"iarl up: training stopped at version {last}; the evaluator finishes its tests up to version {owed} "
+        "(Ctrl-C again to stop now)"
+    )
+    now = getattr(stop, "now", stop)
+    wait_for_tests(status, owed, evaluator, now)
 
 
 def _stop_all(children: list[Child]) -> None:

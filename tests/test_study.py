@@ -16,7 +16,6 @@ from cluster_util import Proc, free_port, wait_for
 
 from iarl import report
 from services import study
-from services.common import ServiceError
 
 
 def _write_pair(root, name: str, rows: list[dict], frames_per_version: int, done: bool = True) -> None:
@@ -154,6 +153,7 @@ def test_study_rejects_an_unknown_algorithm(tmp_path, capsys) -> None:
 def test_study_resumes_an_interrupted_pair_and_skips_a_finished_one(tmp_path) -> None:
     argv = ["study", "t", "--algos", "ppo", "--seeds", "0", "--preset", "smoke", "--total-frames", "1000"]
     argv += ["--iteration-frames", "500", "--actors", "1", "--eval-scenes", "1", "--final-episodes", "2"]
+    argv += ["--eval-every", "1"]  # every version is owed a test, so the Ctrl-C below leaves one owed
     argv += ["--quiet"]
     argv += ["--results-dir", str(tmp_path), "--port", str(free_port())]
     pair = tmp_path / "t" / "ppo-s0"
@@ -171,6 +171,9 @@ def test_study_resumes_an_interrupted_pair_and_skips_a_finished_one(tmp_path) ->
     assert recorded["config"]["algo"]["algo"] == "ppo"
     frames_at_stop = study.pair_frames(pair)
     assert 500 <= frames_at_stop < 1000
+    # the Ctrl-C stopped training at once and let the evaluator finish the test of the last trained version
+    last = max(_versions(pair / "versions.jsonl"))
+    assert last in _versions(pair / "eval.jsonl"), first.text()[-2000:]
 
     second = subprocess.run(
         [sys.executable, "-m", "iarl.cli", *argv], capture_output=True, text=True, timeout=300
@@ -210,20 +213,54 @@ def test_study_resumes_an_interrupted_pair_and_skips_a_finished_one(tmp_path) ->
     assert json.loads((pair / f"final_eval.at{done['frames']}.json").read_text()) == final
     assert (pair / f"final_weights.at{done['frames']}.npz").is_file()
     assert json.loads((pair / "done.json").read_text())["frames"] >= 1500
-    more = [json.loads(line)["version"] for line in (pair / "versions.jsonl").read_text().splitlines()]
-    assert more[: len(versions)] == versions and more[-1] > versions[-1]  # went on, not from version 0
+    more = _versions(pair / "versions.jsonl")
+    assert (
+        more == sorted(set(more)) and more[len(versions)] == versions[-1] + 1
+    )  # went on, not from version 0
     assert json.loads((pair / "final_eval.json").read_text())["version"] == more[-1]
+    tested = _versions(pair / "eval.jsonl")
+    assert tested == sorted(set(tested))  # no version tested twice over four sittings (resumes skip them)
 
 
-def test_extending_a_finished_pair_without_its_checkpoint_is_one_line_and_keeps_its_record(tmp_path) -> None:
-    pair = tmp_path / "ppo-s0"
-    pair.mkdir()
+def _versions(path) -> list[int]:
+    return [json.loads(line)["version"] for line in path.read_text().splitlines()]
+
+
+def test_a_pair_that_cannot_be_extended_is_refused_in_one_line_before_anything_trains(tmp_path) -> None:
+    pair = tmp_path / "t" / "ppo-s0"
+    pair.mkdir(parents=True)
     (pair / "done.json").write_text(json.dumps({"algo": "ppo", "seed": 0, "frames": 200_000}))
     (pair / "eval.jsonl").write_text('{"version": 0}\n')
     assert study.pair_done(pair, 200_000) and not study.pair_done(pair, 300_000)
-    with pytest.raises(ServiceError, match="no checkpoint to go on to 300000 from"):
-        study.reopen_to_extend(pair, 300_000)
+    flags = {
+        "algo": "ppo",
+        "seed": 0,
+        "preset": "quick",
+        "seq_mode": "chunk",
+        "actors": 2,
+        "iteration_frames": None,
+    }
+    assert study.extension_refusal(pair, 200_000, flags) is None  # nothing to extend
+    assert "no checkpoint to go on to 300000 from" in study.extension_refusal(pair, 300_000, flags)
+    r = subprocess.run(
+        [sys.executable, "-m", "iarl.cli", "study", "t", "--algos", "ppo", "--seeds", "0", "--preset", "quick"]
+        + ["--total-frames", "300000", "--results-dir", str(tmp_path), "--port", str(free_port())],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0, r.stderr
+    assert "ppo-s0 finished at 200000 frames and has no checkpoint" in r.stderr
     assert (pair / "done.json").is_file() and (pair / "eval.jsonl").is_file()  # nothing renamed or lost
+
+    (pair / "checkpoints").mkdir()
+    (pair / "checkpoints" / "latest.pt").write_bytes(b"x")
+    recorded = {"args": {**flags, "preset": "smoke"}}
+    (pair / "config.json").write_text(json.dumps(recorded))
+    assert "trained with preset 'smoke' (now 'quick')" in study.extension_refusal(pair, 300_000, flags)
+    (pair / "config.json").write_text(json.dumps({"args": flags}))
+    assert study.extension_refusal(pair, 300_000, flags) is None
+    dagger = {**flags, "algo": "dagger"}
+    assert "aggregation period is set by the budget" in study.extension_refusal(pair, 300_000, dagger)
+
     (pair / "done.json").write_text("{not json")  # unreadable: finished at any budget, never retrained
     assert study.pair_done(pair, 10**9)
 

@@ -149,11 +149,15 @@ class WeightsClient:
             with self._lock:
                 if self._ready and w.version <= self._ready[-1].version:
                     continue
+                if self.held is not None and w.version <= self.held:
+                    continue  # taken meanwhile (passed_over, query_latest): not handed out twice
                 if self._wanted is not None and not self._wanted(w.version):
                     self._newest_seen = max(self._newest_seen or 0, w.version)
                     self._passed_over = w
                     continue
                 self._ready.append(w)
+                if self._passed_over is not None and self._passed_over.version <= w.version:
+                    self._passed_over = None  # superseded: no second copy of the weights kept
                 while len(self._ready) > self._keep:
                     self._ready.popleft()
                     skipped += 1
@@ -170,6 +174,8 @@ class WeightsClient:
             self.held = w.version if self.held is None else max(self.held, w.version)
             while self._ready and self._ready[0].version <= self.held:
                 self._ready.popleft()
+            if self._passed_over is not None and self._passed_over.version <= self.held:
+                self._passed_over = None
         return w
 
     def take_newer(self, version: int | None = None) -> codec.Weights | None:

@@ -22,6 +22,7 @@ from pathlib import Path
 from iarl import algorithms
 from iarl.flow import UpdateYield
 from iarl.process import lower_priority
+from iarl.report import read_jsonl
 from services.common import (
     add_standard_args,
     limit_threads,
@@ -203,6 +204,9 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     )
     pub = declare_publisher(session, keys.eval_results(args.run))
     last_version, n_evals = -1, 0
+    # a resumed run's checkpoint version may have been tested before the pause (`iarl up` lets the evaluator
+    # finish what it owes after a Ctrl-C): its weights come again on start-up and are not flown twice
+    already_tested = {r["version"] for r in read_jsonl(out) if isinstance(r.get("version"), int)}
     seen = None  # the newest version taken, evaluated or not: the final one may be it
     deadline = time.monotonic() + args.weights_wait
     initial = None
@@ -228,6 +232,10 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
                         continue
             seen = w
             if w.version <= last_version or (w.version % args.every and w.version != final["version"]):
+                continue
+            if w.version in already_tested:
+                last_version = w.version
+                log.info("version %d was tested before this run resumed: not flown again", w.version)
                 continue
             runner.load_weights(w.tensors)
             t0 = time.perf_counter()
