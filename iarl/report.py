@@ -94,7 +94,10 @@ def load_pair(path: Path) -> Pair | None:
         if isinstance(row.get("version"), int) and isinstance(row.get("frames"), int):
             frames_at[row["version"]] = row["frames"]
     done_path = path / "done.json"
-    done = json.loads(done_path.read_text()) if done_path.is_file() else None
+    try:
+        done = json.loads(done_path.read_text()) if done_path.is_file() else None
+    except ValueError:
+        done = {}  # unreadable: finished, as the study counts it, its figures unknown
     final_path = path / "final_eval.json"
     try:
         final = json.loads(final_path.read_text()) if final_path.is_file() else None
