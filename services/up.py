@@ -3,8 +3,9 @@
 Router + learner + N actors, each with its own expert, + evaluator: the same verbs the compose file runs.
 A run folder holds the config, checkpoints, the evaluator's JSON lines and every process's log. One status
 line shows frames, frames/s, version, the latest IR and collision rate, and the ETA. The run ends at its
-frame budget (after the evaluator has scored the final version) or on Ctrl-C; either way every child is
-stopped and none is left behind. A child that dies ends the run with its name and the tail of its log.
+frame budget (after the evaluator has scored the final version) or on Ctrl-C, which stops training at once
+and lets the evaluator finish the tests it owes (a second Ctrl-C or SIGTERM: at once); either way every child
+is stopped and none is left behind. A child that dies ends the run with its name and the tail of its log.
 
 `--console [ACTOR]` hands one actor (the first by default) to a person: its expert is the pilot console
 (`iarl console`, services/console/main.py) instead of `iarl expert serve`, with the algorithm's simulated
