@@ -183,6 +183,11 @@ def _chunk_bytes(actor: str) -> bytes:
     return codec.encode_chunk(chunk)
 
 
+# 0xc1 is the one byte msgpack never uses: random bytes were garbage too, but now and then began with an
+# array32 or map32 header and were refused as oversized instead (a CI failure), so the reason was luck
+NOT_MSGPACK = b"\xc1" * 300
+
+
 def test_hostile_messages_are_rejected_counted_and_survived(cluster, client):
     from iarl.wire import codec, keys
 
@@ -200,7 +205,7 @@ def test_hostile_messages_are_rejected_counted_and_survived(cluster, client):
     oversized = os.urandom(codec.MAX_BYTES["traj"] + 1024)
     traj_key = keys.traj(run, "actor0")
     for payload in (
-        os.urandom(300),
+        NOT_MSGPACK,
         wrong_version,
         wrong_schema,
         msgpack.packb(nan_reward),
@@ -217,7 +222,7 @@ def test_hostile_messages_are_rejected_counted_and_survived(cluster, client):
     # at; 10,000 is refused on its version alone (version_jump), before any tensor is decoded
     real = msgpack.unpackb(codec.encode_weights(500, ActorCritic().export_weights()), raw=False)
     for payload in (
-        os.urandom(500),
+        NOT_MSGPACK,
         msgpack.packb({**real, "hash": "0" * 64}),
         codec.encode_weights(500, {"policy.log_std": np.zeros(2, np.float32)}),
         codec.encode_weights(10_000, ActorCritic().export_weights()),
