@@ -219,8 +219,18 @@ def final_test(
     runner = PolicyRunner(ModelConfig(), seq_mode, weights=load_weights_npz(pair_dir / "final_weights.npz"))
     gate = str(ensure_default_gate(log=lambda m: print(m, file=sys.stderr)))
     t0 = time.monotonic()
+    # the seeds already flown for this version survive an interruption: each is written as it ends
+    partial_path = pair_dir / (FINAL_TEST + ".partial")
+    key = {"version": version, "policy_mode": mode, "n_scenes": n_scenes}
+    flown = _read_partial(partial_path, key)[:episodes]
+    if flown and not quiet:
+        print(
+            f"iarl study: final test of {pair_dir.name}: seeds 1-{len(flown)} flown before", file=sys.stderr
+        )
 
     def progress(seed: int, rep) -> None:
+        flown.append(rep)
+        _write_whole(partial_path, key | {"reports": [r.to_dict() for r in flown]})
         if not quiet:
             print(
                 f"iarl study: final test of {pair_dir.name} ({mode}), seed {seed + 1}/{episodes}: IR {rep.ir:.3f}, "
@@ -231,10 +241,10 @@ def final_test(
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # batch-1 inference: a second thread only waits at every op's barrier
     try:
-        reports = evaluate_seeds(
+        new = evaluate_seeds(
             runner,
             version,
-            range(episodes),
+            range(len(flown), episodes),
             gate,
             n_scenes=n_scenes,
             deterministic=mode == "mean",
@@ -243,8 +253,9 @@ def final_test(
         )
     finally:
         torch.set_num_threads(threads)
-    if reports is None:
+    if new is None:
         return False
+    reports = flown
     result = {
         "algo": algo,
         "version": version,
@@ -256,10 +267,29 @@ def final_test(
         "reports": [r.to_dict() for r in reports],
     }
     # written whole or not at all: a cut-off file would count as flown and never be flown again
-    tmp = pair_dir / (FINAL_TEST + ".tmp")
-    tmp.write_text(json.dumps(result, indent=1))
-    os.replace(tmp, pair_dir / FINAL_TEST)
+    _write_whole(pair_dir / FINAL_TEST, result)
+    partial_path.unlink(missing_ok=True)
     return True
+
+
+def _write_whole(path: Path, data: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, path)
+
+
+def _read_partial(path: Path, key: dict) -> list:
+    """The evaluations (seeds 0, 1, ... in order) of an interrupted final test of the same version, policy mode
+    and scenes; none if there is no such file or it is of another version (then it is flown again)."""
+    from iarl.evaluation import EvalReport
+
+    try:
+        data = json.loads(path.read_text())
+        if any(data.get(k) != v for k, v in key.items()):
+            return []
+        return [EvalReport(**r) for r in data["reports"]]
+    except (OSError, ValueError, KeyError, TypeError):
+        return []
 
 
 def final_test_is_current(pair_dir: Path) -> bool:

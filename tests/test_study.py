@@ -386,3 +386,39 @@ def test_a_pair_with_results_but_no_checkpoint_starts_again_with_its_old_lines_s
     (resumable / "eval.jsonl").write_text('{"version": 0}\n')
     assert study.set_aside_orphans(resumable) == []  # a checkpoint to resume from: nothing moves
     assert (resumable / "eval.jsonl").is_file()
+
+
+def test_an_interrupted_final_test_keeps_the_seeds_it_flew_and_flies_only_the_rest(
+    tmp_path, default_gate
+) -> None:
+    import threading
+
+    from iarl.algos import make_algorithm
+    from iarl.config import AlgoConfig, ModelConfig
+
+    pair = tmp_path / "ppo-s0"
+    pair.mkdir()
+    weights = make_algorithm("ppo", ModelConfig(), AlgoConfig(algo="ppo"), seed=0).export_weights()
+    np.savez_compressed(pair / "final_weights.npz", **{k: v.astype(np.float16) for k, v in weights.items()})
+    (pair / "versions.jsonl").write_text('{"version": 3, "frames": 3000}\n')
+    partial = pair / (study.FINAL_TEST + ".partial")
+
+    stop = threading.Event()
+    watcher = threading.Thread(
+        target=lambda: wait_for(partial.is_file, 300, "the first seed's line", every=0.01) and stop.set(),
+        daemon=True,
+    )
+    watcher.start()
+    assert study.final_test(pair, "ppo", 3, stop, n_scenes=1) is False  # stopped during the second seed
+    kept = json.loads(partial.read_text())
+    assert kept["version"] == 3 and len(kept["reports"]) == 1 and not (pair / study.FINAL_TEST).exists()
+
+    assert study.final_test(pair, "ppo", 3, threading.Event(), n_scenes=1) is True
+    final = json.loads((pair / study.FINAL_TEST).read_text())
+    assert final["eval_seeds"] == [0, 1, 2] and len(final["reports"]) == 3
+    assert final["reports"][0] == kept["reports"][0]  # seed 0 was not flown again
+    assert not partial.exists()
+    # a final test of another version does not reuse the seeds of this one
+    (pair / "versions.jsonl").write_text('{"version": 4, "frames": 4000}\n')
+    partial.write_text(json.dumps(kept))
+    assert study._read_partial(partial, {"version": 4, "policy_mode": "sample", "n_scenes": 1}) == []
