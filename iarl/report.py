@@ -73,6 +73,12 @@ def read_jsonl(path: Path) -> list[dict]:
     return rows
 
 
+def last_version(versions_path: Path, default: int = 0) -> int:
+    """The newest weights version in a learner's `versions.jsonl`; `default` when it has none."""
+    versions = [r["version"] for r in read_jsonl(versions_path) if isinstance(r.get("version"), int)]
+    return max(versions, default=default)
+
+
 def parse_pair_name(name: str) -> tuple[str, int] | None:
     """`iarl-noim-s2` -> ("iarl-noim", 2); None for a folder of another shape."""
     algo, sep, seed = name.rpartition("-s")

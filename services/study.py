@@ -208,12 +208,11 @@ def final_test(
     from iarl.evaluation import evaluate_seeds, pooled_summary
     from iarl.expert.gate_fit import ensure_default_gate
     from iarl.policy.model import PolicyRunner
-    from iarl.report import load_weights_npz, read_jsonl
+    from iarl.report import last_version, load_weights_npz
 
     config_path = pair_dir / "config.json"
     config = json.loads(config_path.read_text()) if config_path.is_file() else {}
-    versions = read_jsonl(pair_dir / "versions.jsonl")
-    version = max((int(v["version"]) for v in versions if isinstance(v.get("version"), int)), default=0)
+    version = last_version(pair_dir / "versions.jsonl")
     mode = policy_mode("auto", algo)
     seq_mode = config.get("args", {}).get("seq_mode", "chunk")  # the pair's own `iarl up` flags
     runner = PolicyRunner(ModelConfig(), seq_mode, weights=load_weights_npz(pair_dir / "final_weights.npz"))
@@ -294,16 +293,13 @@ def _read_partial(path: Path, key: dict) -> list:
 
 def final_test_is_current(pair_dir: Path) -> bool:
     """The pair's final test exists and flew its last weights version (not an earlier budget's)."""
-    from iarl.report import read_jsonl
+    from iarl.report import last_version
 
     try:
         flown = json.loads((pair_dir / FINAL_TEST).read_text())["version"]
     except (OSError, ValueError, KeyError, TypeError):
         return False
-    versions = [
-        r["version"] for r in read_jsonl(pair_dir / "versions.jsonl") if isinstance(r.get("version"), int)
-    ]
-    return flown == max(versions, default=0)
+    return flown == last_version(pair_dir / "versions.jsonl")
 
 
 def _final_tested(pair_dir: Path, algo: str, args: argparse.Namespace, stop: threading.Event) -> bool:

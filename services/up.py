@@ -353,6 +353,11 @@ class Status:
         with self.lock:
             self.evals = [{k: r[k] for k in EVAL_FIELDS} for r in rows] + self.evals
 
+    def tested(self) -> int:
+        """The newest version the evaluator has reported tested (this run's or, resumed, the last run's); -1 if none."""
+        with self.lock:
+            return max((e["version"] for e in self.evals), default=-1)
+
     def line(self) -> str:
         with self.lock:
             s, ev = dict(self.learner), (self.evals[-1] if self.evals else None)
@@ -584,11 +589,11 @@ def wait_for_tests(status: Status, target: int, evaluator: Child, abort: threadi
     deadline, seen = 0.0, -1
     while not abort.is_set() and evaluator.proc.poll() is None:
         with status.lock:
-            evaluated = {e["version"] for e in status.evals}
-        if evaluated and max(evaluated) >= target:
+            n_tested = len(status.evals)
+        if status.tested() >= target:
             return True
-        if len(evaluated) > seen:
-            deadline, seen = time.monotonic() + FINAL_EVAL_GRACE_S, len(evaluated)
+        if n_tested > seen:
+            deadline, seen = time.monotonic() + FINAL_EVAL_GRACE_S, n_tested
         elif time.monotonic() > deadline:
             return False
         status.show()
@@ -607,7 +612,7 @@ def drain_evaluator(
     """After a Ctrl-C: stop training at once, and let the evaluator finish the tests of versions already
     trained (every k-th up to the last), which a resumed run could not give back (the checkpoint holds only
     the newest weights; its evaluator skips versions already tested). A second Ctrl-C or SIGTERM ends it."""
-    from iarl.report import read_jsonl
+    from iarl.report import last_version
 
     if evaluator.proc.poll() is not None:
         return
@@ -615,12 +620,9 @@ def drain_evaluator(
     # a status message that an update finishing meanwhile would leave behind
     training = [c for c in children if c.name not in ("router", "evaluator")]
     stop_children([c.proc for c in training], STOP_GRACE_S)
-    versions = [r["version"] for r in read_jsonl(versions_path) if isinstance(r.get("version"), int)]
-    last = max(versions, default=-1)
+    last = last_version(versions_path, default=-1)
     owed = last - last % every if last >= 0 else -1
-    with status.lock:
-        tested = max((e["version"] for e in status.evals), default=-1)
-    if owed <= tested:
+    if owed <= status.tested():
         return
     status.announce(
         f"iarl up: training stopped at version {last}; the evaluator finishes its tests up to version {owed} "

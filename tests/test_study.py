@@ -139,6 +139,14 @@ def test_every_algorithm_trains_within_the_smoke_budget(algo: str) -> None:
     assert versions >= 1, f"{algo} trained nothing in the smoke budget of {total} frames"
 
 
+def test_last_version_reads_the_newest_version_and_skips_bad_lines(tmp_path) -> None:
+    path = tmp_path / "versions.jsonl"
+    assert report.last_version(path) == 0 and report.last_version(path, default=-1) == -1  # no file yet
+    lines = [{"version": 3, "frames": 30}, {"version": 7, "frames": 70}, {"version": "8"}, {"frames": 90}]
+    path.write_text("".join(json.dumps(r) + "\n" for r in lines) + '{"version": 9, "fra')  # cut mid-write
+    assert report.last_version(path) == 7
+
+
 def test_pairs_run_seed_major() -> None:
     assert study.pair_order(["sl", "iarl"], [0, 1]) == [("sl", 0), ("iarl", 0), ("sl", 1), ("iarl", 1)]
 

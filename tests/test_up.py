@@ -77,8 +77,10 @@ def test_a_resumed_run_shows_its_last_test_until_the_next_and_skips_bad_lines(tm
     assert read_eval_rows(tmp_path / "missing.jsonl") == []
     status = Status(200_000, quiet=True)
     assert "no eval yet" in status.line()
+    assert status.tested() == -1
     status.resume_from(tmp_path / "eval.jsonl")
     assert "eval v40 IR 0.051 collisions 20%" in status.line()
+    assert status.tested() == 40  # a resumed run owes no test of a version its last sitting tested
 
 
 def test_the_learner_gets_its_thread_count(tmp_path) -> None:

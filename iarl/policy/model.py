@@ -111,7 +111,7 @@ def window_index(
 class FrameEncoder(nn.Module):
     """Four conv + pool layers on depth, concatenated with the binned features, projected with ReLU."""
 
-    def __init__(self, cfg: ModelConfig) -> None:
+    def __init__(self, cfg: ModelConfig, n_features: int = N_FEATURES) -> None:
         super().__init__()
         layers: list[nn.Module] = []
         c_in = 1
@@ -121,7 +121,7 @@ class FrameEncoder(nn.Module):
             c_in = c_out
         self.conv = nn.Sequential(*layers)
         h, w = conv_out_hw(layers=len(cfg.conv_channels))
-        self.proj = nn.Linear(c_in * h * w + N_FEATURES, cfg.frame_embed)
+        self.proj = nn.Linear(c_in * h * w + n_features, cfg.frame_embed)
         # channels_last makes the CPU (oneDNN) and cuDNN convolutions markedly faster at these sizes
         self.conv.to(memory_format=torch.channels_last)
 

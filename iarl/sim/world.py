@@ -138,12 +138,18 @@ class World:
         zbuf = np.asarray(zbuf, dtype=np.float32).reshape(DEPTH_H, DEPTH_W)
         return (far * near / (far - (far - near) * zbuf)).clip(near, far).astype(np.float32)
 
+    ULTRASONIC_ANGLES = (-math.pi / 2, 0.0, math.pi / 2)  # left, front, right of the heading (+ to the right)
+
     def ultrasonic(self, state: DroneState) -> np.ndarray:
         """Ranges (m) left, front, right from the frame's edge, horizontal in the heading frame."""
+        return self.ranges(state, self.ULTRASONIC_ANGLES)
+
+    def ranges(self, state: DroneState, angles: tuple[float, ...] | np.ndarray) -> np.ndarray:
+        """Horizontal ray ranges (m) from the frame's edge, capped at `ultrasonic_max`, at `angles` (rad from the
+        heading, + to the right)."""
         self.place_drone(state.x, state.y, state.z)  # else its own sphere, left at an old pose, blocks rays
-        cy, sy = math.cos(state.yaw), math.sin(state.yaw)
-        dirs = ((-sy, cy), (cy, sy), (sy, -cy))  # left, forward, right of the heading
         rad, rng = self.cfg.drone_radius, self.cfg.ultrasonic_max
+        dirs = [(math.cos(state.yaw - a), math.sin(state.yaw - a)) for a in angles]
         starts = [[state.x + dx * rad, state.y + dy * rad, state.z] for dx, dy in dirs]
         ends = [[s[0] + dx * rng, s[1] + dy * rng, s[2]] for s, (dx, dy) in zip(starts, dirs, strict=True)]
         hits = pb.rayTestBatch(starts, ends, physicsClientId=self.client)
