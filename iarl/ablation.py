@@ -73,6 +73,10 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     p.add_argument("--threads", type=int, default=1, help="torch threads (default: 1)")
     p.add_argument("--out", help="JSON-lines file, one line per iteration")
     p.add_argument(
+        "--checkpoint",
+        help="also write the weights here after every iteration (a learner checkpoint, for `iarl eval`)",
+    )
+    p.add_argument(
         "--summarize",
         nargs="+",
         metavar="FILE",
@@ -125,6 +129,7 @@ def main(args: argparse.Namespace) -> int:
 
     from iarl.algorithms import spec
     from iarl.algos import Batch, make_algorithm
+    from iarl.algos.base import save_checkpoint
     from iarl.config import ModelConfig
     from iarl.expert.expert import Expert
     from iarl.expert.gate import GateModel
@@ -203,6 +208,8 @@ def main(args: argparse.Namespace) -> int:
         }
         with out.open("a") as f:
             f.write(json.dumps(row) + "\n")
+        if args.checkpoint:
+            save_checkpoint(args.checkpoint, algo, {"version": version, "frames": frames})
         elapsed = time.monotonic() - t_start
         rate = frames / elapsed if elapsed > 0 else 0.0
         eta = (args.total_frames - frames) / rate if rate > 0 else float("nan")

@@ -51,6 +51,11 @@ class SimConfig:
     depth_noise: float = 0.0  # std of additive noise on the scaled depth
     scalar_noise: float = 0.0  # std of additive noise on the scalars before binning (in their units)
     obs_delay_steps: int = 0  # the real drone saw 0.3-0.4 s: set 3 or 4 for sim-to-real studies
+    # What the goal-angle feature points at. "goal": the goal point (the paper's "angle of direction to the
+    # goal"). "route" (not the paper's; docs/results.md, "What pi_ref's labels depend on"): the next waypoint of
+    # a route planned over the scene's map, as a navigation stack's global planner gives it (the expert's
+    # cost-to-go, so the route keeps the planner's clearance).
+    goal_feature: str = "goal"
     # reward (paper section 5.1)
     collision_penalty: float = 25.0
     intervention_penalty: float = 5.0  # b in r_mix = r - b g

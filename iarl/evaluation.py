@@ -15,6 +15,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from iarl.config import SimConfig
 from iarl.expert.expert import Expert
 from iarl.policy.model import PolicyRunner
 from iarl.rollout import EpisodeStats, run_episode
@@ -192,13 +193,14 @@ def evaluate_seeds(
     deterministic: bool = False,
     should_stop: Callable[[], bool] | None = None,
     progress: Callable[[int, EvalReport], None] | None = None,
+    sim: SimConfig | None = None,
 ) -> list[EvalReport] | None:
     """Both tests on the first `n_scenes` test scenes, once per seed (the seed of G's draws and of the policy's
     samples, as a live evaluation with `--seed` uses it); None if `should_stop` interrupted it."""
     from iarl.expert.gate import GateModel
 
     scenes = scen.split(scen.generate())[1][:n_scenes]
-    env = NavigationEnv(scenes=scenes)
+    env = NavigationEnv(cfg=sim, scenes=scenes)
     gate = GateModel(gate_path)
     reports: list[EvalReport] = []
     try:

@@ -1,12 +1,12 @@
 """How well can pi_ref's action be predicted from what the policy sees, and from what it does not? (docs/results.md)
 
-    python scripts/observability_fit.py results/main/iarl-s0/checkpoints/latest.pt [FRAMES] [--data F.npz]
+    python scripts/observability_fit.py CHECKPOINT [FRAMES] [--data=F.npz] [--inputs policy,+plan,...]
 
 Flies FRAMES (default 30,000) on the training scenes with the checkpoint's policy through the gated expert,
 as IARL trains, and records at every step the policy's observation, pi_ref's action a_ref (its label on every
-frame, as DAgger's), G's probability, and three things the policy never sees: a ring of 16 range rays round
-the drone, the ten nearest obstacles in the body frame (G's own features) and the planner's next three
-targets. It then fits the same regressor (the policy's conv + LSTM over 25-frame sequences, tanh head) to
+frame, as DAgger's), G's probability (and what it would be with the drone level), and four things the policy
+never sees: a ring of 16 range rays round the drone, the ten nearest obstacles in the body frame (G's own
+features), the planner's next three targets and the drone's attitude. It then fits the same regressor (the policy's conv + LSTM over 25-frame sequences, tanh head) to
 a_ref from four inputs, each from the same seed, trained on the episodes of 4 scenes in 5 and scored on the
 held-out fifth of the scenes:
 
@@ -14,6 +14,12 @@ held-out fifth of the scenes:
   +ring       ... and the 16 rays (two-hot binned as the ultrasonic ranges are)
   +nearest    ... and the ten nearest obstacles (G's features)
   +plan       ... and the planner's next three targets (where pi_ref is going, from the whole map)
+  +attitude   the policy's observation and the drone's pitch, roll and their rates (an IMU's, which the
+              paper's policy is not given)
+  +attitude+plan  both
+  route       the policy's observation with its goal angle replaced by the planned route's direction (the
+              angle to the planner's next target), the same 120 features
+  route+attitude  ... and the attitude
 
 It prints one JSON line per input: the held-out mean squared error per action axis over all steps, over
 the steps where G's probability exceeds 0.05 (near obstacles), and over the steps where G took over; and the
@@ -34,7 +40,7 @@ from torch import nn
 
 from iarl.algos import make_algorithm
 from iarl.algos.base import load_checkpoint
-from iarl.config import DEPTH_H, DEPTH_W, SEQ_LEN, ExpertConfig, ModelConfig, preset
+from iarl.config import DEPTH_H, DEPTH_W, N_BINS, N_FEATURES, SEQ_LEN, ExpertConfig, ModelConfig, preset
 from iarl.expert.expert import Expert
 from iarl.expert.gate import GateModel, gate_features
 from iarl.expert.gate_fit import ensure_default_gate
@@ -48,6 +54,7 @@ RING = np.linspace(-math.pi, math.pi, 16, endpoint=False)  # 16 rays, 22.5 degre
 HELD_OUT = 5  # scenes whose index % 5 == 0 are held out
 DANGER_P = 0.05
 EPOCHS = 8
+INPUTS = ("policy", "+ring", "+nearest", "+plan", "+attitude", "+attitude+plan", "route", "route+attitude")
 
 
 def collect(ckpt_path: str, frames: int, seed: int = 11) -> dict[str, np.ndarray]:
@@ -63,7 +70,8 @@ def collect(ckpt_path: str, frames: int, seed: int = 11) -> dict[str, np.ndarray
     expert = Expert(ecfg=ecfg, gate=GateModel(ensure_default_gate()), mode="gated", seed=seed)
     rng = np.random.default_rng([seed, 1])
     cols: dict[str, list] = {
-        k: [] for k in ("depth", "features", "ring", "nearest", "plan", "a_ref", "p", "g")
+        k: []
+        for k in ("depth", "features", "ring", "nearest", "plan", "attitude", "p_level", "a_ref", "p", "g")
     }
     episode_of: list[int] = []
     scene_of: list[int] = []
@@ -75,9 +83,14 @@ def collect(ckpt_path: str, frames: int, seed: int = 11) -> dict[str, np.ndarray
         s = env.privileged().state
         cy, sy = math.cos(s.yaw), math.sin(s.yaw)
         cols["ring"].append(env.world.ranges(s, RING))
-        cols["nearest"].append(gate_features(s, env.geometry, ecfg.n_nearest)[4:])
+        gf = gate_features(s, env.geometry, ecfg.n_nearest)
+        cols["nearest"].append(gf[4:])
+        gf[0:2] = 0.0  # G's probability had the drone been level: how much of G's call is the tilt
+        cols["p_level"].append(expert.gate.prob(gf))
         rel = np.array(expert.plan.targets(s.x, s.y, ecfg.mpc_horizon, spacing)) - (s.x, s.y)
         cols["plan"].append(np.stack([rel @ (cy, sy), rel @ (sy, -cy)], axis=1).reshape(-1))
+        tilt, rate = env.cfg.max_tilt, env.cfg.max_tilt / env.cfg.dt
+        cols["attitude"].append([s.pitch / tilt, s.roll / tilt, s.pitch_rate / rate, s.roll_rate / rate])
 
     def on_transition(info) -> None:
         cols["depth"].append(info.obs["depth"].astype(np.float16))
@@ -109,6 +122,16 @@ def collect(ckpt_path: str, frames: int, seed: int = 11) -> dict[str, np.ndarray
 def inputs(data: dict[str, np.ndarray], name: str) -> np.ndarray:
     """The per-frame feature vector of one input; obstacle coordinates scaled to about [-1, 1] by 4 m."""
     parts = [data["features"]]
+    if name.startswith("route"):  # the goal angle's 20 bins replaced by the planned route's direction
+        route = data["plan"].reshape(len(data["plan"]), -1, 2)[:, 0]
+        angle = np.arctan2(route[:, 1], route[:, 0])
+        parts = [data["features"][:, : N_FEATURES - N_BINS], two_hot(angle, -math.pi, math.pi)]
+    if name == "route+attitude":
+        parts.append(data["attitude"])
+    if name.startswith("+attitude"):
+        parts.append(data["attitude"])
+    if name == "+attitude+plan":
+        parts.append(data["plan"] / 0.1)
     if name in ("+ring", "+nearest", "+plan"):
         parts.append(two_hot(data["ring"].reshape(-1), 0.0, 4.0).reshape(len(data["ring"]), -1))
     if name in ("+nearest", "+plan"):
@@ -171,6 +194,8 @@ def fit(data: dict[str, np.ndarray], name: str, seed: int = 0) -> dict:
         print(f"{name}: epoch {epoch + 1}/{EPOCHS}, {time.monotonic() - t0:.0f} s", file=sys.stderr, end="\r")
     print(file=sys.stderr)
     with torch.no_grad():
+        seen = torch.from_numpy(train[: len(test)][:, None] + offs)
+        train_mse = float(((model(depth[seen], feats[seen]) - target[seen]) ** 2).mean())
         idx = torch.from_numpy(test[:, None] + offs)
         err = ((model(depth[idx], feats[idx]) - target[idx]) ** 2).mean(-1).reshape(-1).numpy()
     rows = (test[:, None] + offs).reshape(-1)
@@ -183,6 +208,7 @@ def fit(data: dict[str, np.ndarray], name: str, seed: int = 0) -> dict:
     return {
         "input": name,
         "features": int(feats.shape[1]),
+        "train_mse": train_mse,
         "held_out_mse": split(err),
         "predict_zero_mse": split(zero),
         "held_out_steps": {"all": len(rows), "p>0.05": int(danger.sum()), "g=1": int(taken.sum())},
@@ -193,7 +219,7 @@ def fit(data: dict[str, np.ndarray], name: str, seed: int = 0) -> dict:
 
 def main() -> None:
     torch.set_num_threads(2)
-    args = [a for a in sys.argv[1:] if not a.startswith("--data")]
+    args = [a for a in sys.argv[1:] if not a.startswith("--")][:2]
     cache = next((a.split("=", 1)[1] for a in sys.argv[1:] if a.startswith("--data=")), None)
     if cache and Path(cache).is_file():
         data = dict(np.load(cache))
@@ -202,12 +228,18 @@ def main() -> None:
         if cache:
             np.savez_compressed(cache, **data)
     n = len(data["g"])
-    print(
-        f"{n} frames, {len(np.unique(data['episode']))} episodes, IR {data['g'].mean():.3f}, "
-        f"steps with p > {DANGER_P}: {(data['p'] > DANGER_P).mean():.3f}",
-        file=sys.stderr,
-    )
-    for name in ("policy", "+ring", "+nearest", "+plan"):
+    summary = {
+        "frames": n,
+        "episodes": len(np.unique(data["episode"])),
+        "ir": float(data["g"].mean()),
+        "mean_p": float(data["p"].mean()),
+        "mean_p_level": float(data["p_level"].mean()),
+        "a_ref_mean_square": float((data["a_ref"] ** 2).mean()),
+        "a_ref_saturated": float((np.abs(data["a_ref"]) > 0.99).mean()),
+    }
+    print(json.dumps(summary), flush=True)
+    names = sys.argv[sys.argv.index("--inputs") + 1].split(",") if "--inputs" in sys.argv else INPUTS
+    for name in names:
         print(json.dumps(fit(data, name)), flush=True)
 
 

@@ -664,3 +664,35 @@ def test_a_wall_across_the_arena_has_no_path():
     for gap, open_ in ((0.5, False), (1.0, True)):
         walls = ((w, 1.0, 5.0, 0.0), (w, 3.5, 5.0, 0.0), (w, 6.5 + gap, 5.0, 0.0), (w, 9.0 + gap, 5.0, 0.0))
         assert _path(walls) == open_, gap
+
+
+def test_ranges_at_any_angle_agree_with_the_ultrasonic_rays_and_a_wall_behind(world):
+    x0, y0, back = 5.0, 2.0, 1.1  # heading +y: a wall 1.1 m behind the drone's centre
+    world.load(obstacles(box(x0, y0 - back - 0.05, 1.0, 0.05)))
+    ring = world.ranges(level(x0, y0), (math.pi, -math.pi / 2, 0.0, math.pi / 2))
+    np.testing.assert_allclose(ring[0], back - CFG.drone_radius, atol=0.01)  # behind: the ultrasonics miss it
+    np.testing.assert_allclose(ring[1:], world.ultrasonic(level(x0, y0)))
+
+
+def test_route_goal_feature_points_along_the_planned_route_not_at_the_goal(scenes):
+    from iarl.expert.planner import plan_for
+
+    scene = scenes[0]
+    goal_env = NavigationEnv(cfg=SimConfig(), scenes=[scene], render=False)
+    route_env = NavigationEnv(cfg=SimConfig(goal_feature="route"), scenes=[scene], render=False)
+    plan = plan_for(scene, SimConfig(), ExpertConfig(), ScenarioConfig())
+    differ = 0
+    for env in (goal_env, route_env):
+        env.reset(seed=0, options={"scene": scene})
+    for x, y in [(2.0, 1.0), (5.0, 3.0), (8.0, 6.0), (3.5, 8.5)]:
+        s = level(x, y)
+        dx, dy = plan.direction(x, y)
+        route = route_env.sensors.scalars(s)[5]
+        assert route == pytest.approx(goal_angle(s, (x + dx, y + dy)), abs=1e-9)
+        assert goal_env.sensors.scalars(s)[5] == pytest.approx(goal_angle(s, CFG.goal), abs=1e-9)
+        differ += abs(route - goal_angle(s, CFG.goal)) > 0.05
+    assert differ >= 1  # somewhere in the scene the route bends away from the straight line to the goal
+    for env in (goal_env, route_env):
+        env.close()
+    with pytest.raises(ValueError, match="goal_feature"):
+        NavigationEnv(cfg=SimConfig(goal_feature="compass"), scenes=[scene], render=False)

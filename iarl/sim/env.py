@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import collections
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -46,6 +46,26 @@ def mixed_reward(r: float, g: int, cfg: SimConfig | None = None) -> float:
     return r - (cfg or SimConfig()).intervention_penalty * g
 
 
+GOAL_FEATURES = ("goal", "route")
+
+
+def route_waypoints(
+    scene: scen.Scenario, cfg: SimConfig, scenario_cfg: ScenarioConfig
+) -> Callable[[float, float], tuple[float, float]]:
+    """(x, y) -> a point ahead along the route planned on the scene's cost-to-go (SimConfig.goal_feature); the
+    planner aims about 0.4 m down the route, so the angle to this point is the route's local direction."""
+    from iarl.config import ExpertConfig
+    from iarl.expert.planner import plan_for  # the planner we have; a drone's stack would run its own
+
+    plan = plan_for(scene, cfg, ExpertConfig(), scenario_cfg)
+
+    def waypoint(x: float, y: float) -> tuple[float, float]:
+        dx, dy = plan.direction(x, y)
+        return x + dx, y + dy
+
+    return waypoint
+
+
 class NavigationEnv(gym.Env):
     metadata = {"render_modes": []}
 
@@ -61,6 +81,10 @@ class NavigationEnv(gym.Env):
         super().__init__()
         self.render_depth = render
         self.cfg = cfg or SimConfig()
+        if self.cfg.goal_feature not in GOAL_FEATURES:
+            raise ValueError(
+                f"goal_feature {self.cfg.goal_feature!r}: choose one of {', '.join(GOAL_FEATURES)}"
+            )
         self.scenario_cfg = scenario_cfg or ScenarioConfig()
         self.scenes = (
             tuple(scenes)
@@ -103,6 +127,8 @@ class NavigationEnv(gym.Env):
             self.geometry = scene.geometry(self.scenario_cfg, self.cfg)
             self.world.load(self.geometry)
             self._loaded = scene.index
+            if self.cfg.goal_feature == "route":
+                self.sensors.aim = route_waypoints(scene, self.cfg, self.scenario_cfg)
         self.drone.reset(*self.cfg.start)
         self.steps = 0
         obs = self._observe()

@@ -7,6 +7,7 @@ weight between them in proportion to closeness, so the encoding is continuous in
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
@@ -39,6 +40,8 @@ class Sensors:
     def __init__(self, world: World, cfg: SimConfig | None = None) -> None:
         self.world = world
         self.cfg = cfg or SimConfig()
+        # where the goal-angle feature points from (x, y); None: the goal itself (SimConfig.goal_feature)
+        self.aim: Callable[[float, float], tuple[float, float]] | None = None
 
     def scalars(self, state: DroneState) -> np.ndarray:
         """The six raw scalars in FEATURE_NAMES order: body velocity, ultrasonic ranges, goal angle."""
@@ -47,8 +50,11 @@ class Sensors:
         v_right = state.vx * sy - state.vy * cy
         us = self.world.ultrasonic(state)
         return np.array(
-            [v_fwd, v_right, us[0], us[1], us[2], goal_angle(state, self.cfg.goal)], dtype=np.float64
+            [v_fwd, v_right, us[0], us[1], us[2], goal_angle(state, self.aim_point(state))], dtype=np.float64
         )
+
+    def aim_point(self, state: DroneState) -> tuple[float, float]:
+        return self.cfg.goal if self.aim is None else self.aim(state.x, state.y)
 
     def encode(
         self, depth_m: np.ndarray, scalars: np.ndarray, rng: np.random.Generator | None = None
