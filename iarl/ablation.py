@@ -22,34 +22,17 @@ from pathlib import Path
 
 import numpy as np
 
-from iarl.config import PRESETS, AlgoConfig, preset
-
-
-def _value(text: str):
-    for cast in (int, float):
-        try:
-            return cast(text)
-        except ValueError:
-            pass
-    if text.lower() in ("true", "false"):
-        return text.lower() == "true"
-    return text
+from iarl.config import PRESETS, AlgoConfig, config_overrides, preset
 
 
 def algo_overrides(pairs: list[str], cfg_class: type = AlgoConfig, flag: str = "--set") -> dict:
     """`--set alpha=10 --set loss_mean=per_term` -> {"alpha": 10, "loss_mean": "per_term"}, checked against
     the config's fields (AlgoConfig, or ExpertConfig for --expert) so a typo is one clear error, not a
     silent no-op."""
-    fields = {f.name for f in dataclasses.fields(cfg_class)}
-    out = {}
-    for pair in pairs:
-        key, sep, text = pair.partition("=")
-        if not sep or key not in fields:
-            raise SystemExit(
-                f"iarl ablate: {flag} {pair!r}: expected FIELD=VALUE with FIELD one of {cfg_class.__name__}'s"
-            )
-        out[key] = _value(text)
-    return out
+    try:
+        return config_overrides(pairs, cfg_class, flag)
+    except ValueError as e:
+        raise SystemExit(f"iarl ablate: {e}") from None
 
 
 def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:

@@ -19,6 +19,7 @@ FEATURE_NAMES = ("vel_fwd", "vel_right", "us_left", "us_front", "us_right", "goa
 N_FEATURES = N_BINS * len(FEATURE_NAMES)  # 120
 ACTION_DIM = 2  # (pitch, roll) in [-1, 1]; +pitch flies forward (+y), +roll flies right (+x)
 SEQ_LEN = 25  # the LSTM sees the last 25 frames (2.5 s)
+GOAL_FEATURES = ("goal", "route")  # what the goal-angle feature points at (SimConfig.goal_feature)
 
 
 @dataclass(frozen=True)
@@ -59,6 +60,10 @@ class SimConfig:
     # reward (paper section 5.1)
     collision_penalty: float = 25.0
     intervention_penalty: float = 5.0  # b in r_mix = r - b g
+
+    def __post_init__(self) -> None:
+        if self.goal_feature not in GOAL_FEATURES:
+            raise ValueError(f"goal_feature {self.goal_feature!r}: choose one of {', '.join(GOAL_FEATURES)}")
 
 
 @dataclass(frozen=True)
@@ -241,3 +246,34 @@ def cache_dir() -> Path:
 
 def to_dict(cfg: Any) -> dict:
     return dataclasses.asdict(cfg)
+
+
+def _override_value(text: str) -> Any:
+    for cast in (int, float):
+        try:
+            return cast(text)
+        except ValueError:
+            pass
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
+    return text
+
+
+def config_overrides(pairs: list[str], cfg_class: type, flag: str) -> dict[str, Any]:
+    """`["alpha=10", "goal_feature=route"]` -> {"alpha": 10, "goal_feature": "route"}, checked against
+    `cfg_class`'s fields so a typo is one clear error (ValueError naming `flag`), not a silent no-op."""
+    fields = {f.name for f in dataclasses.fields(cfg_class)}
+    out = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        if not sep or key not in fields:
+            raise ValueError(
+                f"{flag} {pair!r}: expected FIELD=VALUE with FIELD one of {cfg_class.__name__}'s"
+            )
+        out[key] = _override_value(text)
+    return out
+
+
+def sim_config(pairs: list[str] | None, base: SimConfig | None = None) -> SimConfig:
+    """The SimConfig of `--sim FIELD=VALUE` flags (iarl up, the actor, the evaluator, iarl eval, iarl ablate)."""
+    return dataclasses.replace(base or SimConfig(), **config_overrides(pairs or [], SimConfig, "--sim"))

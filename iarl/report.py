@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from iarl.algorithms import policy_mode
+from iarl.config import SimConfig, sim_config
 
 # the paper's Table 1 (Normal-Test collision over the last five evaluations), in its column order
 PAPER_ORDER = ("sl", "dagger", "ppo", "iarl-noim", "iarl")
@@ -294,8 +295,21 @@ class Flight:
     success: bool
 
 
+def pair_flags(pair: Pair) -> dict:
+    """The `iarl up` flags a pair was trained with (its config.json), {} when unreadable."""
+    try:
+        return dict(json.loads((pair.path / "config.json").read_text())["args"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
+
+
 def fly_trajectories(
-    weights: dict, scene_indices: Sequence[int], gate_path: str, seed: int = 0, policy_mode: str = "sample"
+    weights: dict,
+    scene_indices: Sequence[int],
+    gate_path: str,
+    seed: int = 0,
+    policy_mode: str = "sample",
+    sim: SimConfig | None = None,
 ) -> list[Flight]:
     """Fly `weights` in the Intervention Aided Test (pi_theta flown as `policy_mode` says, "sample" or "mean",
     as the method's own tests fly it; the gated expert may take over) on the given test scenes and record the
@@ -314,7 +328,7 @@ def fly_trajectories(
     flights = []
     for index in scene_indices:
         scene = scenes[index]
-        env = NavigationEnv(scenes=[scene])
+        env = NavigationEnv(cfg=sim, scenes=[scene])
         xy: list[tuple[float, float]] = []
         gs: list[int] = []
 
@@ -495,11 +509,14 @@ def write_report(
             pair = next((p for p in sorted(finished, key=lambda p: p.seed) if p.algo == algo), None)
             weights = load_final_weights(pair) if pair else None
             if weights is not None:
-                mode = policy_mode("auto", algo)  # DAgger flies its mean, as in its tests
+                flags = pair_flags(pair)  # flown as its tests fly it (DAgger its mean), in its own world
+                mode = policy_mode(flags.get("eval_policy", "auto"), algo)
                 log(
                     f"flying {algo}-s{pair.seed}'s final weights ({mode}) on test scenes {FIG4_SCENES} for Figure 4"
                 )
-                flights[algo] = fly_trajectories(weights, FIG4_SCENES, gate_path, policy_mode=mode)
+                flights[algo] = fly_trajectories(
+                    weights, FIG4_SCENES, gate_path, policy_mode=mode, sim=sim_config(flags.get("sim"))
+                )
         if flights:
             figures.append(figure_trajectories(flights, out))
             summary["figure4"] = {

@@ -261,3 +261,24 @@ def limit_threads(n: int) -> None:
     torch.set_num_threads(n)
     with contextlib.suppress(RuntimeError):  # only allowed before torch's first parallel work
         torch.set_num_interop_threads(1)
+
+
+def sim_from_flags(pairs: list[str] | None):
+    """The SimConfig of `--sim FIELD=VALUE` flags; an unknown field is one clear ServiceError."""
+    from iarl.config import sim_config
+
+    try:
+        return sim_config(pairs)
+    except ValueError as e:
+        raise ServiceError(str(e)) from None
+
+
+def add_sim_flag(p) -> None:
+    """`--sim FIELD=VALUE`, repeatable: the simulated world every service of a run must share."""
+    p.add_argument(
+        "--sim",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="SimConfig override shared by the run's actors and evaluator (e.g. goal_feature=route)",
+    )

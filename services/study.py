@@ -23,7 +23,7 @@ from pathlib import Path
 
 from iarl.algorithms import NAMES
 from iarl.report import PAPER_ORDER
-from services.common import ServiceError, recorded_args, run_service
+from services.common import ServiceError, add_sim_flag, recorded_args, run_service
 
 FINAL_TEST = "final_eval.json"  # a finished pair's final weights, both tests, several episodes per scene
 # the paper's columns by default; methods that are not the paper's (iarl-replay) run when named
@@ -69,6 +69,13 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         help="a finished pair's final weights fly both tests this many times per test scene (evaluation seeds "
         f"0..K-1) into {FINAL_TEST}, so the table's final figures have error bars (default: 5; 0: none)",
     )
+    p.add_argument(
+        "--eval-policy",
+        choices=("auto", "sample", "mean"),
+        default="auto",
+        help="how every pair's tests fly pi_theta (iarl up --eval-policy; default: auto)",
+    )
+    add_sim_flag(p)
     p.add_argument("--max-pairs", type=int, default=0, help="stop after this many pairs (0 = all)")
     p.add_argument("--quiet", action="store_true", help="no live status line")
     return p
@@ -127,7 +134,11 @@ def pair_done(pair_dir: Path, total: int) -> bool:
 
 
 # the run's flags that shape training: a pair continues only under the flags it was trained with
-EXTEND_KEEPS = ("algo", "preset", "seq_mode", "iteration_frames", "actors", "seed")
+EXTEND_KEEPS = ("algo", "preset", "seq_mode", "iteration_frames", "actors", "seed", "sim", "eval_policy")
+FLAGS_BEFORE_RECORDED = {
+    "sim": [],
+    "eval_policy": "auto",
+}  # pairs trained before these flags had their defaults
 # DAgger's aggregation period is the budget over its refits (iarl.config.dagger_period): a longer budget would
 # change the period half-way, so a DAgger pair is not extended
 NOT_EXTENDED = ("dagger",)
@@ -153,6 +164,7 @@ def extension_refusal(pair_dir: Path, total: int, run_args: dict) -> str | None:
         recorded = json.loads((pair_dir / "config.json").read_text())["args"]
     except (OSError, ValueError, KeyError, TypeError):
         return f"{pair_dir.name} has no readable config.json to check its flags against: cannot extend it"
+    recorded = FLAGS_BEFORE_RECORDED | recorded
     changed = [k for k in EXTEND_KEEPS if k in run_args and recorded.get(k) != run_args[k]]
     if changed:
         was = ", ".join(f"{k} {recorded.get(k)!r} (now {run_args[k]!r})" for k in changed)
@@ -204,7 +216,7 @@ def final_test(
     import torch
 
     from iarl.algorithms import policy_mode
-    from iarl.config import ModelConfig
+    from iarl.config import ModelConfig, sim_config
     from iarl.evaluation import evaluate_seeds, pooled_summary
     from iarl.expert.gate_fit import ensure_default_gate
     from iarl.policy.model import PolicyRunner
@@ -213,8 +225,9 @@ def final_test(
     config_path = pair_dir / "config.json"
     config = json.loads(config_path.read_text()) if config_path.is_file() else {}
     version = last_version(pair_dir / "versions.jsonl")
-    mode = policy_mode("auto", algo)
-    seq_mode = config.get("args", {}).get("seq_mode", "chunk")  # the pair's own `iarl up` flags
+    flags = config.get("args", {})  # the pair's own `iarl up` flags
+    mode = policy_mode(flags.get("eval_policy", "auto"), algo)
+    seq_mode = flags.get("seq_mode", "chunk")
     runner = PolicyRunner(ModelConfig(), seq_mode, weights=load_weights_npz(pair_dir / "final_weights.npz"))
     gate = str(ensure_default_gate(log=lambda m: print(m, file=sys.stderr)))
     t0 = time.monotonic()
@@ -249,6 +262,7 @@ def final_test(
             deterministic=mode == "mean",
             should_stop=stop.is_set,
             progress=progress,
+            sim=sim_config(flags.get("sim")),
         )
     finally:
         torch.set_num_threads(threads)
@@ -353,6 +367,7 @@ def _study(args: argparse.Namespace, stop: threading.Event) -> int:
     for algo, seed in pairs:
         flags = {"algo": algo, "seed": seed, "preset": args.preset, "seq_mode": args.seq_mode}
         flags |= {"actors": args.actors, "iteration_frames": args.iteration_frames}
+        flags |= {"sim": args.sim, "eval_policy": args.eval_policy}
         refusal = extension_refusal(root / f"{algo}-s{seed}", total, flags)
         if refusal:
             raise ServiceError(refusal)
@@ -412,6 +427,8 @@ def _study(args: argparse.Namespace, stop: threading.Event) -> int:
             ]
             + ["--run", name, "--runs-dir", str(root), "--port", str(args.port)]
             + (["--eval-every", str(args.eval_every)] if args.eval_every else [])
+            + ["--eval-policy", args.eval_policy]
+            + [arg for pair in args.sim for arg in ("--sim", pair)]
             + (["--iteration-frames", str(args.iteration_frames)] if args.iteration_frames else [])
             + (["--quiet"] if args.quiet else [])
         )

@@ -35,7 +35,7 @@ from pathlib import Path
 from iarl import algorithms
 from iarl.process import learner_threads, spawn_iarl, stop_children, wait_listening
 from iarl.wire import acl
-from services.common import ServiceError, recorded_args, run_service, stop_now
+from services.common import ServiceError, add_sim_flag, recorded_args, run_service, sim_from_flags, stop_now
 from services.secrets import ClusterSecrets, ensure_cluster_secrets
 
 FINAL_EVAL_GRACE_S = 180.0
@@ -117,6 +117,14 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         help="no logins, no access control, unsigned weights: anyone who reaches the router port can fly "
         "the drones (default: secure, with credentials in <run-dir>/secrets/)",
     )
+    p.add_argument(
+        "--eval-policy",
+        choices=("auto", "sample", "mean"),
+        default="auto",
+        help="how the evaluator flies pi_theta: auto (default) as the actors fly it (the mean for SL and DAgger, "
+        "samples otherwise), or its samples, or its mean",
+    )
+    add_sim_flag(p)
     return p
 
 
@@ -180,6 +188,7 @@ def service_commands(
     as its own identity, the learner signs and the followers check its signature."""
     common = ["--run", run, "--connect", endpoint]
     mport = args.metrics_port
+    sim = [arg for pair in getattr(args, "sim", []) for arg in ("--sim", pair)]  # every env of the run alike
 
     def metrics(offset: int) -> list[str]:
         return ["--metrics-port", str(mport + offset), "--metrics-host", "127.0.0.1"] if mport else []
@@ -215,7 +224,7 @@ def service_commands(
             learner += [flag, str(value)]
     if secrets is not None:
         learner += ["--signing-key", str(secrets.signing_key)]
-    cmds = [("learner", learner + common + login("learner") + metrics(0), True)]
+    cmds = [("learner", learner + sim + common + login("learner") + metrics(0), True)]
     expert_mode = algorithms.spec(args.algo).expert_mode
     console = console_actor(args)
     for i in range(args.actors):
@@ -262,6 +271,7 @@ def service_commands(
                     "--seed",
                     str(args.seed + i),
                 ]
+                + sim
                 + common
                 + login(actor)
                 + key
@@ -288,7 +298,10 @@ def service_commands(
                 args.algo,
                 "--nice",
                 str(getattr(args, "eval_nice", 10)),
+                "--eval-policy",
+                getattr(args, "eval_policy", "auto"),
             ]
+            + sim
             + common
             + login("evaluator")
             + key
@@ -410,6 +423,7 @@ def _up(args: argparse.Namespace, stop: threading.Event) -> int:
         raise ServiceError("--actors must be at least 1")
     if not 1 <= args.eval_scenes <= 10:
         raise ServiceError("--eval-scenes must be 1 to 10 (there are 10 test scenes)")
+    sim_from_flags(args.sim)  # a wrong --sim is one line here, not a child's traceback
     if not port_free(args.port):
         raise ServiceError(
             f"port {args.port} on 127.0.0.1 is in use (another router or `iarl up`?): stop it or pass --port N"

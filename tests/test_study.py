@@ -268,6 +268,12 @@ def test_a_pair_that_cannot_be_extended_is_refused_in_one_line_before_anything_t
     assert study.extension_refusal(pair, 300_000, flags) is None
     dagger = {**flags, "algo": "dagger"}
     assert "aggregation period is set by the budget" in study.extension_refusal(pair, 300_000, dagger)
+    # a pair recorded before --sim and --eval-policy existed was trained with their defaults
+    assert study.extension_refusal(pair, 300_000, {**flags, "sim": [], "eval_policy": "auto"}) is None
+    routed = {**flags, "sim": ["goal_feature=route"], "eval_policy": "auto"}
+    assert "trained with sim [] (now ['goal_feature=route'])" in study.extension_refusal(
+        pair, 300_000, routed
+    )
 
     (pair / "done.json").write_text("{not json")  # unreadable: finished at any budget, never retrained
     assert study.pair_done(pair, 10**9)

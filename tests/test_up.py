@@ -30,6 +30,29 @@ def test_learner_threads_take_every_core_because_actors_idle_during_updates() ->
     assert learner_threads(actors=2, cores=64) == 8  # more threads stop paying for this model
 
 
+def test_every_service_of_a_run_shares_its_sim_flags_and_each_parses_them(tmp_path) -> None:
+    from services.actor.main import build_parser as actor_parser
+    from services.evaluator.main import build_parser as evaluator_parser
+    from services.learner.main import build_parser as learner_parser
+
+    argv = ["--preset", "quick", "--sim", "goal_feature=route", "--sim", "intervention_penalty=25"]
+    args = build_parser().parse_args([*argv, "--eval-policy", "mean"])
+    cmds = {name: argv for name, argv, _ in service_commands(args, "r", tmp_path, "tcp/127.0.0.1:7447")}
+    parsers = {
+        "learner": learner_parser,
+        "actor0": actor_parser,
+        "actor1": actor_parser,
+        "evaluator": evaluator_parser,
+    }
+    for name, parser in parsers.items():
+        parsed = parser().parse_args(cmds[name][1:])  # the command without its service name
+        assert parsed.sim == ["goal_feature=route", "intervention_penalty=25"], name
+    assert evaluator_parser().parse_args(cmds["evaluator"][1:]).eval_policy == "mean"
+    assert "--sim" not in cmds["expert0"]  # the expert plans in the world it is given; it builds no env
+    plain = build_parser().parse_args(["--preset", "quick"])
+    assert all("--sim" not in a for _, a, _ in service_commands(plain, "r", tmp_path, "tcp/127.0.0.1:7447"))
+
+
 def test_evaluator_tests_every_10000_frames_as_the_paper_and_runs_below_training(tmp_path) -> None:
     args = build_parser().parse_args(["--preset", "quick"])  # 2,000-frame iterations
     cmds = {name: argv for name, argv, _ in service_commands(args, "r", tmp_path, "tcp/127.0.0.1:7447")}

@@ -46,9 +46,6 @@ def mixed_reward(r: float, g: int, cfg: SimConfig | None = None) -> float:
     return r - (cfg or SimConfig()).intervention_penalty * g
 
 
-GOAL_FEATURES = ("goal", "route")
-
-
 def route_waypoints(
     scene: scen.Scenario, cfg: SimConfig, scenario_cfg: ScenarioConfig
 ) -> Callable[[float, float], tuple[float, float]]:
@@ -81,10 +78,6 @@ class NavigationEnv(gym.Env):
         super().__init__()
         self.render_depth = render
         self.cfg = cfg or SimConfig()
-        if self.cfg.goal_feature not in GOAL_FEATURES:
-            raise ValueError(
-                f"goal_feature {self.cfg.goal_feature!r}: choose one of {', '.join(GOAL_FEATURES)}"
-            )
         self.scenario_cfg = scenario_cfg or ScenarioConfig()
         self.scenes = (
             tuple(scenes)

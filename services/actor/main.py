@@ -22,6 +22,7 @@ from services.actor.credit import CreditClient
 from services.actor.shared import actor_metrics
 from services.common import (
     ServiceError,
+    add_sim_flag,
     add_standard_args,
     check_name,
     fetch_weights,
@@ -29,6 +30,7 @@ from services.common import (
     open_zenoh,
     run_service,
     setup_logging,
+    sim_from_flags,
     start_metrics,
     weights_client,
 )
@@ -96,6 +98,7 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
 
     mavsdk_flags.build_parser(p)
     add_standard_args(p)
+    add_sim_flag(p)
     return p
 
 
@@ -223,7 +226,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     runner = PolicyRunner(ModelConfig(), args.seq_mode)
     shapes = {k: v.shape for k, v in runner.export_weights().items()}
     scenes = scen.split(scen.generate())[0]
-    env = NavigationEnv(scenes=scenes)
+    env = NavigationEnv(cfg=sim_from_flags(args.sim), scenes=scenes)
     rng = np.random.default_rng([args.seed, zlib.crc32(args.actor.encode())])
 
     session = open_zenoh(args)

@@ -24,11 +24,13 @@ from iarl.flow import UpdateYield
 from iarl.process import lower_priority
 from iarl.report import read_jsonl
 from services.common import (
+    add_sim_flag,
     add_standard_args,
     limit_threads,
     open_zenoh,
     run_service,
     setup_logging,
+    sim_from_flags,
     start_metrics,
     weights_client,
 )
@@ -108,6 +110,7 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         help="the algorithm being trained, for --eval-policy auto (default: iarl)",
     )
     add_standard_args(p)
+    add_sim_flag(p)
     return p
 
 
@@ -160,7 +163,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     runner = PolicyRunner(ModelConfig(), args.seq_mode)
     shapes = {k: v.shape for k, v in runner.export_weights().items()}
     test_scenes = scen.split(scen.generate())[1][: args.scenes]
-    env = NavigationEnv(scenes=test_scenes)
+    env = NavigationEnv(cfg=sim_from_flags(args.sim), scenes=test_scenes)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
 

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import threading
 from pathlib import Path
 
 from iarl import algorithms
-from services.common import ServiceError, limit_threads, run_service
+from services.common import ServiceError, add_sim_flag, limit_threads, run_service, sim_from_flags
 
 
 def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
@@ -40,13 +39,7 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         help="fly both tests K times per scene, with seeds SEED..SEED+K-1, and report the pooled figures with "
         "95%% intervals (default: 1, one evaluation as the live evaluator flies it)",
     )
-    p.add_argument(
-        "--sim",
-        action="append",
-        default=[],
-        metavar="FIELD=VALUE",
-        help="SimConfig override, as the run was trained (e.g. goal_feature=route)",
-    )
+    add_sim_flag(p)
     p.add_argument("--json", action="store_true", help="print the full report as JSON")
     return p
 
@@ -90,7 +83,7 @@ def _eval(args: argparse.Namespace, stop: threading.Event) -> int:
         return _pooled(args, runner, version, str(gate.path), deterministic, stop)
     expert = Expert(gate=gate, mode="gated", seed=args.seed)
     scenes = scen.split(scen.generate())[1][: args.scenes]
-    env = NavigationEnv(cfg=sim_config(args), scenes=scenes)
+    env = NavigationEnv(cfg=sim_from_flags(args.sim), scenes=scenes)
     report = evaluate(
         runner,
         version,
@@ -113,17 +106,6 @@ def _eval(args: argparse.Namespace, stop: threading.Event) -> int:
             f"Normal-Test collisions {report.collision_rate_nt:.0%}, success {report.success_rate_nt:.0%} over {report.n_scenes} scenes"
         )
     return 0
-
-
-def sim_config(args: argparse.Namespace):
-    """The SimConfig of `--sim FIELD=VALUE` (one clear error for an unknown field)."""
-    from iarl.ablation import algo_overrides
-    from iarl.config import SimConfig
-
-    try:
-        return dataclasses.replace(SimConfig(), **algo_overrides(args.sim, SimConfig, "--sim"))
-    except SystemExit as e:
-        raise ServiceError(str(e).removeprefix("iarl ablate: ")) from None
 
 
 def _pooled(
@@ -149,7 +131,7 @@ def _pooled(
         deterministic=deterministic,
         should_stop=stop.is_set,
         progress=progress,
-        sim=sim_config(args),
+        sim=sim_from_flags(args.sim),
     )
     if reports is None:
         print("iarl eval: interrupted", file=sys.stderr)

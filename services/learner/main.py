@@ -37,11 +37,13 @@ from typing import TYPE_CHECKING, Any
 from iarl import algorithms
 from services.common import (
     ServiceError,
+    add_sim_flag,
     add_standard_args,
     limit_threads,
     open_zenoh,
     run_service,
     setup_logging,
+    sim_from_flags,
     start_metrics,
 )
 from services.learner.ingest import Ingest, IngestMetrics, ack_messages
@@ -146,6 +148,7 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the initial weights and minibatch order")
     add_standard_args(p)
+    add_sim_flag(p)
     return p
 
 
@@ -540,7 +543,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         algo_cfg,
         name=args.algo,
         run=args.run,
-        intervention_penalty=run_cfg.sim.intervention_penalty,
+        intervention_penalty=sim_from_flags(args.sim).intervention_penalty,  # b in r_mix = r - b g
         ingest=ingest,
         metrics=m,
         ckpt_path=ckpt_path,
