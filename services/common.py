@@ -282,3 +282,15 @@ def add_sim_flag(p) -> None:
         metavar="FIELD=VALUE",
         help="SimConfig override shared by the run's actors and evaluator (e.g. goal_feature=route)",
     )
+
+
+def add_eval_policy_flag(p, who: str = "the tests") -> None:
+    """`--eval-policy auto|sample|mean` (iarl.algorithms.policy_mode): how `who` fly pi_theta."""
+    p.add_argument(
+        "--eval-policy",
+        choices=("auto", "sample", "mean"),
+        default="auto",
+        help=f"how {who} fly pi_theta: sample its Gaussian as in training, or its mean action; auto (default): as "
+        "the algorithm's actors fly it (the mean for SL and DAgger, whose pi_theta is the regressor; samples "
+        "otherwise)",
+    )

@@ -23,7 +23,7 @@ from pathlib import Path
 
 from iarl.algorithms import NAMES
 from iarl.report import PAPER_ORDER
-from services.common import ServiceError, add_sim_flag, recorded_args, run_service
+from services.common import ServiceError, add_eval_policy_flag, add_sim_flag, recorded_args, run_service
 
 FINAL_TEST = "final_eval.json"  # a finished pair's final weights, both tests, several episodes per scene
 # the paper's columns by default; methods that are not the paper's (iarl-replay) run when named
@@ -69,12 +69,7 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         help="a finished pair's final weights fly both tests this many times per test scene (evaluation seeds "
         f"0..K-1) into {FINAL_TEST}, so the table's final figures have error bars (default: 5; 0: none)",
     )
-    p.add_argument(
-        "--eval-policy",
-        choices=("auto", "sample", "mean"),
-        default="auto",
-        help="how every pair's tests fly pi_theta (iarl up --eval-policy; default: auto)",
-    )
+    add_eval_policy_flag(p, "every pair's tests")
     add_sim_flag(p)
     p.add_argument("--max-pairs", type=int, default=0, help="stop after this many pairs (0 = all)")
     p.add_argument("--quiet", action="store_true", help="no live status line")

@@ -35,7 +35,15 @@ from pathlib import Path
 from iarl import algorithms
 from iarl.process import learner_threads, spawn_iarl, stop_children, wait_listening
 from iarl.wire import acl
-from services.common import ServiceError, add_sim_flag, recorded_args, run_service, sim_from_flags, stop_now
+from services.common import (
+    ServiceError,
+    add_eval_policy_flag,
+    add_sim_flag,
+    recorded_args,
+    run_service,
+    sim_from_flags,
+    stop_now,
+)
 from services.secrets import ClusterSecrets, ensure_cluster_secrets
 
 FINAL_EVAL_GRACE_S = 180.0
@@ -117,13 +125,7 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         help="no logins, no access control, unsigned weights: anyone who reaches the router port can fly "
         "the drones (default: secure, with credentials in <run-dir>/secrets/)",
     )
-    p.add_argument(
-        "--eval-policy",
-        choices=("auto", "sample", "mean"),
-        default="auto",
-        help="how the evaluator flies pi_theta: auto (default) as the actors fly it (the mean for SL and DAgger, "
-        "samples otherwise), or its samples, or its mean",
-    )
+    add_eval_policy_flag(p, "the evaluator's tests")
     add_sim_flag(p)
     return p
 

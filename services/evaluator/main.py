@@ -24,6 +24,7 @@ from iarl.flow import UpdateYield
 from iarl.process import lower_priority
 from iarl.report import read_jsonl
 from services.common import (
+    add_eval_policy_flag,
     add_sim_flag,
     add_standard_args,
     limit_threads,
@@ -96,13 +97,7 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         help="the learner's Ed25519 public key (PEM): evaluate only weights it signed (env IARL_LEARNER_KEY; "
         "without it weights are loaded unsigned)",
     )
-    p.add_argument(
-        "--eval-policy",
-        choices=("auto", "sample", "mean"),
-        default="auto",
-        help="sample: fly pi_theta's Gaussian as in training; mean: its mean action; auto (default): as --algo's "
-        "actors fly it (the mean for SL and DAgger, whose pi_theta is the regressor; samples otherwise)",
-    )
+    add_eval_policy_flag(p, "the tests")
     p.add_argument(
         "--algo",
         choices=algorithms.NAMES,

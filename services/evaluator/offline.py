@@ -9,7 +9,14 @@ import threading
 from pathlib import Path
 
 from iarl import algorithms
-from services.common import ServiceError, add_sim_flag, limit_threads, run_service, sim_from_flags
+from services.common import (
+    ServiceError,
+    add_eval_policy_flag,
+    add_sim_flag,
+    limit_threads,
+    run_service,
+    sim_from_flags,
+)
 
 
 def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
@@ -23,13 +30,7 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         help="the checkpoint's sequence mode (default: chunk)",
     )
     p.add_argument("--scenes", type=int, default=10, help="how many of the 10 test scenes (default: 10)")
-    p.add_argument(
-        "--eval-policy",
-        choices=("auto", "sample", "mean"),
-        default="auto",
-        help="fly pi_theta's samples or its mean; auto (default): as the checkpoint's algorithm is flown "
-        "(the mean for SL and DAgger, samples otherwise)",
-    )
+    add_eval_policy_flag(p, "both tests")
     p.add_argument("--seed", type=int, default=0, help="seed of G's draws and the policy's samples")
     p.add_argument(
         "--episodes-per-scene",
