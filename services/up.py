@@ -300,9 +300,8 @@ def service_commands(
                 args.algo,
                 "--nice",
                 str(getattr(args, "eval_nice", 10)),
-                "--eval-policy",
-                getattr(args, "eval_policy", "auto"),
             ]
+            + (["--eval-policy", args.eval_policy] if getattr(args, "eval_policy", "auto") != "auto" else [])
             + sim
             + common
             + login("evaluator")
