@@ -1,6 +1,6 @@
 """How much of G's call on a policy's flight is the drone's tilt? (docs/results.md, "What pi_ref's labels depend on")
 
-    python scripts/gate_tilt_share.py CHECKPOINT {sample,mean} [SCENES]
+    python scripts/gate_tilt_share.py CHECKPOINT {sample,mean} [SCENES] [--sim FIELD=VALUE ...]
 
 Flies the checkpoint's policy (its samples, or its mean) through the gated expert on the first SCENES
 (default 5) test scenes, one episode each, and prints one JSON line: IR, G's mean probability along the
@@ -19,7 +19,7 @@ import torch
 
 from iarl.algos import make_algorithm
 from iarl.algos.base import load_checkpoint
-from iarl.config import ExpertConfig, ModelConfig, SimConfig, preset
+from iarl.config import ExpertConfig, ModelConfig, SimConfig, preset, sim_config
 from iarl.expert.expert import Expert
 from iarl.expert.gate import GateModel, gate_features
 from iarl.expert.gate_fit import ensure_default_gate
@@ -31,14 +31,17 @@ from iarl.sim.env import NavigationEnv
 
 def main() -> None:
     torch.set_num_threads(1)
-    ckpt_path, mode = sys.argv[1], sys.argv[2]
-    n_scenes = int(sys.argv[3]) if len(sys.argv) > 3 else 5
+    argv = sys.argv[1:]
+    sim = [argv[i + 1] for i, a in enumerate(argv) if a == "--sim"]  # as the run was trained
+    positional = [a for i, a in enumerate(argv) if a != "--sim" and (i == 0 or argv[i - 1] != "--sim")]
+    ckpt_path, mode = positional[0], positional[1]
+    n_scenes = int(positional[2]) if len(positional) > 2 else 5
     algo = make_algorithm("iarl", ModelConfig(), preset("quick").algo, seed=0)
     algo.load_state_dict(load_checkpoint(ckpt_path)["state"])
     runner = PolicyRunner(ModelConfig(), algo.algo_cfg.seq_mode)
     runner.load_weights(algo.export_weights())
     scenes = scen.split(scen.generate())[1][:n_scenes]
-    env = NavigationEnv(scenes=scenes)
+    env = NavigationEnv(cfg=sim_config(sim), scenes=scenes)
     ecfg = ExpertConfig()
     expert = Expert(ecfg=ecfg, gate=GateModel(ensure_default_gate()), mode="gated", seed=3)
     rng = np.random.default_rng(5)
@@ -74,6 +77,7 @@ def main() -> None:
     row = {
         "checkpoint": ckpt_path,
         "policy": mode,
+        "sim": sim,
         "steps": len(g),
         "ir": float(np.mean(g)),
         "mean_p": float(np.mean(p)),
