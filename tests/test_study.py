@@ -92,24 +92,27 @@ def test_figures_are_written_and_not_empty(tmp_path) -> None:
 def test_figure_4_flies_each_method_as_its_tests_do_and_the_table_holds_finished_pairs(
     tmp_path, monkeypatch
 ) -> None:
-    """DAgger's tests fly its mean (its sigma is never trained), so its Figure-4 line is the mean's too."""
+    """DAgger's tests fly its mean (its sigma is never trained), so its Figure-4 line is the mean's too; a pair
+    trained with --sim / --eval-policy is flown in that world and that mode."""
     for name in ("ppo-s0", "iarl-s0", "dagger-s0"):
         _write_pair(tmp_path, name, [_row(v, 0.1, 0.1) for v in range(6)], 1000)
         (tmp_path / name / "done.json").write_text(json.dumps({"algo": name[:-3], "frames": 5000}))
+    routed = {"args": {"algo": "iarl", "sim": ["goal_feature=route"], "eval_policy": "mean"}}
+    (tmp_path / "iarl-s0" / "config.json").write_text(json.dumps(routed))
     refs = {"ir": {"mean": 0.04, "min": 0.03, "max": 0.05, "n": 5}, "nt_collision": {"mean": 0.4}}
     (tmp_path / "references.json").write_text(json.dumps({"untrained_ir": refs, "expert_ir": {"ir": 0.006}}))
     flown: dict[str, str] = {}
     xy = np.stack([np.full(20, 5.0), np.linspace(-1, 11, 20)], 1)
 
-    def fake_fly(weights, scenes, gate_path, seed=0, policy_mode="sample"):
-        flown[weights["algo"]] = policy_mode
+    def fake_fly(weights, scenes, gate_path, seed=0, policy_mode="sample", sim=None):
+        flown[weights["algo"]] = (policy_mode, sim.goal_feature)
         return [report.Flight(s, xy, np.zeros(19, int), False, True) for s in scenes]
 
     monkeypatch.setattr(report, "load_final_weights", lambda pair: {"algo": pair.algo})
     monkeypatch.setattr(report, "fly_trajectories", fake_fly)
     _write_pair(tmp_path, "sl-s0", [_row(v, 0.3, 0.5) for v in range(2)], 1000, done=False)  # under way
     summary = report.write_report(tmp_path, tmp_path / "out", gate_path="unused", log=lambda m: None)
-    assert flown == {"ppo": "sample", "iarl": "sample", "dagger": "mean"}
+    assert flown == {"ppo": ("sample", "goal"), "iarl": ("mean", "route"), "dagger": ("mean", "goal")}
     # a pair under way is not in the table (its budget is not the others'), but the report says it is running
     assert set(summary["methods"]) == {"ppo", "iarl", "dagger"} and summary["in_progress"] == ["sl-s0"]
     assert "sl-s0 (2 evaluations, under way" in (tmp_path / "out" / "report.md").read_text()
