@@ -404,29 +404,66 @@ def figure_trajectories(flights_by_algo: dict[str, list[Flight]], out: Path) -> 
 # --- the two reference figures ---------------------------------------------------------------------------------
 
 
-def untrained_ir(learner_seed: int, gate_path: str, seeds: Sequence[int] = (0, 1, 2, 3, 4)) -> dict:
-    """IR of the untrained policy (version 0 of a learner with `learner_seed`) over five evaluation seeds."""
+def reference_flight(pairs: Sequence[Pair]) -> dict:
+    """How the study's references are flown: in the world (`--sim`) and the mode (`--eval-policy`) of its IARL
+    pair (the first pair when it has none), so "below the untrained policy's IR" compares like with like."""
+    pair = next((p for p in pairs if p.algo == "iarl"), pairs[0] if pairs else None)
+    flags = pair_flags(pair) if pair is not None else {}
+    return {
+        "policy_mode": policy_mode(flags.get("eval_policy", "auto"), "iarl"),
+        "sim": list(flags.get("sim") or []),
+    }
+
+
+# references cached before they recorded how they were flown were flown this way
+LEGACY_FLIGHT = {"policy_mode": "sample", "sim": []}
+
+
+def flown_words(reference: dict) -> str:
+    """'sampled' / 'flying its mean', and the world when it is not the default, of a cached reference."""
+    flown = reference.get("flown", LEGACY_FLIGHT)
+    mode = "flying its mean" if flown["policy_mode"] == "mean" else "sampled"
+    return mode + (f", --sim {' '.join(flown['sim'])}" if flown["sim"] else "")
+
+
+def untrained_ir(
+    learner_seed: int,
+    gate_path: str,
+    seeds: Sequence[int] = (0, 1, 2, 3, 4),
+    policy_mode: str = "sample",
+    sim: list[str] | None = None,
+) -> dict:
+    """IR of the untrained policy (version 0 of a learner with `learner_seed`) over five evaluation seeds,
+    flown as `policy_mode` says ("sample" or "mean") in the world of the `--sim` flags `sim`."""
     from iarl.algos import make_algorithm
     from iarl.config import AlgoConfig, ModelConfig
 
     weights = make_algorithm("iarl", ModelConfig(), AlgoConfig(), seed=learner_seed).export_weights()
-    return _eval_seeds(weights, gate_path, seeds)
+    out = _eval_seeds(weights, gate_path, seeds, deterministic=policy_mode == "mean", sim=sim_config(sim))
+    return out | {"flown": {"policy_mode": policy_mode, "sim": list(sim or [])}}
 
 
-def _eval_seeds(weights: dict, gate_path: str, seeds: Sequence[int]) -> dict:
+def _eval_seeds(
+    weights: dict,
+    gate_path: str,
+    seeds: Sequence[int],
+    deterministic: bool = False,
+    sim: SimConfig | None = None,
+) -> dict:
     from iarl.config import ModelConfig
     from iarl.evaluation import evaluate_seeds
     from iarl.policy.model import PolicyRunner
 
     runner = PolicyRunner(ModelConfig(), "chunk", weights=weights)
-    reports = evaluate_seeds(runner, 0, seeds, gate_path) or []
+    reports = evaluate_seeds(runner, 0, seeds, gate_path, deterministic=deterministic, sim=sim) or []
     irs = [rep.ir for rep in reports]
     cols = [rep.collision_rate_nt for rep in reports]
     return {"ir": _stats(irs), "nt_collision": _stats(cols), "seeds": list(seeds)}
 
 
-def expert_ir(gate_path: str, seed: int = 0) -> dict:
-    """pi_ref flown through G on the 10 test scenes: how often G takes over from the expert's own line."""
+def expert_ir(gate_path: str, seed: int = 0, sim: list[str] | None = None) -> dict:
+    """pi_ref flown through G on the 10 test scenes (in the world of the `--sim` flags `sim`): how often G
+    takes over from the expert's own line."""
     from iarl.expert.expert import Expert
     from iarl.expert.gate import GateModel
     from iarl.sim import scenarios as scen
@@ -434,9 +471,10 @@ def expert_ir(gate_path: str, seed: int = 0) -> dict:
 
     test = scen.split(scen.generate())[1]
     expert = Expert(gate=GateModel(gate_path), mode="gated", seed=seed)
+    cfg = sim_config(sim)
     rates = []
     for scene in test:
-        env = NavigationEnv(scenes=[scene], render=False)
+        env = NavigationEnv(cfg=cfg, scenes=[scene], render=False)
         env.reset(seed=seed, options={"scene": scene})
         expert.reset(scene.index)
         steps = taken = 0
@@ -448,7 +486,7 @@ def expert_ir(gate_path: str, seed: int = 0) -> dict:
                 break
         env.close()
         rates.append(taken / steps)
-    return {"ir": float(np.mean(rates)), "scenes": len(test)}
+    return {"ir": float(np.mean(rates)), "scenes": len(test), "flown": {"sim": list(sim or [])}}
 
 
 def load_weights_npz(path: Path) -> dict[str, np.ndarray]:
@@ -493,12 +531,18 @@ def write_report(
         from iarl.expert.gate_fit import ensure_default_gate
 
         gate_path = str(ensure_default_gate(log=log))
-    if "untrained_ir" not in refs:
-        log("flying the untrained policy on five seeds (once; cached in references.json)")
-        refs["untrained_ir"] = untrained_ir(0, gate_path)
-    if "expert_ir" not in refs:
+    flight = reference_flight(pairs)
+    if refs.get("untrained_ir", {}).get("flown", LEGACY_FLIGHT) != flight:
+        log(
+            f"flying the untrained policy ({flight['policy_mode']}, sim {flight['sim'] or 'default'}) on five "
+            "seeds (once; cached in references.json)"
+        )
+        refs["untrained_ir"] = untrained_ir(
+            0, gate_path, policy_mode=flight["policy_mode"], sim=flight["sim"]
+        )
+    if refs.get("expert_ir", {}).get("flown", {"sim": []}) != {"sim": flight["sim"]}:
         log("flying pi_ref through G on the test scenes (once)")
-        refs["expert_ir"] = expert_ir(gate_path)
+        refs["expert_ir"] = expert_ir(gate_path, sim=flight["sim"])
     refs_path.write_text(json.dumps(refs, indent=2))
     summary["untrained_ir"] = refs["untrained_ir"]
     summary["expert_ir"] = refs["expert_ir"]
@@ -544,8 +588,9 @@ def write_report(
         "",
         table_markdown(summary["methods"]),
         "",
-        f"Untrained policy (version 0, evaluation seeds 0-4): IR {100 * u['mean']:.1f}% [{100 * u['min']:.1f}%, "
-        f"{100 * u['max']:.1f}%]. pi_ref flown through G: IR {100 * e:.2f}%.",
+        f"Untrained policy (version 0, evaluation seeds 0-4, {flown_words(summary['untrained_ir'])}): IR "
+        f"{100 * u['mean']:.1f}% [{100 * u['min']:.1f}%, {100 * u['max']:.1f}%]. pi_ref flown through G: IR "
+        f"{100 * e:.2f}%.",
         "",
         "Runs: "
         + ", ".join(

@@ -100,7 +100,9 @@ def test_figure_4_flies_each_method_as_its_tests_do_and_the_table_holds_finished
     routed = {"args": {"algo": "iarl", "sim": ["goal_feature=route"], "eval_policy": "mean"}}
     (tmp_path / "iarl-s0" / "config.json").write_text(json.dumps(routed))
     refs = {"ir": {"mean": 0.04, "min": 0.03, "max": 0.05, "n": 5}, "nt_collision": {"mean": 0.4}}
-    (tmp_path / "references.json").write_text(json.dumps({"untrained_ir": refs, "expert_ir": {"ir": 0.006}}))
+    refs["flown"] = {"policy_mode": "mean", "sim": ["goal_feature=route"]}  # as the IARL pair flies
+    expert = {"ir": 0.006, "flown": {"sim": ["goal_feature=route"]}}
+    (tmp_path / "references.json").write_text(json.dumps({"untrained_ir": refs, "expert_ir": expert}))
     flown: dict[str, str] = {}
     xy = np.stack([np.full(20, 5.0), np.linspace(-1, 11, 20)], 1)
 
@@ -117,6 +119,65 @@ def test_figure_4_flies_each_method_as_its_tests_do_and_the_table_holds_finished
     assert set(summary["methods"]) == {"ppo", "iarl", "dagger"} and summary["in_progress"] == ["sl-s0"]
     assert "sl-s0 (2 evaluations, under way" in (tmp_path / "out" / "report.md").read_text()
     assert (tmp_path / "out" / "figure4_trajectories.png").stat().st_size > 10_000
+
+
+def test_the_references_are_flown_as_the_studys_iarl_pair_and_reflown_when_the_cache_was_not(
+    tmp_path, monkeypatch
+) -> None:
+    """A study trained with --sim / --eval-policy compares IARL with an untrained policy flown the same way; a
+    cached reference flown otherwise (one from before the cache said how: sampled, default world) is flown again,
+    and one flown the right way is kept."""
+    _write_pair(tmp_path, "iarl-s0", [_row(v, 0.1, 0.1) for v in range(6)], 1000)
+    (tmp_path / "iarl-s0" / "done.json").write_text(json.dumps({"algo": "iarl", "frames": 5000}))
+    routed = {"args": {"algo": "iarl", "sim": ["goal_feature=route"], "eval_policy": "mean"}}
+    (tmp_path / "iarl-s0" / "config.json").write_text(json.dumps(routed))
+    legacy = {"ir": {"mean": 0.04, "min": 0.03, "max": 0.05, "n": 5}, "nt_collision": {"mean": 0.4}}
+    (tmp_path / "references.json").write_text(
+        json.dumps({"untrained_ir": legacy, "expert_ir": {"ir": 0.006}})
+    )
+    calls: list[tuple] = []
+
+    def fake_untrained(seed, gate_path, seeds=(0, 1, 2, 3, 4), policy_mode="sample", sim=None):
+        calls.append(("untrained", policy_mode, sim))
+        stats = {"mean": 0.02, "min": 0.01, "max": 0.03, "n": 5}
+        return {"ir": stats, "nt_collision": stats, "flown": {"policy_mode": policy_mode, "sim": sim}}
+
+    def fake_expert(gate_path, seed=0, sim=None):
+        calls.append(("expert", sim))
+        return {"ir": 0.005, "scenes": 10, "flown": {"sim": sim}}
+
+    monkeypatch.setattr(report, "untrained_ir", fake_untrained)
+    monkeypatch.setattr(report, "expert_ir", fake_expert)
+    summary = report.write_report(
+        tmp_path, tmp_path / "out", gate_path="unused", trajectories=False, log=print
+    )
+    route = ["goal_feature=route"]
+    assert calls == [("untrained", "mean", route), ("expert", route)]
+    assert summary["untrained_ir"]["ir"]["mean"] == 0.02 and summary["expert_ir"]["ir"] == 0.005
+    text = (tmp_path / "out" / "report.md").read_text()
+    assert "flying its mean, --sim goal_feature=route): IR 2.0% [1.0%, 3.0%]" in text
+    calls.clear()
+    report.write_report(tmp_path, tmp_path / "out", gate_path="unused", trajectories=False, log=print)
+    assert calls == []  # now cached as the pair flies
+
+
+def test_the_untrained_reference_flies_in_the_mode_and_world_it_is_given(monkeypatch) -> None:
+    """untrained_ir hands its mode and world to the evaluation and records them beside the figures."""
+    import iarl.evaluation as evaluation
+
+    seen: dict = {}
+
+    class Rep:
+        ir, collision_rate_nt = 0.01, 0.0
+
+    def fake_seeds(runner, version, seeds, gate_path, deterministic=False, sim=None, **kw):
+        seen.update(version=version, deterministic=deterministic, goal_feature=sim.goal_feature)
+        return [Rep() for _ in seeds]
+
+    monkeypatch.setattr(evaluation, "evaluate_seeds", fake_seeds)
+    out = report.untrained_ir(0, "unused", seeds=(0, 1), policy_mode="mean", sim=["goal_feature=route"])
+    assert seen == {"version": 0, "deterministic": True, "goal_feature": "route"}
+    assert out["flown"] == {"policy_mode": "mean", "sim": ["goal_feature=route"]} and out["ir"]["n"] == 2
 
 
 @pytest.mark.parametrize("algo", ["iarl", "iarl-noim", "iarl-replay", "ppo", "sl", "dagger"])
