@@ -17,7 +17,7 @@ import numpy as np
 
 from iarl.config import SimConfig
 from iarl.expert.expert import Expert
-from iarl.policy.model import PolicyRunner
+from iarl.policy.model import PolicyRunner, one_thread
 from iarl.rollout import EpisodeStats, run_episode
 from iarl.sim import scenarios as scen
 from iarl.sim.env import NavigationEnv
@@ -204,23 +204,24 @@ def evaluate_seeds(
     gate = GateModel(gate_path)
     reports: list[EvalReport] = []
     try:
-        for seed in seeds:
-            expert = Expert(gate=gate, mode="gated", seed=int(seed))
-            rep = evaluate(
-                runner,
-                version,
-                env,
-                expert,
-                scenes,
-                seed=int(seed),
-                deterministic=deterministic,
-                should_stop=should_stop,
-            )
-            if rep is None:
-                return None
-            reports.append(rep)
-            if progress is not None:
-                progress(int(seed), rep)
+        with one_thread():  # batch-1 inference
+            for seed in seeds:
+                expert = Expert(gate=gate, mode="gated", seed=int(seed))
+                rep = evaluate(
+                    runner,
+                    version,
+                    env,
+                    expert,
+                    scenes,
+                    seed=int(seed),
+                    deterministic=deterministic,
+                    should_stop=should_stop,
+                )
+                if rep is None:
+                    return None
+                reports.append(rep)
+                if progress is not None:
+                    progress(int(seed), rep)
     finally:
         env.close()
     return reports

@@ -317,7 +317,7 @@ def fly_trajectories(
     from iarl.config import ModelConfig
     from iarl.expert.expert import Expert
     from iarl.expert.gate import GateModel
-    from iarl.policy.model import PolicyRunner
+    from iarl.policy.model import PolicyRunner, one_thread
     from iarl.rollout import run_episode
     from iarl.sim import scenarios as scen
     from iarl.sim.env import NavigationEnv
@@ -337,16 +337,17 @@ def fly_trajectories(
             xy.append((s.x, s.y))
 
         expert.reset(index)
-        stats = run_episode(
-            env,
-            runner,
-            expert.act,
-            np.random.default_rng([seed, index]),
-            scene=scene,
-            deterministic=policy_mode == "mean",
-            before_step=before_step,
-            on_step=lambda g, _d, gs=gs: gs.append(int(g)),
-        )
+        with one_thread():  # batch-1 inference
+            stats = run_episode(
+                env,
+                runner,
+                expert.act,
+                np.random.default_rng([seed, index]),
+                scene=scene,
+                deterministic=policy_mode == "mean",
+                before_step=before_step,
+                on_step=lambda g, _d, gs=gs: gs.append(int(g)),
+            )
         s = env.privileged().state
         xy.append((s.x, s.y))
         env.close()

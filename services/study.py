@@ -208,7 +208,6 @@ def final_test(
     """Fly the pair's final weights in both tests on the first `n_scenes` test scenes (those of its live tests)
     with evaluation seeds 0..episodes-1 and write FINAL_TEST (`iarl.evaluation.pooled_summary` and every
     evaluation); False if interrupted."""
-    import torch
 
     from iarl.algorithms import policy_mode
     from iarl.config import ModelConfig, sim_config
@@ -245,22 +244,17 @@ def final_test(
                 file=sys.stderr,
             )
 
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # batch-1 inference: a second thread only waits at every op's barrier
-    try:
-        new = evaluate_seeds(
-            runner,
-            version,
-            range(len(flown), episodes),
-            gate,
-            n_scenes=n_scenes,
-            deterministic=mode == "mean",
-            should_stop=stop.is_set,
-            progress=progress,
-            sim=sim_config(flags.get("sim")),
-        )
-    finally:
-        torch.set_num_threads(threads)
+    new = evaluate_seeds(  # on one torch thread, as every batch-1 flight
+        runner,
+        version,
+        range(len(flown), episodes),
+        gate,
+        n_scenes=n_scenes,
+        deterministic=mode == "mean",
+        should_stop=stop.is_set,
+        progress=progress,
+        sim=sim_config(flags.get("sim")),
+    )
     if new is None:
         return False
     reports = flown

@@ -218,3 +218,22 @@ def test_runner_on_cuda() -> None:
     runner = PolicyRunner(ModelConfig(), "chunk", device="cuda")
     a, lp, mu = runner.step(depth[0], feats[0], np.random.default_rng(0))
     assert np.isfinite(lp) and np.all(np.isfinite(a))
+
+
+def test_one_thread_flies_on_one_torch_thread_and_restores_the_callers_setting() -> None:
+    """Batch-1 flights run on one intra-op thread; the caller's thread count comes back, after an error too."""
+    import torch
+
+    from iarl.policy.model import one_thread
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with one_thread():
+            assert torch.get_num_threads() == 1
+        assert torch.get_num_threads() == 2
+        with pytest.raises(RuntimeError), one_thread():
+            raise RuntimeError("a flight that fails")
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)

@@ -21,8 +21,10 @@ The learner-side entry point is `SeqNet.hidden(SeqInputs)`; the actor side is `P
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections import deque
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -233,6 +235,19 @@ class ActorCritic(nn.Module):
 
 
 # --- actor side ---------------------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def one_thread() -> Iterator[None]:
+    """Torch on one thread while a PolicyRunner flies (batch-1 inference): a second intra-op thread only waits at
+    every op's barrier, and on a machine whose cores are busy (a study training beside the flight) those waits
+    made a 10-scene test take several times as long. The caller's setting is restored."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 class PolicyRunner:
