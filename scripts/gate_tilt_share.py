@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -27,6 +28,16 @@ from iarl.policy.model import PolicyRunner
 from iarl.rollout import run_episode
 from iarl.sim import scenarios as scen
 from iarl.sim.env import NavigationEnv
+
+
+def repo_relative(path: str) -> str:
+    """The checkpoint as the line records it: relative to where the script runs (the repository), else its name
+    alone, so a committed line names no folder of one machine."""
+    resolved = Path(path).resolve()
+    try:
+        return str(resolved.relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return resolved.name
 
 
 def main() -> None:
@@ -75,7 +86,7 @@ def main() -> None:
     env.close()
     a = np.asarray(actions)
     row = {
-        "checkpoint": ckpt_path,
+        "checkpoint": repo_relative(ckpt_path),
         "policy": mode,
         "sim": sim,
         "steps": len(g),
