@@ -541,7 +541,7 @@ def write_report(
         refs["untrained_ir"] = untrained_ir(
             0, gate_path, policy_mode=flight["policy_mode"], sim=flight["sim"]
         )
-    if refs.get("expert_ir", {}).get("flown", {"sim": []}) != {"sim": flight["sim"]}:
+    if refs.get("expert_ir", {}).get("flown", {"sim": LEGACY_FLIGHT["sim"]}) != {"sim": flight["sim"]}:
         log("flying pi_ref through G on the test scenes (once)")
         refs["expert_ir"] = expert_ir(gate_path, sim=flight["sim"])
     refs_path.write_text(json.dumps(refs, indent=2))

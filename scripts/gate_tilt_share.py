@@ -11,8 +11,8 @@ the median tilt as a share of the 0.1 rad limit.
 
 from __future__ import annotations
 
+import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -42,11 +42,15 @@ def repo_relative(path: str) -> str:
 
 def main() -> None:
     torch.set_num_threads(1)
-    argv = sys.argv[1:]
-    sim = [argv[i + 1] for i, a in enumerate(argv) if a == "--sim"]  # as the run was trained
-    positional = [a for i, a in enumerate(argv) if a != "--sim" and (i == 0 or argv[i - 1] != "--sim")]
-    ckpt_path, mode = positional[0], positional[1]
-    n_scenes = int(positional[2]) if len(positional) > 2 else 5
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("checkpoint")
+    parser.add_argument("mode", choices=("sample", "mean"))
+    parser.add_argument("scenes", nargs="?", type=int, default=5)
+    parser.add_argument(
+        "--sim", action="append", default=[], metavar="FIELD=VALUE", help="as the run was trained"
+    )
+    args = parser.parse_args()
+    ckpt_path, mode, n_scenes, sim = args.checkpoint, args.mode, args.scenes, args.sim
     algo = make_algorithm("iarl", ModelConfig(), preset("quick").algo, seed=0)
     algo.load_state_dict(load_checkpoint(ckpt_path)["state"])
     runner = PolicyRunner(ModelConfig(), algo.algo_cfg.seq_mode)
