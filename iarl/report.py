@@ -310,10 +310,11 @@ def fly_trajectories(
     seed: int = 0,
     policy_mode: str = "sample",
     sim: SimConfig | None = None,
+    with_expert: bool = True,
 ) -> list[Flight]:
     """Fly `weights` in the Intervention Aided Test (pi_theta flown as `policy_mode` says, "sample" or "mean",
     as the method's own tests fly it; the gated expert may take over) on the given test scenes and record the
-    top-down path and who flew each step."""
+    top-down path and who flew each step. `with_expert=False`: the Normal Test, pi_theta alone."""
     from iarl.config import ModelConfig
     from iarl.expert.expert import Expert
     from iarl.expert.gate import GateModel
@@ -341,7 +342,7 @@ def fly_trajectories(
             stats = run_episode(
                 env,
                 runner,
-                expert.act,
+                expert.act if with_expert else None,
                 np.random.default_rng([seed, index]),
                 scene=scene,
                 deterministic=policy_mode == "mean",

@@ -18,50 +18,11 @@ from pathlib import Path
 import numpy as np
 
 from iarl.algos import load_checkpoint
-from iarl.config import ExpertConfig, ModelConfig, sim_config
-from iarl.expert.expert import Expert
-from iarl.expert.gate import GateModel
+from iarl.config import ModelConfig, sim_config
 from iarl.expert.gate_fit import ensure_default_gate
-from iarl.policy.model import PolicyRunner, one_thread
-from iarl.report import load_weights_npz
-from iarl.rollout import run_episode
+from iarl.policy.model import PolicyRunner
+from iarl.report import Flight, fly_trajectories, load_weights_npz
 from iarl.sim import scenarios as scen
-from iarl.sim.env import NavigationEnv
-
-
-def fly(env: NavigationEnv, runner: PolicyRunner, expert: Expert | None, scene, deterministic: bool) -> dict:
-    """One episode; its positions (x, y) at every step, the steps the expert flew and how it ended."""
-    path: list[tuple[float, float]] = []
-    flown_by_g: list[int] = []
-
-    def before(_obs: dict) -> None:
-        s = env.privileged().state
-        path.append((round(s.x, 2), round(s.y, 2)))
-
-    def after(info) -> None:
-        if info.g:
-            flown_by_g.append(len(path) - 1)
-
-    if expert is not None:
-        expert.reset(scene.index)
-    stats = run_episode(
-        env,
-        runner,
-        expert.act if expert is not None else None,
-        np.random.default_rng(0),
-        scene,
-        deterministic=deterministic,
-        before_step=before,
-        on_transition=after,
-    )
-    return {
-        "steps": stats.steps,
-        "collision": stats.collision,
-        "success": stats.success,
-        "end": list(path[-1]),
-        "g_steps": flown_by_g,
-        "path": path,
-    }
 
 
 def main() -> None:
@@ -72,6 +33,7 @@ def main() -> None:
     )
     parser.add_argument("scenes", nargs="+", type=int, help="test scene indices (the test split, e.g. 90-99)")
     parser.add_argument("--eval-policy", choices=("mean", "sample"), default="mean")
+    parser.add_argument("--seed", type=int, default=3, help="seed of G's draws (and of the policy's samples)")
     parser.add_argument(
         "--sim", action="append", default=[], metavar="FIELD=VALUE", help="as the run was trained"
     )
@@ -85,35 +47,45 @@ def main() -> None:
     if unknown:
         parser.error(f"scenes {unknown} are not test scenes: choose from {min(tests)}-{max(tests)}")
     if args.checkpoint.endswith(".npz"):  # a study pair's committed final weights: plain arrays
-        runner = PolicyRunner(ModelConfig(), "chunk", weights=load_weights_npz(Path(args.checkpoint)))
+        weights = load_weights_npz(Path(args.checkpoint))
     else:
         runner = PolicyRunner(ModelConfig(), "chunk")
         runner.model.load_state_dict(load_checkpoint(args.checkpoint)["state"]["model"])
-    gate = GateModel(ensure_default_gate())
-    env = NavigationEnv(cfg=sim_config(args.sim), scenes=[tests[i] for i in args.scenes])
-    deterministic = args.eval_policy == "mean"
-    with one_thread():
-        for index in args.scenes:
-            alone = fly(env, runner, None, tests[index], deterministic)
-            # seed 3: G's draws as `iarl eval` and gate_tilt_share make them
-            guarded = fly(
-                env,
-                runner,
-                Expert(ecfg=ExpertConfig(), gate=gate, mode="gated", seed=3),
-                tests[index],
-                deterministic,
-            )
-            shared = min(len(alone["path"]), len(guarded["path"]))
-            parted = next((t for t in range(shared) if alone["path"][t] != guarded["path"][t]), None)
-            row = {
-                "scene": index,
-                "policy": args.eval_policy,
-                "normal_test": {k: v for k, v in alone.items() if k not in ("path", "g_steps")},
-                "intervention_aided_test": {k: v for k, v in guarded.items() if k != "path"},
-                "first_step_apart": parted,
-            }
-            print(json.dumps(row))
-    env.close()
+        weights = runner.export_weights()
+    gate = str(ensure_default_gate())
+    sim = sim_config(args.sim)
+
+    def ended(f: Flight) -> dict:
+        return {
+            "steps": len(f.g),
+            "collision": f.collision,
+            "success": f.success,
+            "end": f.xy[-1].round(2).tolist(),
+        }
+
+    for alone, guarded in zip(
+        fly_trajectories(
+            weights,
+            args.scenes,
+            gate,
+            seed=args.seed,
+            policy_mode=args.eval_policy,
+            sim=sim,
+            with_expert=False,
+        ),
+        fly_trajectories(weights, args.scenes, gate, seed=args.seed, policy_mode=args.eval_policy, sim=sim),
+        strict=True,
+    ):
+        shared = min(len(alone.xy), len(guarded.xy))
+        apart = np.flatnonzero((alone.xy[:shared] != guarded.xy[:shared]).any(axis=1))
+        row = {
+            "scene": alone.scene,
+            "policy": args.eval_policy,
+            "normal_test": ended(alone),
+            "intervention_aided_test": {**ended(guarded), "g_steps": np.flatnonzero(guarded.g).tolist()},
+            "first_step_apart": int(apart[0]) if apart.size else None,
+        }
+        print(json.dumps(row))
 
 
 if __name__ == "__main__":
