@@ -2,7 +2,7 @@
 
 A study folder holds one folder per (algorithm, seed) pair, `<algo>-s<seed>/`, each with the evaluator's
 `eval.jsonl` (one line per evaluated weights version), the learner's `versions.jsonl` (frames trained at each
-version) and, once the pair is finished, `done.json` and `final_weights.npz`. From them this module computes
+version) and `episodes.jsonl` (how every training episode ended) and, once the pair is finished, `done.json` and `final_weights.npz`. From them this module computes
 the paper's table (Normal-Test collision averaged over the last five evaluations, mean and min-max over seeds,
 beside the final IR, R_NT and R_IAT), Figure 3 (R_NT, R_IAT and IR against frames trained, a band over seeds)
 and Figure 4 (top-down trajectories of RL, IARL and DAgger on three test scenes, the expert's steps in
@@ -54,6 +54,7 @@ class Pair:
     frames_at: dict[int, int] = field(default_factory=dict)  # version -> frames trained
     done: dict | None = None
     final: dict | None = None  # final_eval.json: the final weights' test of several episodes per scene
+    training: dict | None = None  # training_record(episodes.jsonl); None for a run that did not record one
 
     def frames(self, version: int) -> int | None:
         return self.frames_at.get(version)
@@ -88,6 +89,27 @@ def parse_pair_name(name: str) -> tuple[str, int] | None:
     return algo, int(seed)
 
 
+def training_record(rows: Sequence[dict]) -> dict | None:
+    """What a pair's `episodes.jsonl` (the learner's record of every training episode's end, kept or dropped)
+    adds up to: episodes, collisions, steps flown, steps the expert flew, and the rates of each; None for no
+    rows."""
+    rows = [r for r in rows if isinstance(r.get("steps"), int) and isinstance(r.get("interventions"), int)]
+    if not rows:
+        return None
+    episodes, steps = len(rows), sum(r["steps"] for r in rows)
+    collisions = sum(1 for r in rows if r.get("collision"))
+    interventions = sum(r["interventions"] for r in rows)
+    return {
+        "episodes": episodes,
+        "collisions": collisions,
+        "steps": steps,
+        "interventions": interventions,
+        "collision_rate": collisions / episodes,
+        "ir": interventions / max(1, steps),
+        "collisions_per_100k_steps": 1e5 * collisions / max(1, steps),
+    }
+
+
 def load_pair(path: Path) -> Pair | None:
     parsed = parse_pair_name(path.name)
     if parsed is None:
@@ -111,7 +133,8 @@ def load_pair(path: Path) -> Pair | None:
     except ValueError:
         final = None  # unreadable: as if not flown (the study writes it whole, so only a hand edit does this)
     evals = [by_version[v] for v in sorted(by_version)]
-    return Pair(parsed[0], parsed[1], path, evals, frames_at, done, final)
+    training = training_record(read_jsonl(path / "episodes.jsonl"))
+    return Pair(parsed[0], parsed[1], path, evals, frames_at, done, final, training)
 
 
 def load_study(root: Path) -> list[Pair]:
@@ -145,6 +168,17 @@ def summarize(pairs: Sequence[Pair]) -> dict:
         entry["final_version_ir"] = _stats([p.evals[-1]["ir"] for p in mine])
         if mine and all(p.final for p in mine):
             entry["final_test"] = final_test_summary(mine)
+        recorded = [p for p in mine if p.training]
+        if recorded:  # runs from before the learner kept episodes.jsonl have none
+            entry["training"] = {
+                "seeds": [p.seed for p in recorded],
+                "episodes": [p.training["episodes"] for p in recorded],
+                "collisions": [p.training["collisions"] for p in recorded],
+                **{
+                    key: _stats([p.training[key] for p in recorded])
+                    for key in ("collision_rate", "ir", "collisions_per_100k_steps")
+                },
+            }
         out[algo] = entry
     return out
 
@@ -204,12 +238,31 @@ def table_markdown(summary: dict) -> str:
         "| IR, final weights, 95% interval | "
         + " | ".join(_fmt_final(summary[a].get("final_test"), "ir") for a in algos)
         + " |",
+        "| Episodes crashed while training | "
+        + " | ".join(_fmt_training(summary[a].get("training")) for a in algos)
+        + " |",
+        "| IR while training | "
+        + " | ".join(_fmt(summary[a].get("training", {}).get("ir"), pct=True) for a in algos)
+        + " |",
         "| Seeds | " + " | ".join(",".join(map(str, summary[a]["seeds"])) for a in algos) + " |",
         "| Frames trained | "
         + " | ".join(f"{summary[a]['frames']:,}" if summary[a]["frames"] else "-" for a in algos)
         + " |",
     ]
     return "\n".join([head, sep, *rows])
+
+
+def _fmt_training(training: dict | None) -> str:
+    """Collided training episodes: the count and share for one seed, the share's mean [min, max] over several;
+    which seeds recorded them when not every one did (the summary's `training.seeds`)."""
+    if not training:
+        return "-"
+    n = len(training["seeds"])
+    if n == 1:
+        text = f"{training['collisions'][0]:,} of {training['episodes'][0]:,} ({100 * training['collision_rate']['mean']:.1f}%)"
+    else:
+        text = _fmt(training["collision_rate"], pct=True)
+    return f"{text} (seed{'s' if n > 1 else ''} {','.join(map(str, training['seeds']))})"
 
 
 def _fmt_final(final: dict | None, key: str) -> str:
@@ -586,7 +639,10 @@ def write_report(
         "seeds. The rows marked *final weights* come from each pair's `final_eval.json` (`iarl study` flies the "
         "final weights in both tests on every test scene once per evaluation seed 0..K-1): the rate pooled over "
         "all those episodes and the method's seeds, with a 95% interval (Wilson for collisions; for IR the "
-        "stratified standard error, the noise of the episodes on these scenes), and how many episodes per test.",
+        "stratified standard error, the noise of the episodes on these scenes), and how many episodes per test. "
+        "The rows *while training* come from each pair's `episodes.jsonl`, the learner's record of every training "
+        "episode the actors flew, kept or dropped (IARL drops its collided episodes from training, not from this "
+        "record); runs from before that record existed have none, so the row names the seeds it covers.",
         "",
         table_markdown(summary["methods"]),
         "",

@@ -1,8 +1,8 @@
 """`iarl study NAME`: the paper's comparison as real cluster runs, one (algorithm, seed) pair after another.
 
 Each pair is an `iarl up` run (the same services, the same flow control) in `results/NAME/<algo>-s<seed>/`,
-keeping `config.json`, `eval.jsonl`, `versions.jsonl`, the checkpoint and the logs. A pair that reached its
-budget gets `done.json` and `final_weights.npz` (float16, about 1 MB) and is skipped from then on; an
+keeping `config.json`, `eval.jsonl`, `versions.jsonl`, `episodes.jsonl`, the checkpoint and the logs. A pair
+that reached its budget gets `done.json` and `final_weights.npz` (float16, about 1 MB) and is skipped from then on; an
 interrupted pair resumes from its checkpoint (the learner continues the version count, the evaluator appends),
 so a study spans as many sittings as it needs. A larger `--total-frames` than a pair finished at extends it from its
 checkpoint (the earlier budget's done.json, final weights and final test kept as `*.at<frames>.*`). Pairs run seed-major (every method of seed 0, then seed 1, ...),
@@ -101,7 +101,7 @@ def set_aside_orphans(pair_dir: Path) -> list[Path]:
     if (pair_dir / "checkpoints" / "latest.pt").is_file():
         return []
     moved = []
-    for name in ("eval.jsonl", "versions.jsonl"):
+    for name in ("eval.jsonl", "versions.jsonl", "episodes.jsonl"):
         path = pair_dir / name
         if path.is_file() and path.stat().st_size:
             target = path.with_suffix(".orphaned.jsonl")

@@ -152,6 +152,38 @@ def test_cluster_trains_and_every_service_exports_its_metrics(cluster):
     assert sample_value(scrape(cluster["ports"]["expert0"]), "iarl_expert_queries", actor="actor0") > 0
 
 
+def test_learner_records_every_training_episode_the_actors_report(cluster):
+    """episodes.jsonl: one line per ended episode of either actor, kept or dropped, with consistent fields."""
+    outcomes = ("collision", "success", "other")
+
+    def recorded():
+        m = try_scrape(cluster["ports"]["learner"])
+        n = (
+            sum(sample_value(m, "iarl_learner_training_episodes", outcome=o) or 0 for o in outcomes)
+            if m
+            else 0
+        )
+        return n if n >= 4 else None
+
+    counted = wait_for(
+        recorded, 180, "the learner to record four training episodes", list(cluster["procs"].values())
+    )
+    # the learner writes a line before it counts it; an actor counts a collision before it reports it
+    rows = [json.loads(line) for line in (cluster["root"] / "episodes.jsonl").read_text().splitlines()]
+    collided_actor = sum(
+        sample_value(scrape(cluster["ports"][a]), "iarl_actor_collisions", actor=a) or 0
+        for a in ("actor0", "actor1")
+    )
+    assert len(rows) >= counted
+    assert {r["actor"] for r in rows} <= {"actor0", "actor1"}
+    assert all(0 <= r["interventions"] <= r["steps"] and r["steps"] >= 1 for r in rows), rows[:3]
+    assert [r["frames"] for r in rows] == sorted(r["frames"] for r in rows)  # frames collected, as they came
+    assert sum(r["collision"] for r in rows) <= collided_actor
+    # IARL drops a collided episode from training, not from this record
+    assert all(r["kept"] == (not r["collision"]) for r in rows)
+    assert len({(r["actor"], r["episode"]) for r in rows}) == len(rows)
+
+
 def test_evaluator_gauges_match_its_json_lines(cluster):
     path = cluster["root"] / "eval.jsonl"
     procs = list(cluster["procs"].values())
@@ -230,6 +262,22 @@ def test_hostile_messages_are_rejected_counted_and_survived(cluster, client):
         client.put(keys.weights(run), payload)
         time.sleep(0.3)  # the actor keeps only the newest broadcast between episodes
 
+    # episode ends: one naming another actor than its key, one with more expert steps than steps, garbage
+    episode = codec.EpisodeEnd("actor1", 1, 0, 3, 10, 2, False, False, True, 1.0)
+    episode_key = keys.episode(run, "actor0")
+    for payload in (
+        codec.encode_episode(episode),
+        msgpack.packb(
+            {
+                **msgpack.unpackb(codec.encode_episode(episode), raw=False),
+                "actor": "actor0",
+                "interventions": 11,
+            }
+        ),
+        NOT_MSGPACK,
+    ):
+        client.put(episode_key, payload)
+
     def learner_counts():
         m = try_scrape(cluster["ports"]["learner"])
         if m is None:
@@ -238,6 +286,10 @@ def test_hostile_messages_are_rejected_counted_and_survived(cluster, client):
             r: sample_value(m, "iarl_rejected", kind="traj", reason=r)
             for r in ("not_msgpack", "bad_version", "bad_schema", "non_finite", "bad_shape", "oversized")
         }
+        got["episode bad_value"] = sample_value(m, "iarl_rejected", kind="episode", reason="bad_value")
+        got["episode not_msgpack"] = sample_value(m, "iarl_rejected", kind="episode", reason="not_msgpack")
+        if got["episode bad_value"] is not None and got["episode bad_value"] < 2:
+            return None  # both bad episode messages must be counted
         return got if all(v and v >= 1 for v in got.values()) else None
 
     procs = list(cluster["procs"].values())

@@ -107,15 +107,16 @@ _PERMS: dict[str, list[tuple[tuple[str, ...], str, tuple[str, ...]]]] = {
         (("declare_subscriber",), _OUT, ("weights", "status/learner", "ack/*")),
         (("declare_queryable", "reply"), _IN, ("weights/latest", "grant/*")),
         (("query",), _OUT, ("weights/latest", "grant/*")),
-        (("declare_subscriber",), _IN, ("traj/*",)),
-        (("put",), _OUT, ("traj/*",)),
+        (("declare_subscriber",), _IN, ("traj/*", "episode/*")),
+        (("put",), _OUT, ("traj/*", "episode/*")),
         (("liveliness_token",), _IN, ("alive/learner/learner",)),
     ],
     "actor": [
-        (("put",), _IN, ("traj/{a}", "telemetry/{a}")),
+        (("put",), _IN, ("traj/{a}", "episode/{a}", "telemetry/{a}")),
         (("declare_subscriber",), _OUT, ("telemetry/{a}",)),
-        # the learner's subscriber is declared on traj/*: the declaration's key must be included in the rule's
-        (("declare_subscriber",), _OUT, ("traj/*",)),
+        # the learner's subscribers are declared on traj/* and episode/*: the declaration's key must be included
+        # in the rule's
+        (("declare_subscriber",), _OUT, ("traj/*", "episode/*")),
         (("declare_subscriber",), _IN, ("weights", "ack/{a}", "status/learner", "depth/{a}")),
         (("put",), _OUT, ("weights", "ack/{a}", "status/learner", "depth/{a}")),
         # its own grant key only: a grant request names its actor, and the learner believes the key (iarl.flow)

@@ -13,6 +13,7 @@ callers import `iarl.wire.codec` (or `from iarl.wire import codec`) and never ne
   `weights_signed_bytes`, `encode_weights`, `decode_weights`).
 - `iarl.wire.msg_expert`: `expert_query` / `expert_reply` (`ExpertQuery`, `ExpertReply`).
 - `iarl.wire.msg_eval`: `eval`, one evaluation's results (`EvalResult`).
+- `iarl.wire.msg_episode`: `episode`, how one training episode ended, kept or dropped (`EpisodeEnd`).
 - `iarl.wire.msg_control`: `ack` (`Ack`, `seq_ranges`) and flow control's `grant_request` / `grant`.
 - `iarl.wire.msg_telemetry`: `telemetry`, what one drone is doing (`Telemetry`); published by
   `iarl.wire.telemetry`.
@@ -40,6 +41,7 @@ from iarl.wire.msg_control import (
     encode_grant_request,
     seq_ranges,
 )
+from iarl.wire.msg_episode import EpisodeEnd, decode_episode, encode_episode
 from iarl.wire.msg_eval import MAX_SCENES, EvalResult, decode_eval, encode_eval
 from iarl.wire.msg_expert import (
     ExpertQuery,
@@ -91,6 +93,7 @@ __all__ = [
     "TENSOR_NAME_CHARS",
     "WEIGHTS_SIG_CONTEXT",
     "Ack",
+    "EpisodeEnd",
     "EvalResult",
     "ExpertQuery",
     "ExpertReply",
@@ -103,6 +106,7 @@ __all__ = [
     "decode_ack",
     "decode_array",
     "decode_chunk",
+    "decode_episode",
     "decode_eval",
     "decode_expert_query",
     "decode_expert_reply",
@@ -113,6 +117,7 @@ __all__ = [
     "encode_ack",
     "encode_array",
     "encode_chunk",
+    "encode_episode",
     "encode_eval",
     "encode_expert_query",
     "encode_expert_reply",

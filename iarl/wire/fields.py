@@ -46,6 +46,7 @@ REASONS = (
     "unknown_actor",
     "wrong_actor",  # a request naming another actor than the key it came on (a grant request, iarl.flow)
     "bad_hash",  # weights whose content hash does not match their tensors
+    "duplicate",  # a message received before (an episode end reported twice; chunks count theirs apart)
     "stale",  # older than the receiver accepts (weights version, policy lag, a reply to another query)
     "unsigned",  # weights without a signature where the receiver holds the learner's public key
     "bad_signature",  # weights whose signature does not verify with the learner's public key

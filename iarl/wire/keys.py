@@ -12,6 +12,7 @@ Everything of a run lives under `iarl/<run>/`, so two runs sharing a router neve
     iarl/<run>/grant/<actor>           queryable served by the learner (on grant/*): frames this actor may fly
                                        (iarl.flow); per actor so the router's ACL lets X ask for X's grants only
     iarl/<run>/alive/<role>/<name>     liveliness tokens: a dead peer is seen, not waited on
+    iarl/<run>/episode/<actor>         how each training episode of an actor ended (kept or dropped), put by it
     iarl/<run>/telemetry/<actor>       what one actor's drone is doing, at most ~10 Hz (the pilot console)
 
 Names are validated here, once, because a name with `/`, `*`, `$` or `?` would silently widen a key expression
@@ -126,6 +127,19 @@ def _last(run: str, key: str, middle: str) -> str:
 def actor_of_traj_key(run: str, key: str) -> str:
     """The actor a trajectory key names: the learner checks it against the chunk's own `actor` field."""
     return _last(run, key, "traj")
+
+
+def episode(run: str, actor: str) -> str:
+    return f"{run_prefix(run)}/episode/{check_name(actor, 'actor name')}"
+
+
+def episode_all(run: str) -> str:
+    """What the learner subscribes to: every actor's episode ends."""
+    return f"{run_prefix(run)}/episode/*"
+
+
+def actor_of_episode_key(run: str, key: str) -> str:
+    return _last(run, key, "episode")
 
 
 def actor_of_ack_key(run: str, key: str) -> str:

@@ -20,6 +20,7 @@ SCHEMA_VERSIONS: dict[str, int] = {
     "ack": 1,
     "grant_request": 1,
     "grant": 1,
+    "episode": 1,  # how a training episode ended (iarl.wire.msg_episode)
     "telemetry": 1,  # encoded and checked in iarl.wire.msg_telemetry, published by iarl.wire.telemetry
 }
 
@@ -35,6 +36,7 @@ MAX_BYTES: dict[str, int] = {
     "ack": 256 * 1024,
     "grant_request": 1024,
     "grant": 1024,
+    "episode": 1024,  # ten numbers and a name
     "telemetry": 16 * 1024,  # one 45 x 30 uint8 depth image and a few numbers: ~1.8 KB
 }
 
@@ -48,6 +50,7 @@ CONTAINER_LIMITS: dict[str, tuple[int, int, int]] = {
     "ack": (256, 20_000, 16),
     "grant_request": (256, 4, 16),
     "grant": (256, 4, 16),
+    "episode": (256, 4, 16),
     "telemetry": (256, 8, 32),
 }
 
@@ -79,6 +82,21 @@ FIELDS: dict[str, dict[str, str]] = {
     "ack": {"actor": _S, "seqs": _C},
     "grant_request": dict.fromkeys(("actor", "epoch", "flown"), _S),
     "grant": dict.fromkeys(("epoch", "version", "limit", "state"), _S),
+    "episode": dict.fromkeys(
+        (
+            "actor",
+            "episode",
+            "version",
+            "scenario",
+            "steps",
+            "interventions",
+            "collision",
+            "success",
+            "kept",
+            "reward",
+        ),
+        _S,
+    ),
     "telemetry": {
         **dict.fromkeys(("actor", "backend", "episode", "step", "scenario", "version", "t"), _S),
         **dict.fromkeys(("g", "p", "reward", "interventions"), _S),

@@ -233,6 +233,8 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     token = declare_alive(session, args.run, "actor", args.actor)
     watcher = weights_client(session, args.run, shapes, m["rejects"], stop, learner_key=args.learner_key)
     publisher = declare_publisher(session, keys.traj(args.run, args.actor))  # blocks rather than drops
+    # how each episode ended, kept or dropped: the learner's training-safety record (episodes.jsonl)
+    episode_pub = declare_publisher(session, keys.episode(args.run, args.actor))
     from iarl.wire.telemetry import TelemetryTap
 
     # the pilot console's view: at most 10 Hz, dropped under congestion, so it never slows the flight
@@ -338,7 +340,24 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             m["fps"].set(stats.steps / max(time.perf_counter() - t0, 1e-9))
             if stats.collision:
                 m["collisions"].inc()
-            if stats.collision and hold_episodes:
+            kept = not (stats.collision and hold_episodes)
+            episode_pub.put(
+                codec.encode_episode(
+                    codec.EpisodeEnd(
+                        actor=args.actor,
+                        episode=recorder.episode,
+                        version=recorder.version,
+                        scenario=scene.index,
+                        steps=stats.steps,
+                        interventions=stats.interventions,
+                        collision=stats.collision,
+                        success=stats.success,
+                        kept=kept,
+                        reward=stats.reward,
+                    )
+                )
+            )
+            if not kept:
                 m["dropped_collided"].inc(len(held))
                 m["dropped_collided_frames"].inc(sum(len(c) for c in held))
                 continue
@@ -353,6 +372,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             )
     finally:
         publisher.undeclare()
+        episode_pub.undeclare()
         telemetry.close()
         watcher.close()
         token.undeclare()

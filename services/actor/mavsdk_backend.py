@@ -185,7 +185,16 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         from iarl.wire.telemetry import TelemetryTap
 
         telemetry = TelemetryTap(session, args.run, args.actor, backend="mavsdk")  # the pilot console's view
-        episodes = Episodes(args, runner, watcher, w.version, m, uplink.emit, telemetry=telemetry)
+        episodes = Episodes(
+            args,
+            runner,
+            watcher,
+            w.version,
+            m,
+            uplink.emit,
+            telemetry=telemetry,
+            on_end=uplink.report_episode,
+        )
         machine = MavsdkActor(
             args,
             stop,

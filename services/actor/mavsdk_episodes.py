@@ -46,7 +46,9 @@ class Episode:
 
 class Episodes:
     """The policy, its weights and the episodes it flies; `emit(chunk)` sends a finished chunk, `telemetry`
-    (an `iarl.wire.telemetry.TelemetryTap`, or None) gets a view of each step for the pilot console."""
+    (an `iarl.wire.telemetry.TelemetryTap`, or None) gets a view of each step for the pilot console, and
+    `on_end(episode_end)` (an `iarl.wire.codec.EpisodeEnd`) hears how each episode ended, for the learner's
+    record of training episodes."""
 
     def __init__(
         self,
@@ -57,6 +59,7 @@ class Episodes:
         m: dict,
         emit,
         telemetry: Any = None,
+        on_end: Any = None,
     ) -> None:
         import numpy as np
 
@@ -72,6 +75,7 @@ class Episodes:
             emit,
         )
         self.telemetry = telemetry
+        self.on_end = on_end
         self.np = np
         self.seq_len = SEQ_LEN
         self.sensors = Sensors(None, SimConfig())  # encode() only: the ranges come from the vehicle
@@ -138,6 +142,25 @@ class Episodes:
         self.episode = None
         self.episodes += 1
         self.m["episodes"].inc()
+        if self.on_end is not None:
+            from iarl.wire.codec import EpisodeEnd
+
+            # a real flight ends in a hold, a hand-over or a stop: no collision or goal is sensed here, and every
+            # step of it is published (no episode is dropped)
+            self.on_end(
+                EpisodeEnd(
+                    actor=self.args.actor,
+                    episode=ep.recorder.episode,
+                    version=self.version,
+                    scenario=REAL_SCENARIO,
+                    steps=ep.steps,
+                    interventions=ep.interventions,
+                    collision=False,
+                    success=False,
+                    kept=True,
+                    reward=ep.reward,
+                )
+            )
         log.info(
             "episode %d ended (%s): %d steps, %d under the pilot",
             self.episode_id,

@@ -76,6 +76,7 @@ class Uplink:
             ),
         ]
         self.publisher = session.declare_publisher(keys.traj(args.run, args.actor))
+        self.episode_publisher = session.declare_publisher(keys.episode(args.run, args.actor))
         self.status_t = -math.inf  # when the learner's status last came
         self.depth: DepthSample | None = None
         self.learners: set[str] = set()
@@ -172,9 +173,15 @@ class Uplink:
             if ack.actor == self.args.actor:
                 self.spool.ack_ranges(ack.ranges)
 
+    def report_episode(self, ep: Any) -> None:
+        """Tell the learner how an episode ended (`iarl.wire.codec.EpisodeEnd`); a lost one is only a lost line
+        of its record, so it is not spooled."""
+        self.episode_publisher.put(self.codec.encode_episode(ep))
+
     def close(self) -> None:
         for sub in self.subs:
             sub.undeclare()
         self.publisher.undeclare()
+        self.episode_publisher.undeclare()
         self.token.undeclare()
         self.session.close()

@@ -17,7 +17,8 @@ been lost), a duplicate of one still waiting for its checkpoint is not.
 The shape is Sample Factory's learner worker (docs/architecture.md, "Learner"): `Ingest` (ingest.py) judges each
 message and keeps the ack bookkeeping, with no Zenoh in it; `Collection` holds the chunks toward the next
 iteration and flow control's rule for when they make one; `Learner.train_iteration` updates, checkpoints and
-writes versions.jsonl; `_run` opens Zenoh and joins them in a short loop.
+writes versions.jsonl; `EpisodeRecord` (episodes.py) appends how each training episode ended, as the actors
+report it, to episodes.jsonl; `_run` opens Zenoh and joins them in a short loop.
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ from services.common import (
     sim_from_flags,
     start_metrics,
 )
+from services.learner.episodes import EpisodeRecord
 from services.learner.ingest import Ingest, IngestMetrics, ack_messages
 
 if TYPE_CHECKING:
@@ -61,6 +63,7 @@ ACK_EVERY_S = 0.5  # how often re-acks of duplicates go out; first acks go right
 # maximum-size puts during an update costs at most this much beyond the learner's own memory
 DEFAULT_QUEUE_MB = 128.0
 STATUS_EVERY_S = 1.0
+EPISODE_QUEUE = 4096  # episode ends waiting to be written: an update's worth of episodes many times over
 # flow control's settling (docs/architecture.md, "Flow control"): once every granted frame is flown, train when
 # the queue is empty and no chunk came for SETTLE_QUIET_S, or after SETTLE_MAX_S whatever is still in flight
 SETTLE_QUIET_S = 0.1
@@ -202,9 +205,12 @@ class LearnerMetrics:
     update_time: Counter
     duplicates: Counter
     queue_drops: Counter
+    episode_drops: Counter
     lag_hist: Histogram
     rejects: Rejections
     grant_rejects: Rejections
+    episode_rejects: Rejections
+    training_episodes: Counter
     rejected_batches: Counter
     checkpoint_failures: Counter
     frames_dropped: Counter
@@ -248,6 +254,9 @@ class LearnerMetrics:
             queue_drops=metrics.counter(
                 "iarl_learner_queue_dropped_total", "chunks dropped: ingest queue full"
             ),
+            episode_drops=metrics.counter(
+                "iarl_learner_episode_queue_dropped_total", "episode ends dropped: their queue was full"
+            ),
             lag_hist=metrics.histogram(
                 "iarl_learner_policy_lag_versions",
                 "version lag of accepted chunks",
@@ -255,6 +264,12 @@ class LearnerMetrics:
             ),
             rejects=metrics.Rejections("traj", log),
             grant_rejects=metrics.Rejections("grant_request", log),
+            episode_rejects=metrics.Rejections("episode", log),
+            training_episodes=metrics.counter(
+                "iarl_learner_training_episodes_total",
+                "training episodes the actors reported ended, by outcome (collision, success, other)",
+                ["outcome"],
+            ),
             rejected_batches=metrics.counter(
                 "iarl_learner_batches_rejected_total",
                 "updates rolled back because they made a non-finite state",
@@ -593,6 +608,27 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     sub = subscribe_to_queue(
         session, keys.traj_all(args.run), q, max_bytes=codec.MAX_BYTES["traj"], on_reject=m.rejects.reject
     )
+
+    def count_episode(ep: codec.EpisodeEnd) -> None:
+        outcome = "collision" if ep.collision else "success" if ep.success else "other"
+        m.training_episodes.labels(outcome=outcome).inc()
+
+    episodes = EpisodeRecord(
+        args.run, Path(args.run_dir) / "episodes.jsonl", m.episode_rejects.reject, on_recorded=count_episode
+    )
+    episode_q = BoundedQueue(EPISODE_QUEUE, "drop_oldest", on_drop=m.episode_drops.inc)
+    episode_sub = subscribe_to_queue(
+        session,
+        keys.episode_all(args.run),
+        episode_q,
+        max_bytes=codec.MAX_BYTES["episode"],
+        on_reject=m.episode_rejects.reject,
+    )
+
+    def record_episodes() -> None:
+        for msg in episode_q.drain():
+            episodes.offer(msg.payload, msg.key, learner.frames_total + collection.frames)
+
     weights_pub.put(learner.weights)
     g["version"].set(learner.version)
     g["frames"].set(learner.frames_total)
@@ -646,6 +682,8 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
                 if verdict.outcome == "accepted":
                     collection.add(verdict.chunk, time.monotonic())
             now = time.monotonic()
+            if episode_q.qsize():
+                record_episodes()
             if now - last_ack >= ACK_EVERY_S and ingest.to_ack:
                 send_acks()
             if now - last_status >= STATUS_EVERY_S:
@@ -666,6 +704,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             collection.restart(time.monotonic())
         if ingest.to_ack:
             send_acks()
+        record_episodes()
         publish_status("done" if done else "stopped")
         if done:
             # A put leaves asynchronously and closing the session can drop it: without this the final
@@ -679,6 +718,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
                 publish_status("done")  # said again through the linger: one lost message does not decide it
     finally:
         sub.undeclare()
+        episode_sub.undeclare()
         grant_q.undeclare()
         latest_q.undeclare()
         weights_pub.undeclare()
