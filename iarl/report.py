@@ -242,7 +242,7 @@ def table_markdown(summary: dict) -> str:
         + " | ".join(_fmt_training(summary[a].get("training")) for a in algos)
         + " |",
         "| IR while training | "
-        + " | ".join(_fmt(summary[a].get("training", {}).get("ir"), pct=True) for a in algos)
+        + " | ".join(_fmt_training(summary[a].get("training"), "ir") for a in algos)
         + " |",
         "| Seeds | " + " | ".join(",".join(map(str, summary[a]["seeds"])) for a in algos) + " |",
         "| Frames trained | "
@@ -252,13 +252,15 @@ def table_markdown(summary: dict) -> str:
     return "\n".join([head, sep, *rows])
 
 
-def _fmt_training(training: dict | None) -> str:
-    """Collided training episodes: the count and share for one seed, the share's mean [min, max] over several;
-    which seeds recorded them when not every one did (the summary's `training.seeds`)."""
+def _fmt_training(training: dict | None, key: str = "collision_rate") -> str:
+    """A figure of the training record with the seeds it covers (the summary's `training.seeds`): for
+    collisions the count and share for one seed, the share's mean [min, max] over several; for `ir` the rate."""
     if not training:
         return "-"
     n = len(training["seeds"])
-    if n == 1:
+    if key != "collision_rate":
+        text = _fmt(training[key], pct=True)
+    elif n == 1:
         text = f"{training['collisions'][0]:,} of {training['episodes'][0]:,} ({100 * training['collision_rate']['mean']:.1f}%)"
     else:
         text = _fmt(training["collision_rate"], pct=True)

@@ -169,7 +169,9 @@ def test_learner_records_every_training_episode_the_actors_report(cluster):
         recorded, 180, "the learner to record four training episodes", list(cluster["procs"].values())
     )
     # the learner writes a line before it counts it; an actor counts a collision before it reports it
-    rows = [json.loads(line) for line in (cluster["root"] / "episodes.jsonl").read_text().splitlines()]
+    from iarl.report import read_jsonl  # skips a line the learner is still writing
+
+    rows = read_jsonl(cluster["root"] / "episodes.jsonl")
     collided_actor = sum(
         sample_value(scrape(cluster["ports"][a]), "iarl_actor_collisions", actor=a) or 0
         for a in ("actor0", "actor1")

@@ -11,6 +11,7 @@ import pytest
 from iarl import report
 from iarl.wire import codec, keys
 from iarl.wire.codec import EpisodeEnd, WireError, decode_episode, encode_episode
+from services.learner import episodes as episodes_mod
 from services.learner.episodes import RECENT_PER_ACTOR, EpisodeRecord
 
 RUN = "rec"
@@ -124,6 +125,16 @@ def test_record_remembers_a_bounded_number_of_episode_ids(tmp_path) -> None:
     assert rec.offer(encode_episode(_episode(episode=RECENT_PER_ACTOR + 9)), key, frames=0) is None
 
 
+def test_record_refuses_actors_past_its_bound(tmp_path, monkeypatch) -> None:
+    monkeypatch.setattr(episodes_mod, "MAX_ACTORS", 2)
+    rejected: list[str] = []
+    rec = EpisodeRecord(RUN, tmp_path / "e.jsonl", lambda reason, detail: rejected.append(reason))
+    for actor in ("a0", "a1", "a2"):
+        rec.offer(encode_episode(_episode(actor=actor)), keys.episode(RUN, actor), frames=0)
+    assert rec.recorded == 2 and rejected == ["unknown_actor"]
+    assert rec.offer(encode_episode(_episode(actor="a0", episode=9)), keys.episode(RUN, "a0"), frames=0)
+
+
 def _pair(root, name: str, episodes: list[dict] | None) -> None:
     d = root / name
     d.mkdir()
@@ -178,5 +189,45 @@ def test_report_adds_up_training_episodes_per_seed_and_over_seeds(tmp_path) -> N
     got = dict(zip(labels, cells, strict=True))
     assert got[report.PAPER_LABELS["iarl"]] == "62.5% [25.0%, 100.0%] (seeds 0,1)"
     assert got[report.PAPER_LABELS["ppo"]] == "-"
+    ir_row = next(line for line in table.splitlines() if line.startswith("| IR while training"))
+    ir_cells = dict(zip(labels, [c.strip() for c in ir_row.strip("|").split("|")][1:], strict=True))
+    assert ir_cells[report.PAPER_LABELS["iarl"]] == "2.5% [0.0%, 5.0%] (seeds 0,1)"
     single = report.summarize([by_name["iarl-s0"]])
     assert report._fmt_training(single["iarl"]["training"]) == "1 of 4 (25.0%) (seed 0)"
+
+
+class _Count:
+    def __init__(self) -> None:
+        self.n = 0
+
+    def inc(self, k: int = 1) -> None:
+        self.n += k
+
+    def set(self, v) -> None:
+        self.n = v
+
+
+def test_a_real_drones_episodes_report_how_they_ended() -> None:
+    """The MAVSDK actor's Episodes tell `on_end` each episode's end: its goal as success, never a dropped one."""
+    import argparse
+    from types import SimpleNamespace
+
+    from services.actor.mavsdk_episodes import REAL_SCENARIO, Episodes
+
+    ended: list[EpisodeEnd] = []
+    args = argparse.Namespace(actor="drone0", seed=0, goal=(30.0, 0.0))
+    runner = SimpleNamespace(reset=lambda: None)
+    watcher = SimpleNamespace(take_newer=lambda version: None)
+    m = {name: _Count() for name in ("episodes", "frames", "interventions", "version")}
+    eps = Episodes(args, runner, watcher, 7, m, emit=lambda chunk: None, on_end=ended.append)
+    eps.new(frame=None, goal=(30.0, 0.0))
+    first_id = eps.episode.recorder.episode
+    eps._ended(eps.episode, "goal")  # what step() does when the drone reaches its goal
+    eps.new(frame=None, goal=(30.0, 0.0))
+    eps.end("the pilot switched to ALTCTL", snap=None)  # no open step: nothing to close
+    assert [(e.success, e.collision, e.kept) for e in ended] == [(True, False, True), (False, False, True)]
+    assert [e.episode for e in ended] == [first_id, first_id + 1]
+    assert all(e.actor == "drone0" and e.scenario == REAL_SCENARIO and e.version == 7 for e in ended)
+    assert m["episodes"].n == 2
+    # what the uplink sends is a valid message of its schema
+    assert decode_episode(encode_episode(ended[0]), expect_actor="drone0") == ended[0]

@@ -89,11 +89,14 @@ def test_anonymous_cannot_connect_and_an_actor_login_reaches_only_its_own_keys(t
             login(ep, secrets, u) for u in ("learner", "actor0", "actor1", "expert0")
         )
         opened += [learner, victim, attacker, expert0]
-        got: dict[str, list] = {"weights": [], "traj": [], "ack": []}
+        got: dict[str, list] = {"weights": [], "traj": [], "ack": [], "episode": []}
         victim.declare_subscriber(keys.weights(RUN), lambda s: got["weights"].append(s.payload.to_bytes()))
         victim.declare_subscriber(keys.ack(RUN, "actor0"), lambda s: got["ack"].append(s.payload.to_bytes()))
         learner.declare_subscriber(
             keys.traj_all(RUN), lambda s: got["traj"].append((str(s.key_expr), s.payload.to_bytes()))
+        )
+        learner.declare_subscriber(
+            keys.episode_all(RUN), lambda s: got["episode"].append((str(s.key_expr), s.payload.to_bytes()))
         )
         learner.declare_queryable(
             keys.weights_latest(RUN), lambda q: (q.reply(q.key_expr, b"learner"), q.drop())
@@ -116,6 +119,11 @@ def test_anonymous_cannot_connect_and_an_actor_login_reaches_only_its_own_keys(t
             10,
             "actor0's own chunk",
         )
+        wait_for(
+            lambda: (wire.put(victim, keys.episode(RUN, "actor0"), b"my episode"), got["episode"])[1],
+            10,
+            "actor0's own episode end",
+        )
 
         forged_keys = [
             keys.weights(RUN),
@@ -129,6 +137,8 @@ def test_anonymous_cannot_connect_and_an_actor_login_reaches_only_its_own_keys(t
             wire.put(attacker, key, b"forged weights")
         wire.put(attacker, keys.traj(RUN, "actor0"), b"forged traj")
         wire.put(attacker, f"iarl/{RUN}/traj/*", b"forged traj")
+        wire.put(attacker, keys.episode(RUN, "actor0"), b"forged episode")
+        wire.put(attacker, f"iarl/{RUN}/episode/*", b"forged episode")
         wire.put(attacker, keys.ack(RUN, "actor0"), b"forged ack")
         wire.put(
             learner, keys.weights(RUN), b"real again"
@@ -137,6 +147,7 @@ def test_anonymous_cannot_connect_and_an_actor_login_reaches_only_its_own_keys(t
         time.sleep(0.5)
         assert set(got["weights"]) == {b"real", b"real again"}, got["weights"]
         assert all(payload == b"mine" for _, payload in got["traj"]), got["traj"]
+        assert all(payload == b"my episode" for _, payload in got["episode"]), got["episode"]
         assert got["ack"] == []
 
         # late joiners' weights/latest and the expert are answered by their rightful owners only

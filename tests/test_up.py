@@ -151,7 +151,8 @@ def test_iarl_up_trains_evaluates_checkpoints_and_leaves_no_process(tmp_path) ->
     assert "trained to version" in out
     # the actors' logins may report their episodes' ends (the router's access rules), and the learner kept them
     episodes = [json.loads(line) for line in (run_dir / "episodes.jsonl").read_text().splitlines()]
-    assert {e["actor"] for e in episodes} == {"actor0", "actor1"}, episodes[:4]
+    # (an actor still in its first episode when the budget is reached has none to report)
+    assert episodes and {e["actor"] for e in episodes} <= {"actor0", "actor1"}, episodes[:4]
     # every child (router, learner, actors, experts, evaluator) is gone once `iarl up` returns
     deadline = time.monotonic() + 10
     while _processes_mentioning(run) and time.monotonic() < deadline:

@@ -241,6 +241,7 @@ def test_random_bytes_are_rejected() -> None:
             decode_expert_reply,
             decode_eval,
             decode_ack,
+            codec.decode_episode,
         ):
             assert reason_of(fn, data) in {"not_msgpack", "bad_schema", "oversized"}
     assert reason_of(decode_chunk, "not bytes") == "not_msgpack"
@@ -567,6 +568,10 @@ def test_fuzzed_messages_raise_only_wire_errors() -> None:
         (encode_expert_reply(ExpertReply(1, 0, np.zeros(2, np.float32), 0.5)), decode_expert_reply),
         (encode_eval(EvalResult(1, 0.0, 0.0, 0.0, 0.0, 0.0, 2, {"r": [1.0, 2.0]})), decode_eval),
         (encode_ack("a", [1, 2, 5]), decode_ack),
+        (
+            codec.encode_episode(codec.EpisodeEnd("a", 1, 2, 3, 40, 5, True, False, False, -1.5)),
+            lambda b: codec.decode_episode(b, expect_actor="a"),
+        ),
     ]
     for data, decode in cases:
         base = unpack(data)

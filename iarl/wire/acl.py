@@ -9,8 +9,9 @@ included in any of the exact keys allowed below. (A deny-list cannot do this: `*
 
 Identities and what each may do (R = iarl/<run>):
 
-    learner      put weights, status/learner, ack/*; serve weights/latest and grant/*; receive traj/*
-    actor X      put traj/X and telemetry/X; its liveliness token; ask expert/X, weights/latest, grant/X; receive weights,
+    learner      put weights, status/learner, ack/*; serve weights/latest and grant/*; receive traj/* and
+                 episode/*
+    actor X      put traj/X, episode/X and telemetry/X; its liveliness token; ask expert/X, weights/latest, grant/X; receive weights,
                  ack/X, status/learner, depth/X; watch the learner's liveliness
     expert of X  serve expert/X (only actor X may ask it); receive telemetry/X and eval (the pilot console)
     evaluator    put eval; ask weights/latest; receive weights and status/learner

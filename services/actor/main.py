@@ -341,22 +341,24 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             if stats.collision:
                 m["collisions"].inc()
             kept = not (stats.collision and hold_episodes)
-            episode_pub.put(
-                codec.encode_episode(
-                    codec.EpisodeEnd(
-                        actor=args.actor,
-                        episode=recorder.episode,
-                        version=recorder.version,
-                        scenario=scene.index,
-                        steps=stats.steps,
-                        interventions=stats.interventions,
-                        collision=stats.collision,
-                        success=stats.success,
-                        kept=kept,
-                        reward=stats.reward,
+            # an episode cut short by the stop did not end: it stays out of the learner's record
+            if stats.collision or not stop.is_set():
+                episode_pub.put(
+                    codec.encode_episode(
+                        codec.EpisodeEnd(
+                            actor=args.actor,
+                            episode=recorder.episode,
+                            version=recorder.version,
+                            scenario=scene.index,
+                            steps=stats.steps,
+                            interventions=stats.interventions,
+                            collision=stats.collision,
+                            success=stats.success,
+                            kept=kept,
+                            reward=stats.reward,
+                        )
                     )
                 )
-            )
             if not kept:
                 m["dropped_collided"].inc(len(held))
                 m["dropped_collided_frames"].inc(sum(len(c) for c in held))

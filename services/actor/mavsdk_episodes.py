@@ -145,8 +145,8 @@ class Episodes:
         if self.on_end is not None:
             from iarl.wire.codec import EpisodeEnd
 
-            # a real flight ends in a hold, a hand-over or a stop: no collision or goal is sensed here, and every
-            # step of it is published (no episode is dropped)
+            # a real flight ends at its goal, its time limit, a hold, a hand-over or a stop: no collision is
+            # sensed here (a crash ends in a hold), and every step of it is published (no episode is dropped)
             self.on_end(
                 EpisodeEnd(
                     actor=self.args.actor,
@@ -156,7 +156,7 @@ class Episodes:
                     steps=ep.steps,
                     interventions=ep.interventions,
                     collision=False,
-                    success=False,
+                    success=why == "goal",
                     kept=True,
                     reward=ep.reward,
                 )

@@ -21,6 +21,7 @@ from iarl.wire import codec, keys
 
 log = logging.getLogger("learner")
 RECENT_PER_ACTOR = 1024  # episode ids remembered per actor, to drop a message that arrives twice
+MAX_ACTORS = 4096  # actor names remembered: a flood of made-up names (an open router) cannot grow it further
 
 
 class EpisodeRecord:
@@ -51,6 +52,11 @@ class EpisodeRecord:
             return None
         except ValueError as e:  # a key of another shape
             self.reject("bad_value", str(e))
+            return None
+        if ep.actor not in self._recent and len(self._recent) >= MAX_ACTORS:
+            self.reject(
+                "unknown_actor", f"more than {MAX_ACTORS} actors reported episodes; {ep.actor} refused"
+            )
             return None
         order, seen = self._recent.setdefault(ep.actor, (deque(), set()))
         if ep.episode in seen:
