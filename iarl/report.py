@@ -7,7 +7,8 @@ the paper's table (Normal-Test collision averaged over the last five evaluations
 beside the final IR, R_NT and R_IAT), Figure 3 (R_NT, R_IAT and IR against frames trained, a band over seeds)
 and Figure 4 (top-down trajectories of RL, IARL and DAgger on three test scenes, the expert's steps in
 another colour). Pure file reading and plotting; the flights of Figure 4 and of the two reference figures
-(the untrained policy's IR on five seeds, pi_ref's own IR through G) run here, in this process.
+(the untrained policy's IR on five seeds, pi_ref's own IR through G) run here, in this process. Where pairs
+have `episodes.jsonl`, the table adds the training-safety rows and Figure 5 draws them against frames.
 """
 
 from __future__ import annotations
@@ -341,6 +342,55 @@ def figure_curves(pairs: Sequence[Pair], out: Path, references: dict | None = No
     return path
 
 
+TRAINING_BIN = 20_000  # frames per bin of the training IR panel
+
+
+def figure_training_safety(pairs: Sequence[Pair], out: Path) -> Path | None:
+    """The paper's safety claim during training, from each pair's `episodes.jsonl`: crashed training episodes
+    (cumulative) and the expert's share of the steps flown (per 20,000 frames) against frames collected, a line
+    per pair. None when no pair has the record."""
+    recorded = [(p, read_jsonl(p.path / "episodes.jsonl")) for p in pairs if p.training]
+    if not recorded:
+        return None
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    colours: dict[str, str] = {}
+    for p, rows in sorted(recorded, key=lambda pr: (_order(pr[0].algo), pr[0].seed)):
+        rows = [r for r in rows if isinstance(r.get("frames"), int) and isinstance(r.get("steps"), int)]
+        frames = np.array([r["frames"] for r in rows], float)
+        label = f"{PAPER_LABELS.get(p.algo, p.algo)} s{p.seed}"
+        colour = colours.get(p.algo)
+        (line,) = axes[0].step(
+            frames,
+            np.cumsum([bool(r.get("collision")) for r in rows]),
+            where="post",
+            color=colour,
+            label=label,
+        )
+        colours.setdefault(p.algo, line.get_color())
+        bins = (frames // TRAINING_BIN).astype(int)
+        xs, ys = [], []
+        for b in np.unique(bins):
+            mine = [r for r, rb in zip(rows, bins, strict=True) if rb == b]
+            xs.append((b + 0.5) * TRAINING_BIN)
+            ys.append(sum(r["interventions"] for r in mine) / max(1, sum(r["steps"] for r in mine)))
+        axes[1].plot(xs, ys, marker=".", color=colours[p.algo], label=label)
+    axes[0].set_title("Training episodes crashed (cumulative)")
+    axes[1].set_title(f"IR while training (per {TRAINING_BIN:,} frames)")
+    axes[1].yaxis.set_major_formatter(lambda v, _pos: f"{100 * v:.1f}%")
+    axes[1].set_ylim(bottom=0)
+    for ax in axes:
+        ax.set_xlabel("frames collected")
+        ax.xaxis.set_major_formatter(lambda v, _pos: f"{v / 1000:g}k")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = out / "figure5_training_safety.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 @dataclass
 class Flight:
     scene: int
@@ -604,6 +654,8 @@ def write_report(
     summary["untrained_ir"] = refs["untrained_ir"]
     summary["expert_ir"] = refs["expert_ir"]
     figures = [figure_curves(pairs, out, refs)]
+    if (safety := figure_training_safety(pairs, out)) is not None:
+        figures.append(safety)
     if trajectories:
         flights = {}
         for algo in FIG4_ALGOS:

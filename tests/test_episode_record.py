@@ -231,3 +231,19 @@ def test_a_real_drones_episodes_report_how_they_ended() -> None:
     assert m["episodes"].n == 2
     # what the uplink sends is a valid message of its schema
     assert decode_episode(encode_episode(ended[0]), expect_actor="drone0") == ended[0]
+
+
+def test_training_safety_figure_is_written_for_recorded_pairs_only(tmp_path) -> None:
+    out = tmp_path / "out"
+    out.mkdir()
+    _pair(tmp_path, "ppo-s0", None)
+    assert report.figure_training_safety(report.load_study(tmp_path), out) is None  # nothing recorded
+    rows = [
+        {"steps": 200, "interventions": 10 * (i % 3), "collision": int(i % 4 == 0), "frames": 500 * i}
+        for i in range(1, 120)
+    ]
+    _pair(tmp_path, "iarl-s0", rows)
+    _pair(tmp_path, "dagger-s1", [r | {"interventions": 0} for r in rows])
+    path = report.figure_training_safety(report.load_study(tmp_path), out)
+    assert path == out / "figure5_training_safety.png"
+    assert path.stat().st_size > 10_000 and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
