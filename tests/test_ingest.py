@@ -287,7 +287,7 @@ def _sample(name: str, **labels: str) -> float:
 
 
 def test_the_learners_hooks_keep_its_metric_names_and_labels() -> None:
-    from services.learner.main import LearnerMetrics
+    from services.learner.learner_metrics import LearnerMetrics
 
     names = [
         ("iarl_learner_chunks_accepted_total", {"actor": "actor-0"}),
