@@ -347,6 +347,27 @@ def figure_curves(pairs: Sequence[Pair], out: Path, references: dict | None = No
 TRAINING_BIN = 20_000  # frames per bin of the training IR panel
 
 
+def training_ir_bins(rows: Sequence[dict], width: int = TRAINING_BIN) -> tuple[list[float], list[float]]:
+    """The expert's share of the steps flown per `width` frames collected, from episode rows with `frames`,
+    `steps` and `interventions`: (bin centres, shares). A last bin spanning less than half a width (the few
+    episodes that end past the budget) joins the bin before it, so its handful of episodes does not draw a
+    point of its own."""
+    if not rows:
+        return [], []
+    frames = np.array([r["frames"] for r in rows], float)
+    bins = (frames // width).astype(int)
+    last = int(bins.max())
+    if last > int(bins.min()) and frames.max() - last * width < width / 2:
+        bins[bins == last] = int(bins[bins < last].max())
+    xs, ys = [], []
+    for b in np.unique(bins):
+        mine = [r for r, rb in zip(rows, bins, strict=True) if rb == b]
+        end = max(float((b + 1) * width), max(r["frames"] for r in mine))
+        xs.append((b * width + end) / 2)
+        ys.append(sum(r["interventions"] for r in mine) / max(1, sum(r["steps"] for r in mine)))
+    return xs, ys
+
+
 def figure_training_safety(pairs: Sequence[Pair], out: Path) -> Path | None:
     """The paper's safety claim during training, from each pair's `episodes.jsonl`: crashed training episodes
     (cumulative) and the expert's share of the steps flown (per 20,000 frames) against frames collected, a line
@@ -370,12 +391,7 @@ def figure_training_safety(pairs: Sequence[Pair], out: Path) -> Path | None:
             label=label,
         )
         colours.setdefault(p.algo, line.get_color())
-        bins = (frames // TRAINING_BIN).astype(int)
-        xs, ys = [], []
-        for b in np.unique(bins):
-            mine = [r for r, rb in zip(rows, bins, strict=True) if rb == b]
-            xs.append((b + 0.5) * TRAINING_BIN)
-            ys.append(sum(r["interventions"] for r in mine) / max(1, sum(r["steps"] for r in mine)))
+        xs, ys = training_ir_bins(rows)
         axes[1].plot(xs, ys, marker=".", color=colours[p.algo], label=label)
     axes[0].set_title("Training episodes crashed (cumulative)")
     axes[1].set_title(f"IR while training (per {TRAINING_BIN:,} frames)")

@@ -247,3 +247,19 @@ def test_training_safety_figure_is_written_for_recorded_pairs_only(tmp_path) -> 
     path = report.figure_training_safety(report.load_study(tmp_path), out)
     assert path == out / "figure5_training_safety.png"
     assert path.stat().st_size > 10_000 and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_training_ir_bins_share_per_bin_and_merge_a_short_last_bin() -> None:
+    def ep(frames: int, steps: int, interventions: int) -> dict:
+        return {"frames": frames, "steps": steps, "interventions": interventions}
+
+    rows = [ep(100, 100, 10), ep(900, 100, 30), ep(1_100, 200, 0), ep(1_900, 200, 20), ep(2_200, 50, 50)]
+    xs, ys = report.training_ir_bins(rows, width=1_000)
+    # bin 0: 40/200; bin 1 takes the 200-frame tail at 2,200 (under half a width): 70/450, centred on 1,000-2,200
+    assert xs == [500.0, 1_600.0]
+    assert ys == pytest.approx([0.2, 70 / 450])
+    xs, ys = report.training_ir_bins(rows + [ep(2_600, 50, 0)], width=1_000)  # a tail of 600 frames stays
+    assert xs == [500.0, 1_500.0, 2_500.0]
+    assert ys == pytest.approx([0.2, 20 / 400, 50 / 100])
+    assert report.training_ir_bins([ep(300, 10, 1)], width=1_000) == ([500.0], [0.1])  # one bin stays
+    assert report.training_ir_bins([]) == ([], [])
