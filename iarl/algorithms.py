@@ -34,6 +34,12 @@ class AlgorithmSpec:
     def needs_expert(self) -> bool:
         return self.expert_mode is not None
 
+    @property
+    def expert_flies_training(self) -> bool:
+        """The expert flies every training step (SL's data is pi_ref's own flights): its share of the training
+        steps is 1 by construction and says nothing about how often the policy needs it."""
+        return self.expert_mode == "always"
+
 
 TABLE: dict[str, AlgorithmSpec] = {
     spec.name: spec
@@ -87,6 +93,11 @@ def spec(name: str) -> AlgorithmSpec:
         return TABLE[name]
     except KeyError:
         raise ValueError(f"unknown algorithm {name!r}: choose one of {', '.join(NAMES)}") from None
+
+
+def expert_flies_training(algo: str) -> bool:
+    """Whether `algo`'s training flights are all the expert's (False for an unknown algorithm)."""
+    return algo in TABLE and TABLE[algo].expert_flies_training
 
 
 def policy_mode(choice: str, algo: str | None) -> str:

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from iarl.algorithms import policy_mode
+from iarl.algorithms import expert_flies_training, policy_mode
 from iarl.config import SimConfig, sim_config
 
 # Figure 4's flights live in iarl.report_flights; Flight and fly_trajectories are used from here too
@@ -245,7 +245,12 @@ def table_markdown(summary: dict) -> str:
         + " | ".join(_fmt_training(summary[a].get("training")) for a in algos)
         + " |",
         "| IR while training | "
-        + " | ".join(_fmt_training(summary[a].get("training"), "ir") for a in algos)
+        + " | ".join(
+            "pi_ref flies every step"
+            if expert_flies_training(a)
+            else _fmt_training(summary[a].get("training"), "ir")
+            for a in algos
+        )
         + " |",
         "| Seeds | " + " | ".join(",".join(map(str, summary[a]["seeds"])) for a in algos) + " |",
         "| Frames trained | "
@@ -371,7 +376,8 @@ def training_ir_bins(rows: Sequence[dict], width: int = TRAINING_BIN) -> tuple[l
 def figure_training_safety(pairs: Sequence[Pair], out: Path) -> Path | None:
     """The paper's safety claim during training, from each pair's `episodes.jsonl`: crashed training episodes
     (cumulative) and the expert's share of the steps flown (per 20,000 frames) against frames collected, a line
-    per pair. None when no pair has the record."""
+    per pair (none on the right for a method whose expert flies every training step, SL: its share is 1 by
+    construction). None when no pair has the record."""
     recorded = [(p, read_jsonl(p.path / "episodes.jsonl")) for p in pairs if p.training]
     if not recorded:
         return None
@@ -391,8 +397,9 @@ def figure_training_safety(pairs: Sequence[Pair], out: Path) -> Path | None:
             label=label,
         )
         colours.setdefault(p.algo, line.get_color())
-        xs, ys = training_ir_bins(rows)
-        axes[1].plot(xs, ys, marker=".", color=colours[p.algo], label=label)
+        if not expert_flies_training(p.algo):  # its share is 1 by construction: no line to read
+            xs, ys = training_ir_bins(rows)
+            axes[1].plot(xs, ys, marker=".", color=colours[p.algo], label=label)
     axes[0].set_title("Training episodes crashed (cumulative)")
     axes[1].set_title(f"IR while training (per {TRAINING_BIN:,} frames)")
     axes[1].yaxis.set_major_formatter(lambda v, _pos: f"{100 * v:.1f}%")

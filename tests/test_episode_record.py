@@ -233,6 +233,23 @@ def test_a_real_drones_episodes_report_how_they_ended() -> None:
     assert decode_episode(encode_episode(ended[0]), expect_actor="drone0") == ended[0]
 
 
+def test_sl_training_ir_says_the_expert_flies_every_step(tmp_path) -> None:
+    # SL's actors fly pi_ref on every step, so its training IR is 1 by construction: the table says so
+    # instead of printing 100%, while its crash count is reported as for any other method
+    _pair(tmp_path, "sl-s0", _rows([(300, 300, 0), (200, 200, 1)]))
+    _pair(tmp_path, "iarl-s0", _rows([(400, 20, 0)]))
+    table = report.table_markdown(report.summarize(report.load_study(tmp_path)))
+    labels = [c.strip() for c in table.splitlines()[0].strip("|").split("|")][1:]
+
+    def cells(prefix: str) -> dict[str, str]:
+        row = next(line for line in table.splitlines() if line.startswith(prefix))
+        return dict(zip(labels, [c.strip() for c in row.strip("|").split("|")][1:], strict=True))
+
+    assert cells("| IR while training")[report.PAPER_LABELS["sl"]] == "pi_ref flies every step"
+    assert cells("| IR while training")[report.PAPER_LABELS["iarl"]] == "5.0% (seed 0)"
+    assert cells("| Episodes crashed while training")[report.PAPER_LABELS["sl"]] == "1 of 2 (50.0%) (seed 0)"
+
+
 def test_training_safety_figure_is_written_for_recorded_pairs_only(tmp_path) -> None:
     out = tmp_path / "out"
     out.mkdir()
@@ -244,6 +261,7 @@ def test_training_safety_figure_is_written_for_recorded_pairs_only(tmp_path) -> 
     ]
     _pair(tmp_path, "iarl-s0", rows)
     _pair(tmp_path, "dagger-s1", [r | {"interventions": 0} for r in rows])
+    _pair(tmp_path, "sl-s0", [r | {"interventions": r["steps"]} for r in rows])  # crashes only, no IR line
     path = report.figure_training_safety(report.load_study(tmp_path), out)
     assert path == out / "figure5_training_safety.png"
     assert path.stat().st_size > 10_000 and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
