@@ -97,7 +97,8 @@ def spec(name: str) -> AlgorithmSpec:
 
 def expert_flies_training(algo: str) -> bool:
     """Whether `algo`'s training flights are all the expert's (False for an unknown algorithm)."""
-    return algo in TABLE and TABLE[algo].expert_flies_training
+    known = TABLE.get(algo)
+    return known is not None and known.expert_flies_training
 
 
 def policy_mode(choice: str, algo: str | None) -> str:

@@ -364,12 +364,14 @@ def training_ir_bins(rows: Sequence[dict], width: int = TRAINING_BIN) -> tuple[l
     last = int(bins.max())
     if last > int(bins.min()) and frames.max() - last * width < width / 2:
         bins[bins == last] = int(bins[bins < last].max())
+    steps = np.array([r["steps"] for r in rows], float)
+    interventions = np.array([r["interventions"] for r in rows], float)
     xs, ys = [], []
     for b in np.unique(bins):
-        mine = [r for r, rb in zip(rows, bins, strict=True) if rb == b]
-        end = max(float((b + 1) * width), max(r["frames"] for r in mine))
+        mine = bins == b
+        end = max(float((b + 1) * width), float(frames[mine].max()))
         xs.append((b * width + end) / 2)
-        ys.append(sum(r["interventions"] for r in mine) / max(1, sum(r["steps"] for r in mine)))
+        ys.append(float(interventions[mine].sum() / max(1.0, steps[mine].sum())))
     return xs, ys
 
 
