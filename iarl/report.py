@@ -518,7 +518,8 @@ def _eval_seeds(
 
 def expert_ir(gate_path: str, seed: int = 0, sim: list[str] | None = None) -> dict:
     """pi_ref flown through G on the 10 test scenes (in the world of the `--sim` flags `sim`): how often G
-    takes over from the expert's own line."""
+    takes over from the expert's own line, over the scenes (`ir`) and per scene (`per_scene`: steps flown, the
+    steps G took, whether it arrived)."""
     from iarl.expert.expert import Expert
     from iarl.expert.gate import GateModel
     from iarl.sim import scenarios as scen
@@ -527,21 +528,32 @@ def expert_ir(gate_path: str, seed: int = 0, sim: list[str] | None = None) -> di
     test = scen.split(scen.generate())[1]
     expert = Expert(gate=GateModel(gate_path), mode="gated", seed=seed)
     cfg = sim_config(sim)
-    rates = []
+    per_scene = []
     for scene in test:
         env = NavigationEnv(cfg=cfg, scenes=[scene], render=False)
         env.reset(seed=seed, options={"scene": scene})
         expert.reset(scene.index)
-        steps = taken = 0
+        g_steps: list[int] = []
+        steps = 0
         while True:
             d = expert.act(env.privileged())
-            _obs, _r, terminated, truncated, _info = env.step(np.clip(d.a_ref, -1.0, 1.0))
-            steps, taken = steps + 1, taken + int(d.g)
+            _obs, _r, terminated, truncated, info = env.step(np.clip(d.a_ref, -1.0, 1.0))
+            if d.g:
+                g_steps.append(steps)
+            steps += 1
             if terminated or truncated:
                 break
         env.close()
-        rates.append(taken / steps)
-    return {"ir": float(np.mean(rates)), "scenes": len(test), "flown": {"sim": list(sim or [])}}
+        per_scene.append(
+            {"scene": scene.index, "steps": steps, "g_steps": g_steps, "success": bool(info.get("success"))}
+        )
+    rates = [len(row["g_steps"]) / row["steps"] for row in per_scene]
+    return {
+        "ir": float(np.mean(rates)),
+        "scenes": len(test),
+        "per_scene": per_scene,
+        "flown": {"sim": list(sim or [])},
+    }
 
 
 def load_weights_npz(path: Path) -> dict[str, np.ndarray]:

@@ -180,6 +180,20 @@ def test_the_untrained_reference_flies_in_the_mode_and_world_it_is_given(monkeyp
     assert out["flown"] == {"policy_mode": "mean", "sim": ["goal_feature=route"]} and out["ir"]["n"] == 2
 
 
+def test_the_expert_reference_reports_each_test_scene_and_its_rate_is_their_mean(default_gate) -> None:
+    """expert_ir flies pi_ref through G on every test scene: one row per scene (the study's notes read the
+    route's length and G's take-overs there), and `ir` is the mean of the rows' take-over rates."""
+    from iarl.sim import scenarios as scen
+
+    out = report.expert_ir(str(default_gate), seed=0, sim=["goal_feature=route"])
+    rows = out["per_scene"]
+    assert [r["scene"] for r in rows] == [s.index for s in scen.split(scen.generate())[1]]
+    assert out["scenes"] == len(rows) == 10
+    assert all(0 < r["steps"] <= 600 and all(0 <= t < r["steps"] for t in r["g_steps"]) for r in rows)
+    assert out["ir"] == pytest.approx(np.mean([len(r["g_steps"]) / r["steps"] for r in rows]))
+    assert any(r["success"] for r in rows)  # pi_ref arrives: the rows read a real flight's end
+
+
 @pytest.mark.parametrize("algo", ["iarl", "iarl-noim", "iarl-replay", "ppo", "sl", "dagger"])
 def test_every_algorithm_trains_within_the_smoke_budget(algo: str) -> None:
     """The smoke preset's schedule makes each algorithm train (DAgger's period scales with the run)."""
