@@ -51,6 +51,8 @@ def main() -> None:
         parser.error(f"scenes {unknown} are not test scenes: choose from {min(tests)}-{max(tests)}")
     gate = str(ensure_default_gate())
     if args.checkpoint == "pi_ref":
+        # all ten flown, then filtered: G's draws run on across the scenes, so a scene's row is the one the
+        # study's reference (`expert_ir`) flew only when every scene before it is flown too
         for row in expert_ir(gate, seed=args.seed, sim=args.sim)["per_scene"]:
             if row["scene"] in args.scenes:
                 print(json.dumps({**row, "policy": "pi_ref"}))
