@@ -33,16 +33,19 @@ def _scenarios(args: argparse.Namespace) -> int:
     scfg, sim, ecfg = ScenarioConfig(), SimConfig(), ExpertConfig()
     scenes = scen.generate(scfg, sim, ecfg)
     train, test = scen.split(scenes, scfg)
+    validation = scen.subset(scenes, "validation", scfg)
     valid = [scen.has_path(scen.occupancy(s.geometry(scfg, sim), sim, ecfg), sim, ecfg) for s in scenes]
     result = {
         "scenes": len(scenes),
         "train": len(train),
+        "validation": len(validation),
         "test": len(test),
         "valid_paths": int(sum(valid)),
         "attempts": scenes[-1].seed + 1,
         "dropped": scenes[-1].seed + 1 - len(scenes),
         "content_hash": scen.content_hash(scenes),
         "obstacles_mean": sum(len(s.obstacles) for s in scenes) / len(scenes),
+        "validation_indices": [s.index for s in validation],
         "test_indices": [s.index for s in test],
     }
     if args.full:
@@ -51,7 +54,7 @@ def _scenarios(args: argparse.Namespace) -> int:
         args,
         result,
         lambda r: (
-            f"{r['scenes']} scenes ({r['train']} train, {r['test']} test), {r['valid_paths']} with a valid path, "
+            f"{r['scenes']} scenes ({r['train']} train, {r['validation']} validation, {r['test']} test), {r['valid_paths']} with a valid path, "
             f"{r['dropped']} dropped of {r['attempts']} attempts, {r['obstacles_mean']:.1f} obstacles on average\n"
             f"content hash {r['content_hash']}"
         ),
@@ -204,7 +207,11 @@ def _bench(args: argparse.Namespace) -> int:
     else:
         from iarl.bench import cluster
 
-        result = cluster.run(args)
+        try:
+            result = cluster.run(args)
+        except cluster.BenchError as e:
+            print(f"iarl bench cluster: {e}", file=sys.stderr)
+            return 2
         text = lambda r: json.dumps(r, indent=2)  # noqa: E731
     _print_json_or(args, result, text)
     return 0
@@ -333,6 +340,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--device", default="cpu", help="torch device for bench learner (default: cpu)")
     p.add_argument("--actors", type=int, default=2, help="actors of bench cluster (default: 2)")
+    p.add_argument(
+        "--envs",
+        default="1,8",
+        help="drones per actor of bench cluster, a comma-separated list measured one after the other in the "
+        "same run (default: 1,8)",
+    )
     p.add_argument(
         "--preset", default="quick", help="preset whose sizes bench cluster trains with (default: quick)"
     )

@@ -69,7 +69,11 @@ class SimConfig:
 @dataclass(frozen=True)
 class ScenarioConfig:
     n_scenes: int = 100
-    n_train: int = 90
+    n_train: int = 90  # scenes 0..89 are the paper's training set; 90..99 are its 10 test scenes
+    # the last n_validation of the paper's 90 training scenes (80..89) are held out as validation scenes:
+    # actors never fly them, and every choice (a hyperparameter, a deviation, G's design, a checkpoint) is judged
+    # on them or on training statistics, so the test scenes are flown only for the report
+    n_validation: int = 10
     base_seed: int = 2018
     min_obstacles: int = 8
     max_obstacles: int = 15

@@ -194,12 +194,13 @@ def evaluate_seeds(
     should_stop: Callable[[], bool] | None = None,
     progress: Callable[[int, EvalReport], None] | None = None,
     sim: SimConfig | None = None,
+    split: str = "test",
 ) -> list[EvalReport] | None:
-    """Both tests on the first `n_scenes` test scenes, once per seed (the seed of G's draws and of the policy's
+    """Both tests on the first `n_scenes` scenes of `split` (test or validation), once per seed (the seed of G's draws and of the policy's
     samples, as a live evaluation with `--seed` uses it); None if `should_stop` interrupted it."""
     from iarl.expert.gate import GateModel
 
-    scenes = scen.split(scen.generate())[1][:n_scenes]
+    scenes = scen.subset(scen.generate(), split)[:n_scenes]
     env = NavigationEnv(cfg=sim, scenes=scenes)
     gate = GateModel(gate_path)
     reports: list[EvalReport] = []

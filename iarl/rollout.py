@@ -143,6 +143,82 @@ class ChunkRecorder:
         self.emit(chunk)
 
 
+class Flight:
+    """One drone's episode, advanced a step at a time: Algorithm 1's blend of pi_theta and the expert, the
+    action-repeat hold, the chunk recorder and the episode's statistics.
+
+    `run_episode` flies one with a `PolicyRunner`; the actor's K drones (`iarl actor --envs K`) fly K of them
+    with one batched forward a step (`BatchPolicyRunner`), so both fly by the same rules. Per step: `record(
+    runner)` (before pi_theta's forward: the chunk-start state), then `advance(decision, action, logp)`.
+    """
+
+    def __init__(
+        self,
+        env: NavigationEnv,
+        rng: np.random.Generator,
+        scene=None,
+        recorder: ChunkRecorder | None = None,
+        action_repeat: int = 1,
+        on_step: Callable[[int, Decision | None], None] | None = None,
+        on_transition: Callable[[StepInfo], None] | None = None,
+    ) -> None:
+        if action_repeat < 1:
+            raise ValueError(f"action_repeat must be at least 1, not {action_repeat}")
+        self.env, self.recorder, self.action_repeat = env, recorder, action_repeat
+        self.on_step, self.on_transition = on_step, on_transition
+        self.obs, info = env.reset(
+            seed=int(rng.integers(2**31)), options={"scene": scene} if scene is not None else None
+        )
+        self.stats = EpisodeStats(scenario=info["scenario"])
+        self.done = False
+        self._held, self._held_logp, self._hold_left = (
+            None,
+            0.0,
+            0,
+        )  # the draw flown, its log-prob, steps left
+
+    def record(self, runner) -> None:
+        """Before pi_theta's forward on `self.obs`: the recorder keeps the frame (and, at a chunk's start, the
+        runner's LSTM state)."""
+        if self.recorder is not None:
+            self.recorder.before_step(runner, self.obs)
+
+    def advance(self, decision: Decision | None, action: np.ndarray, logp: float) -> bool:
+        """Fly one step: a_ref where the expert takes over (g = 1), else pi_theta's `action` (its raw draw or
+        mean, log-prob `logp`) or the draw still held under action repeat. True when the episode ended."""
+        env, stats = self.env, self.stats
+        obs = self.obs
+        g = decision.g if decision is not None else 0
+        a_ref = decision.a_ref if decision is not None else _NO_REF
+        drew = self._hold_left == 0 and not g
+        if g:
+            self._hold_left = 0  # the expert's take-over ends the hold
+        elif drew:
+            self._held, self._held_logp, self._hold_left = action, logp, self.action_repeat - 1
+        else:
+            action, logp, self._hold_left = self._held, self._held_logp, self._hold_left - 1
+        flown = a_ref if g else action
+        next_obs, r, terminated, truncated, info = env.step(np.clip(flown, -1.0, 1.0))
+        stats.steps += 1
+        stats.reward += r
+        stats.reward_mix += mixed_reward(r, g, env.cfg)
+        stats.interventions += g
+        if self.recorder is not None:
+            # a_mix as stored: a_ref where the expert flew, the raw sample otherwise
+            self.recorder.after_step(
+                np.asarray(flown, np.float32), a_ref, g, r, terminated, truncated, float(logp), next_obs, drew
+            )
+        if self.on_step is not None:
+            self.on_step(g, decision)
+        if self.on_transition is not None:
+            self.on_transition(StepInfo(stats.steps - 1, obs, action, decision, g, r, terminated, truncated))
+        self.obs = next_obs
+        if terminated or truncated:
+            stats.collision, stats.success = bool(info["collision"]), bool(info["success"])
+            self.done = True
+        return self.done
+
+
 def run_episode(
     env: NavigationEnv,
     runner: PolicyRunner,
@@ -157,7 +233,7 @@ def run_episode(
     on_transition: Callable[[StepInfo], None] | None = None,
     action_repeat: int = 1,
 ) -> EpisodeStats:
-    """Fly one episode; `expert=None` is the Normal Test / pure RL, otherwise Algorithm 1's blend.
+    """Fly one episode; `expert=None` is the Normal Test / pure RL, otherwise Algorithm 1's blend (`Flight`).
 
     `action_repeat` k (AlgoConfig.action_repeat): pi_theta's draw (or its mean) is flown for k steps before
     the next draw counts; the policy still runs on every frame, so its LSTM follows the whole flight, and a
@@ -167,50 +243,16 @@ def run_episode(
     of frames (iarl.flow) and swaps weights; it may raise InterruptedError to abandon the episode.
     `on_transition(StepInfo)` runs after every step with what `on_step` lacks (the policy's action even where
     the expert flew, the reward): the actor's telemetry; it must be cheap."""
-    obs, info = env.reset(
-        seed=int(rng.integers(2**31)), options={"scene": scene} if scene is not None else None
-    )
+    flight = Flight(env, rng, scene, recorder, action_repeat, on_step, on_transition)
     runner.reset()
-    stats = EpisodeStats(scenario=info["scenario"])
-    if action_repeat < 1:
-        raise ValueError(f"action_repeat must be at least 1, not {action_repeat}")
-    held, held_logp, hold_left = None, 0.0, 0  # the draw being flown, its log-prob, steps it still flies
     while True:
         if before_step is not None:
-            before_step(obs)
+            before_step(flight.obs)
         decision = expert(env.privileged()) if expert is not None else None
-        if recorder is not None:
-            recorder.before_step(runner, obs)
+        flight.record(runner)
+        obs = flight.obs
         action, logp, _mu = runner.step(obs["depth"], obs["features"], rng, deterministic=deterministic)
-        g = decision.g if decision is not None else 0
-        a_ref = decision.a_ref if decision is not None else _NO_REF
-        drew = hold_left == 0 and not g
-        if g:
-            hold_left = 0  # the expert's take-over ends the hold
-        elif drew:
-            held, held_logp, hold_left = action, logp, action_repeat - 1
-        else:
-            action, logp, hold_left = held, held_logp, hold_left - 1
-        flown = a_ref if g else action
-        next_obs, r, terminated, truncated, info = env.step(np.clip(flown, -1.0, 1.0))
-        stats.steps += 1
-        stats.reward += r
-        stats.reward_mix += mixed_reward(r, g, env.cfg)
-        stats.interventions += g
-        if recorder is not None:
-            stored = (
-                a_ref if g else action
-            )  # a_mix as stored: a_ref where the expert flew, the raw sample otherwise
-            recorder.after_step(
-                np.asarray(stored, np.float32), a_ref, g, r, terminated, truncated, logp, next_obs, drew
-            )
-        if on_step is not None:
-            on_step(g, decision)
-        if on_transition is not None:
-            on_transition(StepInfo(stats.steps - 1, obs, action, decision, g, r, terminated, truncated))
-        obs = next_obs
-        if terminated or truncated:
-            stats.collision, stats.success = bool(info["collision"]), bool(info["success"])
-            return stats
+        if flight.advance(decision, action, logp):
+            return flight.stats
         if should_stop is not None and should_stop():
-            return stats
+            return flight.stats

@@ -284,6 +284,18 @@ def add_sim_flag(p) -> None:
     )
 
 
+def add_split_flag(p, who: str = "the tests") -> None:
+    """`--split test|validation` (iarl.sim.scenarios.subset): which 10 scenes `who` fly."""
+    p.add_argument(
+        "--split",
+        choices=("test", "validation"),
+        default="test",
+        help=f"the scenes {who} fly: the paper's 10 test scenes (90..99, for the report) or the 10 validation "
+        "scenes held out from training (80..89, for every choice: hyperparameters, deviations, checkpoints); "
+        "default: test",
+    )
+
+
 def add_eval_policy_flag(p, who: str = "the tests") -> None:
     """`--eval-policy auto|sample|mean` (iarl.algorithms.policy_mode): how `who` fly pi_theta."""
     p.add_argument(
@@ -294,3 +306,16 @@ def add_eval_policy_flag(p, who: str = "the tests") -> None:
         "the algorithm's actors fly it (the mean for SL and DAgger, whose pi_theta is the regressor; samples "
         "otherwise)",
     )
+
+
+def drone_count(text: str) -> int:
+    """`--envs K`: 1..MAX_DRONES simulated drones per actor, as an argparse type (a bad value is one line, exit 2)."""
+    from iarl.wire.msg_expert_batch import MAX_DRONES
+
+    try:
+        k = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if not 1 <= k <= MAX_DRONES:
+        raise argparse.ArgumentTypeError(f"{k} drones: choose 1..{MAX_DRONES}")
+    return k

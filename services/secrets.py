@@ -90,17 +90,24 @@ def ensure_cluster_secrets(
     depth: bool = False,
     console: str | None = None,
     console_flies: bool = True,
+    drones: dict[str, list[str]] | None = None,
 ) -> ClusterSecrets:
     """Create or complete `secrets_dir` for `run` with these actors; existing passwords and keys are kept.
 
     `console` / `console_flies`: `iarl up --console`'s pilot console login (iarl.wire.acl.cluster_identities).
+    `drones`: the drones of each actor that flies more than one (their keys join its login's rules).
     """
     d = Path(secrets_dir)
     d.mkdir(parents=True, exist_ok=True)
     os.chmod(d, 0o700)  # nothing in it is anyone else's business
     identities = tuple(
         acl.cluster_identities(
-            actors, experts=True, depth=depth, console=console, console_flies=console_flies
+            actors,
+            experts=True,
+            depth=depth,
+            console=console,
+            console_flies=console_flies,
+            drones={a: d for a, d in (drones or {}).items() if d != [a]},
         )
     )
     s = ClusterSecrets(d, identities)

@@ -47,6 +47,12 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     p.add_argument("--total-frames", type=int, help="frames per pair (default: the preset's)")
     p.add_argument("--iteration-frames", type=int, help="frames per iteration (default: the preset's)")
     p.add_argument("--actors", type=int, default=2, help="actors per pair (default: 2)")
+    p.add_argument(
+        "--envs",
+        default="auto",
+        metavar="K|auto",
+        help="drones per actor, as `iarl up --envs` (default: auto, the same count for every pair)",
+    )
     p.add_argument("--seq-mode", choices=("chunk", "window"), default="chunk", help="default: chunk")
     p.add_argument("--results-dir", default="results", help="parent of the study folder (default: results)")
     p.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1 (default: 7447)")
@@ -186,12 +192,13 @@ def export_final_weights(pair_dir: Path, algo: str, seed: int) -> Path:
     """The checkpoint's policy and value weights as a float16 npz (no pickle), small enough to commit."""
     import numpy as np
 
-    from iarl.algos import load_checkpoint, make_algorithm
+    from iarl.algos import make_algorithm
+    from iarl.algos.base import restore_checkpoint
     from iarl.config import AlgoConfig, ModelConfig
 
-    ckpt = load_checkpoint(pair_dir / "checkpoints" / "latest.pt")
     learner = make_algorithm(algo, ModelConfig(), AlgoConfig(algo=algo), seed=seed)
-    learner.load_state_dict(ckpt["state"])
+    # a bad field is one CheckpointError line, not a traceback at load_state_dict
+    restore_checkpoint(pair_dir / "checkpoints" / "latest.pt", learner)
     out = pair_dir / "final_weights.npz"
     np.savez_compressed(out, **{k: v.astype(np.float16) for k, v in learner.export_weights().items()})
     return out
@@ -404,6 +411,7 @@ def _study(args: argparse.Namespace, stop: threading.Event) -> int:
 
         up_args = up.build_parser().parse_args(
             ["--preset", args.preset, "--algo", algo, "--seed", str(seed), "--actors", str(args.actors)]
+            + ["--envs", str(args.envs)]
             + [
                 "--seq-mode",
                 args.seq_mode,
@@ -442,7 +450,10 @@ def _study(args: argparse.Namespace, stop: threading.Event) -> int:
             raise ServiceError(
                 f"pair {name} ended at {frames} of {total} frames (exit {rc}); see {pair_dir}/logs"
             )
-        export_final_weights(pair_dir, algo, seed)
+        try:
+            export_final_weights(pair_dir, algo, seed)
+        except ValueError as e:  # a CheckpointError: one line naming the checkpoint and its bad field
+            raise ServiceError(str(e)) from None
         (pair_dir / "done.json").write_text(
             json.dumps(
                 {"algo": algo, "seed": seed, "frames": frames, "wall_s_last_sitting": time.monotonic() - t0}

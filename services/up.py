@@ -35,10 +35,12 @@ from pathlib import Path
 from iarl import algorithms
 from iarl.process import learner_threads, spawn_iarl, stop_children, wait_listening
 from iarl.wire import acl
+from iarl.wire.keys import drone_names
 from services.common import (
     ServiceError,
     add_eval_policy_flag,
     add_sim_flag,
+    drone_count,
     recorded_args,
     run_service,
     sim_from_flags,
@@ -60,6 +62,16 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     )
     p.add_argument(
         "--actors", type=int, default=2, help="simulated actors, each with its own expert (default: 2)"
+    )
+    p.add_argument(
+        "--envs",
+        type=lambda text: text if text == "auto" else drone_count(text),
+        default="auto",
+        metavar="K|auto",
+        help="simulated drones per actor, flown with one batched policy forward and one expert query a step "
+        "(`iarl actor --envs`; the --console actor flies one). auto (default): as many as keep every drone's "
+        "episode within the learner's policy lag (all drones x 600 steps <= iteration frames x max lag), at most "
+        f"{AUTO_ENVS_MAX}: 1 for smoke, 3 for quick and 8 for paper with 2 actors",
     )
     p.add_argument(
         "--algo",
@@ -164,6 +176,37 @@ def tail(path: Path, lines: int = 8) -> str:
 
 def actor_names(args: argparse.Namespace) -> list[str]:
     return [f"actor{i}" for i in range(args.actors)]
+
+
+AUTO_ENVS_MAX = 8  # where batching stops paying on 2 cores (docs/benchmarks.md, "Batched collection")
+
+
+def auto_envs(args: argparse.Namespace) -> int:
+    """`--envs auto`: the most drones per actor whose episodes still reach the learner within its policy lag.
+
+    An IARL episode is published at its end (the paper drops collided ones), so with D drones sharing an
+    iteration of F frames a 600-step episode spans 600 D / F iterations, and its first chunk arrives that many
+    versions late: past `max_policy_lag` it is dropped as stale. D <= F x max_lag / 600 keeps every episode.
+    The same count serves every algorithm, so a study's columns are collected alike."""
+    from iarl.config import preset
+
+    cfg = preset(args.preset)
+    frames = args.iteration_frames or cfg.algo.iteration_frames
+    per_actor = frames * cfg.algo.max_policy_lag // (cfg.sim.max_steps * max(1, args.actors))
+    return max(1, min(AUTO_ENVS_MAX, per_actor))
+
+
+def actor_envs(args: argparse.Namespace, actor: str) -> int:
+    """Drones `actor` flies: --envs (or its auto count), but one for the --console actor (a person flies one)."""
+    if actor == console_actor(args):
+        return 1
+    envs = getattr(args, "envs", 1)
+    return auto_envs(args) if envs == "auto" else int(envs)
+
+
+def actor_drones(args: argparse.Namespace) -> dict[str, list[str]]:
+    """Each actor's drones, the names its logins may key chunks, grants and telemetry by (iarl.wire.acl)."""
+    return {a: drone_names(a, actor_envs(args, a)) for a in actor_names(args)}
 
 
 def console_actor(args: argparse.Namespace) -> str | None:
@@ -272,6 +315,8 @@ def service_commands(
                     args.seq_mode,
                     "--seed",
                     str(args.seed + i),
+                    "--envs",
+                    str(actor_envs(args, actor)),
                 ]
                 + sim
                 + common
@@ -424,7 +469,7 @@ def _up(args: argparse.Namespace, stop: threading.Event) -> int:
         raise ServiceError("--actors must be at least 1")
     if not 1 <= args.eval_scenes <= 10:
         raise ServiceError("--eval-scenes must be 1 to 10 (there are 10 test scenes)")
-    sim_from_flags(args.sim)  # a wrong --sim is one line here, not a child's traceback
+    sim_cfg = sim_from_flags(args.sim)  # a wrong --sim is one line here, not a child's traceback
     if not port_free(args.port):
         raise ServiceError(
             f"port {args.port} on 127.0.0.1 is in use (another router or `iarl up`?): stop it or pass --port N"
@@ -441,8 +486,11 @@ def _up(args: argparse.Namespace, stop: threading.Event) -> int:
             )
     cfg = preset(args.preset)
     # what the learner trains with: the preset plus the method's own settings (iarl-replay's replay)
+    # and the world it flies in: config.json records the --sim overrides the children run with
     cfg = dataclasses.replace(
-        cfg, algo=dataclasses.replace(cfg.algo, algo=args.algo, **algorithms.spec(args.algo).config)
+        cfg,
+        algo=dataclasses.replace(cfg.algo, algo=args.algo, **algorithms.spec(args.algo).config),
+        sim=sim_cfg,
     )
     total = args.total_frames or cfg.total_frames
     run = args.run or f"{args.algo}-{args.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -476,6 +524,7 @@ def _up(args: argparse.Namespace, stop: threading.Event) -> int:
             actor_names(args),
             console=console,
             console_flies=algorithms.spec(args.algo).needs_expert,
+            drones=actor_drones(args),
         )
     )
     status = Status(total, args.quiet, insecure)
@@ -507,7 +556,7 @@ def _up(args: argparse.Namespace, stop: threading.Event) -> int:
                 else f"secure: per-role logins and signed weights, secrets in {secrets.dir}"
             )
             print(
-                f"iarl up: {args.algo}, preset {args.preset}, {args.actors} actors, run folder {run_dir} ({security})",
+                f"iarl up: {args.algo}, preset {args.preset}, {args.actors} actors flying {sum(map(len, actor_drones(args).values()))} drones, run folder {run_dir} ({security})",
                 file=sys.stderr,
             )
         learner = next(c for c in children if c.name == "learner")

@@ -85,7 +85,9 @@ def _update_alone(preset_name: str, threads: int, iteration_frames: int) -> dict
 class _Cluster:
     """Router, learner, N actors with their experts as processes over loopback; metrics on free ports."""
 
-    def __init__(self, n_actors: int, learner_args: list[str], log_dir: Path, tag: str) -> None:
+    def __init__(
+        self, n_actors: int, learner_args: list[str], log_dir: Path, tag: str, envs: int = 1
+    ) -> None:
         self.port = free_port()
         self.learner_mport = free_port()
         self.actor_mports = [free_port() for _ in range(n_actors)]
@@ -120,7 +122,18 @@ class _Cluster:
             spawn(f"expert{i}", ["expert", "serve", "--actor", f"a{i}", *common])
             spawn(
                 f"actor{i}",
-                ["actor", "--actor", f"a{i}", "--seed", str(i), "--metrics-port", str(mport)] + common,
+                [
+                    "actor",
+                    "--actor",
+                    f"a{i}",
+                    "--seed",
+                    str(i),
+                    "--envs",
+                    str(envs),
+                    "--metrics-port",
+                    str(mport),
+                ]
+                + common,
             )
 
     def learner(self, name: str) -> float:
@@ -143,12 +156,13 @@ class _Cluster:
         stop_children(self.procs[::-1], 15.0)
 
 
-def _collection_alone(n_actors: int, seconds: float, log_dir: Path) -> dict:
+def _collection_alone(n_actors: int, seconds: float, log_dir: Path, envs: int = 1) -> dict:
     cluster = _Cluster(
         n_actors,
         ["--iteration-frames", str(10**9), "--total-frames", str(10**10)],
         log_dir,
-        f"collect{n_actors}",
+        f"collect{n_actors}x{envs}",
+        envs,
     )
     try:
         cluster.wait_for_frames()
@@ -161,12 +175,15 @@ def _collection_alone(n_actors: int, seconds: float, log_dir: Path) -> dict:
         cluster.stop()
 
 
-def _training(n_actors: int, seconds: float, preset_name: str, threads: int, log_dir: Path) -> dict:
+def _training(
+    n_actors: int, seconds: float, preset_name: str, threads: int, log_dir: Path, envs: int = 1
+) -> dict:
     cluster = _Cluster(
         n_actors,
         ["--preset", preset_name, "--total-frames", str(10**10), "--threads", str(threads)],
         log_dir,
-        f"train{n_actors}",
+        f"train{n_actors}x{envs}",
+        envs,
     )
     try:
         cluster.wait_for_frames()
@@ -203,7 +220,10 @@ def _training(n_actors: int, seconds: float, preset_name: str, threads: int, log
             )
         v1, t1, frames1, upd1, flown1, dropped1 = last
         if v1 == v0:
-            raise RuntimeError("only one version was trained in the window: give it more --seconds")
+            raise BenchError(
+                f"only one weights version was trained in the {seconds:.0f} s window, so no rate can be "
+                "measured: raise --seconds"
+            )
         trained = frames1 - frames0
         flown = flown1 - flown0
         dropped = dropped1 - dropped0
@@ -224,21 +244,47 @@ def _training(n_actors: int, seconds: float, preset_name: str, threads: int, log
         cluster.stop()
 
 
+class BenchError(RuntimeError):
+    """A measurement that could not be made (too few versions in the window): one line saying what to raise."""
+
+
+def _one_setting(
+    n_actors: int, envs: int, seconds: float, preset_name: str, threads: int, u: float, tmp: Path
+) -> dict:
+    collect = _collection_alone(n_actors, min(seconds, 40.0), tmp, envs)
+    train = _training(n_actors, seconds, preset_name, threads, tmp, envs)
+    c = collect["frames_per_s"]
+    sequential = 1.0 / (1.0 / c + 1.0 / u)
+    return {
+        "envs": envs,
+        "collection_alone_frames_per_s": c,
+        "collection_frames_per_s_per_core": c / (os.cpu_count() or 1),
+        "sequential_bound_frames_per_s": sequential,
+        "overlap_bound_frames_per_s": min(c, u),
+        "trained_frames_per_s": train["trained_frames_per_s"],
+        "ratio_to_bound": train["trained_frames_per_s"] / sequential,
+        **{k: v for k, v in train.items() if k != "trained_frames_per_s"},
+    }
+
+
 def run(args) -> dict:
+    """Update alone once, then collection alone and the training cluster for each drone count of `--envs`
+    (default 1 and 8: one drone per actor, today's layout, beside K in one batched actor), in one run."""
     from iarl.config import preset
 
     seconds = max(float(getattr(args, "seconds", 120.0)), 30.0)
     n_actors = int(getattr(args, "actors", None) or 2)
     preset_name = getattr(args, "preset", None) or "quick"
+    envs = [int(k) for k in (getattr(args, "envs", None) or "1,8").split(",")]
     threads = learner_threads(n_actors)
     cfg = preset(preset_name).algo
     update = _update_alone(preset_name, threads, cfg.iteration_frames)
-    with tempfile.TemporaryDirectory(prefix="iarl-bench-cluster-") as tmp:
-        collect = _collection_alone(n_actors, min(seconds, 40.0), Path(tmp))
-        train = _training(n_actors, seconds, preset_name, threads, Path(tmp))
-    c = collect["frames_per_s"]
     u = update["samples_per_s"] / update["epochs"]  # frames/s the update alone trains
-    sequential = 1.0 / (1.0 / c + 1.0 / u)
+    with tempfile.TemporaryDirectory(prefix="iarl-bench-cluster-") as tmp:
+        settings = [_one_setting(n_actors, k, seconds, preset_name, threads, u, Path(tmp)) for k in envs]
+    base = settings[0]["collection_alone_frames_per_s"]
+    for s in settings:
+        s["collection_vs_first"] = s["collection_alone_frames_per_s"] / base
     return {
         "preset": preset_name,
         "actors": n_actors,
@@ -248,10 +294,5 @@ def run(args) -> dict:
         "epochs": cfg.epochs,
         "update_alone_samples_per_s": update["samples_per_s"],
         "update_alone_frames_per_s": u,
-        "collection_alone_frames_per_s": c,
-        "sequential_bound_frames_per_s": sequential,
-        "overlap_bound_frames_per_s": min(c, u),
-        "trained_frames_per_s": train["trained_frames_per_s"],
-        "ratio_to_bound": train["trained_frames_per_s"] / sequential,
-        **{k: v for k, v in train.items() if k != "trained_frames_per_s"},
+        "settings": settings,
     }

@@ -38,8 +38,11 @@ class Expert:
         scfg: ScenarioConfig | None = None,
         gate: GateModel | None = None,
         mode: str = "gated",
-        seed: int = 0,
+        seed: int | list[int] = 0,
+        scenes: list | None = None,
     ) -> None:
+        """`scenes`: the scene list of `scen.generate(scfg, sim, ecfg)` when the caller has it (an expert service
+        holds one expert per drone, all on the same scenes)."""
         if mode not in MODES:
             raise ValueError(f"unknown expert mode {mode!r}: choose one of {', '.join(MODES)}")
         if mode == "gated" and gate is None:
@@ -47,7 +50,7 @@ class Expert:
         self.sim, self.ecfg, self.scfg = sim or SimConfig(), ecfg or ExpertConfig(), scfg or ScenarioConfig()
         self.gate, self.mode = gate, mode
         self.rng = np.random.default_rng(seed)
-        self.scenes = scen.generate(self.scfg, self.sim, self.ecfg)
+        self.scenes = scenes if scenes is not None else scen.generate(self.scfg, self.sim, self.ecfg)
         self.mpc = MPC(self.sim, self.ecfg)
         self.pilot = SafetyPilot(self.sim, self.ecfg)
         self.scenario: int | None = None
@@ -73,17 +76,31 @@ class Expert:
         return self.mpc.first_action(s, targets)
 
     def act(self, priv: Privileged) -> Decision:
+        a_ref, decision = self._reference(priv)
+        if decision is not None:
+            return decision
+        return self._gated(a_ref, self.gate.prob(self.gate_input(priv)))
+
+    def gate_input(self, priv: Privileged) -> np.ndarray:
+        """G's features of this drone's state (the gated mode's input)."""
+        return gate_features(priv.state, self.geometry, self.ecfg.n_nearest)
+
+    def _reference(self, priv: Privileged) -> tuple[np.ndarray, Decision | None]:
+        """a_ref, and the decision itself in every mode but `gated` (which needs G's probability)."""
         if priv.scenario != self.scenario:
             self.reset(priv.scenario)
         a_ref = self.reference_action(priv)
         if self.mode == "always":
-            return Decision(1, a_ref, 1.0)
+            return a_ref, Decision(1, a_ref, 1.0)
         if self.mode == "never":
-            return Decision(0, a_ref, 0.0)
+            return a_ref, Decision(0, a_ref, 0.0)
         if self.mode == "rule":
             g = int(self.pilot.decide(priv.state, self.geometry))
-            return Decision(g, a_ref, float(g))
-        p = self.gate.prob(gate_features(priv.state, self.geometry, self.ecfg.n_nearest))
+            return a_ref, Decision(g, a_ref, float(g))
+        return a_ref, None
+
+    def _gated(self, a_ref: np.ndarray, p: float) -> Decision:
+        """The gated mode's draw g ~ Bernoulli(p), and the hold after a take-over."""
         if self._hold > 0:  # still holding from an earlier take-over (ExpertConfig.gate_hold_steps)
             self._hold -= 1
             return Decision(1, a_ref, p)
@@ -91,3 +108,22 @@ class Expert:
         if g:
             self._hold = max(0, self.ecfg.gate_hold_steps - 1)
         return Decision(g, a_ref, p)
+
+
+def act_batch(experts: list[Expert], privs: list[Privileged]) -> list[Decision]:
+    """`experts[i].act(privs[i])` for K drones, with G's predictions for all of them in one call: an actor's
+    K drones (`iarl actor --envs K`) ask their expert service once a step. Each drone keeps its own expert
+    (its scene, its pilot's state, its hold, its draws), so the decisions equal K separate `act` calls."""
+    if len(experts) != len(privs):
+        raise ValueError(f"{len(experts)} experts for {len(privs)} states")
+    prepared = [e._reference(p) for e, p in zip(experts, privs, strict=True)]
+    gated = [i for i, (_, d) in enumerate(prepared) if d is None]
+    out = [d for _, d in prepared]
+    if gated:
+        gate = experts[gated[0]].gate
+        if any(experts[i].gate is not gate for i in gated):
+            raise ValueError("a batch of gated experts must share one gate model")
+        probs = gate.probs(np.stack([experts[i].gate_input(privs[i]) for i in gated]))
+        for i, p in zip(gated, probs, strict=True):
+            out[i] = experts[i]._gated(prepared[i][0], float(p))
+    return out  # type: ignore[return-value]

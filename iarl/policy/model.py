@@ -363,15 +363,114 @@ class PolicyRunner:
             self._ctx_feat.append(features.copy())
         mu = pol.mean(h)[0].double().cpu().numpy()
         log_std = pol.log_std.double().cpu().numpy()
-        if deterministic:
-            action = mu.astype(np.float32)
-        else:
+        eps = None
+        if not deterministic:
             if isinstance(rng, torch.Generator):
                 eps = torch.randn(ACTION_DIM, generator=rng, dtype=torch.float64).numpy()
             else:
                 eps = (rng if rng is not None else np.random.default_rng()).standard_normal(ACTION_DIM)
-            # the clip only bites at absurd sigma; logp is of the stored (clipped) value so ratios stay exact
-            action = np.clip(mu + np.exp(log_std) * eps, -MAX_RAW_ACTION, MAX_RAW_ACTION).astype(np.float32)
-        z = (action.astype(np.float64) - mu) * np.exp(-log_std)
-        logp = float(np.sum(-0.5 * z * z - log_std - 0.5 * LOG_2PI))
-        return action, logp, mu.astype(np.float32)
+        action, logp, mu32 = sample_gaussian(mu, log_std, eps)
+        return action, float(logp), mu32
+
+
+class BatchPolicyRunner:
+    """Inference for K drones of one actor (`iarl actor --envs K`, chunk mode): one batched forward of both
+    nets per step for the drones that fly it, each drone with its own LSTM states and episode.
+
+    The value net is run too, only to carry (h_v, c_v) to each chunk's start, as `PolicyRunner` does. The
+    convolutions run with oneDNN from 4 drones on, where its set-up cost per call is won back (batch 1 runs
+    faster without it: `PolicyRunner`). `slot(i)` is drone i's view with the `PolicyRunner` methods a
+    `ChunkRecorder` reads (`chunk_start_state`, `context`).
+    """
+
+    ONEDNN_FROM = 4  # drones per forward from which oneDNN's convolutions are faster (iarl bench sim --envs)
+
+    def __init__(
+        self,
+        n: int,
+        model_cfg: ModelConfig | None = None,
+        weights: dict[str, np.ndarray] | None = None,
+        onednn: bool | None = None,
+    ) -> None:
+        if n < 1:
+            raise ValueError(f"a batch runner flies at least one drone, not {n}")
+        self.n = n
+        self.mode = "chunk"
+        self.onednn = n >= self.ONEDNN_FROM if onednn is None else onednn
+        self.model = ActorCritic(model_cfg).eval()
+        self.hidden_size = self.model.cfg.lstm_hidden
+        # rows h_pi, c_pi, h_v, c_v per drone: the layout of Chunk.state
+        self._state = torch.zeros(4, n, self.hidden_size)
+        if weights is not None:
+            self.load_weights(weights)
+
+    def load_weights(self, weights: dict[str, np.ndarray]) -> None:
+        """New weights for every drone; their LSTM states are kept, as stored-state recurrent PPO does."""
+        self.model.load_weights(weights)
+
+    def export_weights(self) -> dict[str, np.ndarray]:
+        return self.model.export_weights()
+
+    def reset(self, i: int) -> None:
+        """Drone i starts an episode: zero LSTM states."""
+        self._state[:, i] = 0.0
+
+    def slot(self, i: int) -> _Slot:
+        return _Slot(self, i)
+
+    def chunk_start_state(self, i: int) -> np.ndarray:
+        return self._state[:, i].numpy().astype(np.float32, copy=True)
+
+    @torch.inference_mode()
+    def step(
+        self,
+        slots: np.ndarray,
+        depth: np.ndarray,
+        features: np.ndarray,
+        eps: np.ndarray,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One decision for the drones `slots` (int array of M distinct slot indices): depth (M, H, W),
+        features (M, F), eps (M, 2) standard-normal draws (each drone's own generator). Returns raw actions
+        float32 (M, 2), their log-probs float64 (M,), means float32 (M, 2), computed as `PolicyRunner.step`
+        computes them for one drone."""
+        idx = torch.as_tensor(np.asarray(slots, np.int64))
+        d = torch.from_numpy(np.ascontiguousarray(depth, np.float32)).view(-1, DEPTH_H, DEPTH_W)
+        f = torch.from_numpy(np.ascontiguousarray(features, np.float32)).view(-1, N_FEATURES)
+        state = self._state.index_select(1, idx)
+        pol, val = self.model.policy, self.model.value
+        with torch.backends.mkldnn.flags(enabled=self.onednn):
+            out, (h_pi, c_pi) = pol.lstm(pol.encoder(d, f).unsqueeze(1), (state[0:1], state[1:2]))
+            _, (h_v, c_v) = val.lstm(val.encoder(d, f).unsqueeze(1), (state[2:3], state[3:4]))
+        self._state.index_copy_(1, idx, torch.cat([h_pi, c_pi, h_v, c_v]))
+        mu = pol.mean(out[:, -1]).double().numpy()
+        log_std = pol.log_std.double().numpy()
+        return sample_gaussian(mu, log_std, None if deterministic else np.asarray(eps, np.float64))
+
+
+class _Slot:
+    """Drone i of a BatchPolicyRunner as a ChunkRecorder sees a runner."""
+
+    def __init__(self, runner: BatchPolicyRunner, i: int) -> None:
+        self.runner, self.i = runner, i
+
+    def chunk_start_state(self) -> np.ndarray:
+        return self.runner.chunk_start_state(self.i)
+
+    def context(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.zeros((0, DEPTH_H, DEPTH_W), np.float32), np.zeros((0, N_FEATURES), np.float32)
+
+
+def sample_gaussian(
+    mu: np.ndarray, log_std: np.ndarray, eps: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """pi_theta's draw mu + sigma * eps (the mean when `eps` is None), clipped where only an absurd sigma
+    reaches, and the log-prob of the stored (clipped) value so the learner's ratios stay exact. mu (..., 2)
+    float64. Returns (action float32, logp float64 (...,), mu float32)."""
+    if eps is None:
+        action = mu.astype(np.float32)
+    else:
+        action = np.clip(mu + np.exp(log_std) * eps, -MAX_RAW_ACTION, MAX_RAW_ACTION).astype(np.float32)
+    z = (action.astype(np.float64) - mu) * np.exp(-log_std)
+    logp = np.sum(-0.5 * z * z - log_std - 0.5 * LOG_2PI, axis=-1)
+    return action, logp, mu.astype(np.float32)

@@ -83,7 +83,7 @@ class Obstacles:
 
 @dataclass(frozen=True)
 class Scenario:
-    index: int  # 0..99; 0..89 train, 90..99 test
+    index: int  # 0..99; 0..79 train, 80..89 validation, 90..99 test (`subset`)
     seed: int  # the generator attempt that produced it
     obstacles: tuple[tuple[int, float, float, float], ...]  # (kind, x, y, yaw) of the random obstacles
 
@@ -206,12 +206,34 @@ def _generate(scfg: ScenarioConfig, sim: SimConfig, ecfg: ExpertConfig) -> tuple
     return tuple(scenes)
 
 
+SPLITS = ("train", "validation", "test")
+
+
 def split(
     scenes: tuple[Scenario, ...], scfg: ScenarioConfig | None = None
 ) -> tuple[tuple[Scenario, ...], tuple[Scenario, ...]]:
-    """Fixed split: the first `n_train` scenes train, the rest test."""
-    n_train = (scfg or ScenarioConfig()).n_train
-    return scenes[:n_train], scenes[n_train:]
+    """The scenes actors fly (the first `n_train - n_validation`) and the paper's test scenes (the last
+    `n_scenes - n_train`); the validation scenes between them are neither (`subset`)."""
+    return subset(scenes, "train", scfg), subset(scenes, "test", scfg)
+
+
+def subset(
+    scenes: tuple[Scenario, ...], name: str, scfg: ScenarioConfig | None = None
+) -> tuple[Scenario, ...]:
+    """One split by name: `train` (flown by actors: 0..79), `validation` (held out from the paper's 90 training
+    scenes for every choice: 80..89) or `test` (the paper's 10: 90..99, flown for the report)."""
+    scfg = scfg or ScenarioConfig()
+    n_fly = scfg.n_train - scfg.n_validation
+    if not 0 <= n_fly <= scfg.n_train:
+        raise ValueError(f"n_validation {scfg.n_validation} does not fit in {scfg.n_train} training scenes")
+    parts = {
+        "train": scenes[:n_fly],
+        "validation": scenes[n_fly : scfg.n_train],
+        "test": scenes[scfg.n_train :],
+    }
+    if name not in parts:
+        raise ValueError(f"unknown scene split {name!r}: choose one of {', '.join(SPLITS)}")
+    return parts[name]
 
 
 def content_hash(scenes: tuple[Scenario, ...]) -> str:

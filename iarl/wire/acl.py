@@ -11,8 +11,9 @@ Identities and what each may do (R = iarl/<run>):
 
     learner      put weights, status/learner, ack/*; serve weights/latest and grant/*; receive traj/* and
                  episode/*
-    actor X      put traj/X, episode/X and telemetry/X; its liveliness token; ask expert/X, weights/latest, grant/X; receive weights,
-                 ack/X, status/learner, depth/X; watch the learner's liveliness
+    actor X      put traj/D, episode/D and telemetry/D; its liveliness token; ask expert/X, weights/latest, grant/D; receive weights,
+                 ack/D, status/learner, depth/X; watch the learner's liveliness; D is each of its drones (X itself when it
+                 flies one, X-0 .. X-<K-1> with `--envs K`)
     expert of X  serve expert/X (only actor X may ask it); receive telemetry/X and eval (the pilot console)
     evaluator    put eval; ask weights/latest; receive weights and status/learner
     watcher      receive status/learner and eval (iarl up's status line); watch liveliness
@@ -48,6 +49,9 @@ class Identity:
     user: str
     role: str
     actor: str | None = None
+    # an actor's drones (`iarl actor --envs K`): the names its chunks, episodes, telemetry, acks and grants are
+    # keyed by; empty for a single-drone actor, whose one drone is the actor itself
+    drones: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         keys.check_name(self.user, "user name")
@@ -57,6 +61,14 @@ class Identity:
             raise ValueError(f"role {self.role} {'needs' if self.actor is None else 'takes no'} actor name")
         if self.actor is not None:
             keys.check_name(self.actor, "actor name")
+        if self.drones and self.role != "actor":
+            raise ValueError(f"role {self.role} takes no drones")
+        for d in self.drones:
+            keys.check_name(d, "drone name")
+
+    @property
+    def drone_names(self) -> tuple[str, ...]:
+        return self.drones or ((self.actor,) if self.actor is not None else ())
 
 
 def cluster_identities(
@@ -66,18 +78,20 @@ def cluster_identities(
     depth: bool = False,
     console: str | None = None,
     console_flies: bool = True,
+    drones: dict[str, Sequence[str]] | None = None,
 ) -> list[Identity]:
     """The logins `iarl up` makes: learner, actor<i> (user = the actor's name), expert<i>, evaluator, watcher.
 
     `console`: the actor whose pilot console `iarl up --console` starts, as console<i>. With `console_flies`
     it is that actor's expert, so it replaces expert<i> (one identity answers actor i, the one running);
-    without (an algorithm whose actors ask no expert) it is a viewer beside the others.
+    without (an algorithm whose actors ask no expert) it is a viewer beside the others. `drones`: the drones
+    of each actor that flies more than one (`iarl actor --envs K`).
     """
     if console is not None and console not in actors:
         raise ValueError(f"console actor {console!r} is not one of {', '.join(actors)}")
     out = [Identity("learner", "learner")]
     for i, a in enumerate(actors):
-        out.append(Identity(a, "actor", a))
+        out.append(Identity(a, "actor", a, tuple((drones or {}).get(a, ()))))
         flown_by_console = a == console and console_flies
         if experts and not flown_by_console:
             out.append(Identity(_per_actor_user("expert", i, a), "expert", a))
@@ -112,19 +126,20 @@ _PERMS: dict[str, list[tuple[tuple[str, ...], str, tuple[str, ...]]]] = {
         (("put",), _OUT, ("traj/*", "episode/*")),
         (("liveliness_token",), _IN, ("alive/learner/learner",)),
     ],
+    # "{d}": each of the actor's drones (itself when it flies one)
     "actor": [
-        (("put",), _IN, ("traj/{a}", "episode/{a}", "telemetry/{a}")),
-        (("declare_subscriber",), _OUT, ("telemetry/{a}",)),
+        (("put",), _IN, ("traj/{d}", "episode/{d}", "telemetry/{d}")),
+        (("declare_subscriber",), _OUT, ("telemetry/{d}",)),
         # the learner's subscribers are declared on traj/* and episode/*: the declaration's key must be included
         # in the rule's
         (("declare_subscriber",), _OUT, ("traj/*", "episode/*")),
-        (("declare_subscriber",), _IN, ("weights", "ack/{a}", "status/learner", "depth/{a}")),
-        (("put",), _OUT, ("weights", "ack/{a}", "status/learner", "depth/{a}")),
+        (("declare_subscriber",), _IN, ("weights", "ack/{d}", "status/learner", "depth/{a}")),
+        (("put",), _OUT, ("weights", "ack/{d}", "status/learner", "depth/{a}")),
         # its own grant key only: a grant request names its actor, and the learner believes the key (iarl.flow)
-        (("query",), _IN, ("expert/{a}", "weights/latest", "grant/{a}")),
+        (("query",), _IN, ("expert/{a}", "weights/latest", "grant/{d}")),
         # the learner's grant queryable is declared on grant/*, included in no narrower rule (as traj/* above)
         (("declare_queryable",), _OUT, ("expert/{a}", "weights/latest", "grant/*")),
-        (("reply",), _OUT, ("expert/{a}", "weights/latest", "grant/{a}")),
+        (("reply",), _OUT, ("expert/{a}", "weights/latest", "grant/{d}")),
         (("liveliness_token",), _IN, ("alive/actor/{a}",)),
         (("declare_liveliness_subscriber", "liveliness_query"), _IN, ("alive/learner/*",)),
         (("liveliness_token",), _OUT, ("alive/learner/*",)),
@@ -183,7 +198,11 @@ def role_rules(run: str, ident: Identity) -> list[dict[str, Any]]:
                 "messages": list(messages),
                 "flows": [flow],
                 "permission": "allow",
-                "key_exprs": [f"{prefix}/{s.format(a=ident.actor)}" for s in suffixes],
+                "key_exprs": [
+                    f"{prefix}/{s.format(a=ident.actor, d=d)}"
+                    for s in suffixes
+                    for d in (ident.drone_names if "{d}" in s else ("",))
+                ],
             }
         )
     return out
@@ -219,4 +238,7 @@ def cluster_acl(run: str, identities: Sequence[Identity]) -> dict[str, Any]:
 
 
 def identities_from_json(data: Sequence[Mapping[str, Any]]) -> list[Identity]:
-    return [Identity(str(d["user"]), str(d["role"]), d.get("actor")) for d in data]
+    return [
+        Identity(str(d["user"]), str(d["role"]), d.get("actor"), tuple(str(x) for x in d.get("drones", ())))
+        for d in data
+    ]

@@ -161,3 +161,15 @@ def parse_alive_key(run: str, key: str) -> tuple[str, str]:
     if len(parts) != 2:
         raise ValueError(f"liveliness key {key!r} is not {head}<role>/<name>")
     return check_role(parts[0]), check_name(parts[1], "name in key")
+
+
+def drone_names(actor: str, envs: int) -> list[str]:
+    """The drones of actor `actor` (`iarl actor --envs K`): itself when it flies one (a single-drone actor's keys
+    are unchanged), else `<actor>-0` .. `<actor>-<K-1>`; each keys that drone's chunks, grants, acks, episodes and
+    telemetry, as an actor's name does."""
+    if envs < 1:
+        raise ValueError(f"an actor flies at least one drone, not {envs}")
+    names = [actor] if envs == 1 else [f"{actor}-{k}" for k in range(envs)]
+    for n in names:
+        check_name(n, "drone name")
+    return names

@@ -26,6 +26,7 @@ class CreditClient:
         self.key = keys.grant(run, actor)  # its own key: the router lets this login ask no other
         self.ask_timeout_s = ask_timeout_s
         self.epoch, self.flown, self.limit, self.version = 0, 0, 0, -1
+        self.answered = True  # whether the last ask had an answer
 
     @property
     def remaining(self) -> int:
@@ -34,37 +35,40 @@ class CreditClient:
     def spend(self) -> None:
         self.flown += 1
 
-    def acquire(self) -> int | None:
-        """Wait for a grant with frames left; its weights version, or None when stopped."""
+    def ask(self) -> bool:
+        """Ask the learner once (a deadline of `ask_timeout_s`): True when a grant with frames left is held
+        afterwards. An actor flying K drones asks for a drone whose grant is spent without holding the others."""
         from iarl.wire import codec
         from iarl.wire.session import query
 
+        req = codec.GrantRequest(self.actor, self.epoch, self.flown)
+        data = query(
+            self.session, self.key, timeout_s=self.ask_timeout_s, payload=codec.encode_grant_request(req)
+        )
+        self.answered = data is not None
+        if data is None:
+            self.m["grant_timeouts"].inc()
+            return False
+        try:
+            g = codec.decode_grant(data)
+        except codec.WireError as e:
+            self.m["grant_rejects"].reject(e.reason, e.detail)
+            return False
+        before = self.limit
+        if g.epoch != self.epoch:  # a new epoch: its count starts at zero
+            self.epoch, self.flown, before = g.epoch, 0, 0
+        self.limit, self.version = g.limit, g.version
+        if g.limit > before:
+            self.m["granted"].inc(g.limit - before)
+        return g.state == "open" and self.remaining > 0
+
+    def acquire(self) -> int | None:
+        """Wait for a grant with frames left; its weights version, or None when stopped."""
         started = last_warn = time.monotonic()
         try:
             while not self.stop.is_set():
-                req = codec.GrantRequest(self.actor, self.epoch, self.flown)
-                data = query(
-                    self.session,
-                    self.key,
-                    timeout_s=self.ask_timeout_s,
-                    payload=codec.encode_grant_request(req),
-                )
-                if data is not None:
-                    try:
-                        g = codec.decode_grant(data)
-                    except codec.WireError as e:
-                        self.m["grant_rejects"].reject(e.reason, e.detail)
-                    else:
-                        before = self.limit
-                        if g.epoch != self.epoch:  # a new epoch: its count starts at zero
-                            self.epoch, self.flown, before = g.epoch, 0, 0
-                        self.limit, self.version = g.limit, g.version
-                        if g.limit > before:
-                            self.m["granted"].inc(g.limit - before)
-                        if g.state == "open" and self.remaining > 0:
-                            return g.version
-                else:
-                    self.m["grant_timeouts"].inc()
+                if self.ask():
+                    return self.version
                 now = time.monotonic()
                 if now - last_warn > WARN_EVERY_S:
                     last_warn = now
@@ -72,7 +76,7 @@ class CreditClient:
                         "waiting for the learner to grant frames on %s (%.0fs)%s",
                         self.key,
                         now - started,
-                        "" if data is not None else ": no answer, is the learner running?",
+                        "" if self.answered else ": no answer, is the learner running?",
                     )
                 self.stop.wait(POLL_S)
             return None

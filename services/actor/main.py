@@ -1,5 +1,9 @@
-"""`iarl actor`: fly a simulated drone over the training scenes with the current policy; its expert may take
-over at any step (paper Algorithm 1). Publishes self-contained trajectory chunks on `iarl/<run>/traj/<actor>`.
+"""`iarl actor`: fly simulated drones over the training scenes with the current policy; the expert may take
+over at any step (paper Algorithm 1). Publishes self-contained trajectory chunks on `iarl/<run>/traj/<drone>`.
+
+`--envs K` flies K drones in lockstep (services/actor/fleet.py): one batched policy forward and one expert query a
+step for all of them, each drone with its own episode, grant and chunk stream (`<actor>-0` .. `<actor>-<K-1>`;
+a single drone is named `<actor>`).
 
 Weights: fetched from the learner's `weights/latest` queryable at start (a late joiner does not wait for the
 next broadcast) and picked up from the broadcast between episodes. The expert: asked every step on
@@ -13,18 +17,21 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import sys
 import threading
 import time
 import zlib
 
 from iarl import algorithms
+from iarl.wire.msg_expert_batch import MAX_DRONES
 from services.actor.credit import CreditClient
+from services.actor.remote_expert import RemoteExpert
 from services.actor.shared import actor_metrics
 from services.common import (
-    ServiceError,
     add_sim_flag,
     add_standard_args,
     check_name,
+    drone_count,
     fetch_weights,
     limit_threads,
     open_zenoh,
@@ -59,6 +66,15 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         default="sim",
         help="drone backend: the PyBullet simulation, or a PX4 drone (or `iarl sitl`) through MAVSDK, whose "
         "safety pilot is the expert (default: sim)",
+    )
+    p.add_argument(
+        "--envs",
+        type=drone_count,
+        default=1,
+        metavar="K",
+        help="simulated drones this actor flies, with one batched policy forward and one expert query a step for "
+        f"all of them; each is its own episode, grant and chunk stream, named <actor>-0..<actor>-<K-1> when K > 1 "
+        f"(1..{MAX_DRONES}; default: 1, named <actor>)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed for scene choice and exploration noise")
     p.add_argument(
@@ -104,6 +120,13 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
 
 def main(args: argparse.Namespace) -> int:
     setup_logging(args.log_level, f"actor[{args.actor}]")
+    if args.envs > 1 and (args.backend != "sim" or args.seq_mode != "chunk"):
+        print(
+            f"iarl actor: error: --envs {args.envs} needs --backend sim and --seq-mode chunk (a real drone is "
+            "one vehicle; window mode flies one drone per actor)",
+            file=sys.stderr,
+        )
+        return 2
     if args.backend == "mavsdk":
         from services.actor import mavsdk_backend
 
@@ -112,75 +135,20 @@ def main(args: argparse.Namespace) -> int:
     return run_service("actor", lambda stop: _run(args, stop))
 
 
-class ExpertAbsent(ServiceError):
-    pass
-
-
-class RemoteExpert:
-    """The ExpertFn of `iarl.rollout` backed by the expert service over Zenoh."""
-
-    def __init__(
-        self, session, run: str, actor: str, timeout_s: float, wait_s: float, stop: threading.Event, m
-    ) -> None:
-        from iarl.wire import keys
-
-        self.session, self.actor, self.key = session, actor, keys.expert(run, actor)
-        self.timeout_s, self.wait_s, self.stop, self.m = timeout_s, wait_s, stop, m
-        self.query_id = 0
-
-    def __call__(self, priv):
-        import numpy as np
-
-        from iarl.expert.expert import Decision
-        from iarl.wire import codec
-        from iarl.wire.session import query
-
-        s = priv.state
-        started = time.monotonic()
-        while not self.stop.is_set():
-            self.query_id += 1
-            req = codec.ExpertQuery(
-                self.actor,
-                self.query_id,
-                priv.scenario,
-                priv.step,
-                np.array([s.x, s.y, s.z]),
-                np.array([s.vx, s.vy, s.vz]),
-                np.array([s.roll, s.pitch, s.yaw]),
-            )
-            t0 = time.perf_counter()
-            data = query(
-                self.session, self.key, timeout_s=self.timeout_s, payload=codec.encode_expert_query(req)
-            )
-            if data is not None:
-                try:
-                    rep = codec.decode_expert_reply(data, query_id=self.query_id)
-                    self.m["expert_latency"].observe(time.perf_counter() - t0)
-                    return Decision(rep.g, rep.a_ref, rep.p)
-                except codec.WireError as e:
-                    self.m["expert_rejects"].reject(e.reason, e.detail)
-            self.m["expert_timeouts"].inc()
-            waited = time.monotonic() - started
-            if waited > self.wait_s:
-                raise ExpertAbsent(
-                    f"the expert on {self.key} has not answered for {waited:.0f}s: start `iarl expert serve --actor {self.actor}`; not flying unsupervised"
-                )
-            log.warning("expert not answering on %s: holding (%.0fs of %.0fs)", self.key, waited, self.wait_s)
-        raise InterruptedError
-
-
 def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     limit_threads(1)
     import numpy as np
 
     from iarl import metrics
     from iarl.config import AlgoConfig, ModelConfig
-    from iarl.policy.model import PolicyRunner
-    from iarl.rollout import ChunkRecorder, run_episode
+    from iarl.policy.model import BatchPolicyRunner
     from iarl.sim import scenarios as scen
     from iarl.sim.env import NavigationEnv
+    from iarl.trajectory import ChunkLimits
     from iarl.wire import codec, keys
+    from iarl.wire.keys import drone_names
     from iarl.wire.session import declare_alive, declare_publisher
+    from services.actor.fleet import Drone, Fleet
 
     check_name(args.actor, "actor")
     check_name(args.run, "run")
@@ -195,7 +163,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             ["actor"],
         ).labels(actor=args.actor),
         "fps": metrics.gauge(
-            "iarl_actor_frames_per_second", "frames per second over the last episode", ["actor"]
+            "iarl_actor_frames_per_second", "frames per second over the last 5 s, all drones", ["actor"]
         ).labels(actor=args.actor),
         "expert_timeouts": metrics.counter(
             "iarl_actor_expert_timeouts_total", "expert queries unanswered by their deadline", ["actor"]
@@ -223,28 +191,46 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         "grant_rejects": metrics.Rejections("grant", log),
     }
     algo_cfg = AlgoConfig(seq_mode=args.seq_mode)
-    runner = PolicyRunner(ModelConfig(), args.seq_mode)
+    sim_cfg = sim_from_flags(args.sim)
+    limits = ChunkLimits.from_config(sim_cfg)  # the run's world bounds every value a chunk may hold
+    runner = BatchPolicyRunner(args.envs, ModelConfig())
     shapes = {k: v.shape for k, v in runner.export_weights().items()}
     scenes = scen.split(scen.generate())[0]
-    env = NavigationEnv(cfg=sim_from_flags(args.sim), scenes=scenes)
-    rng = np.random.default_rng([args.seed, zlib.crc32(args.actor.encode())])
 
     session = open_zenoh(args)
     token = declare_alive(session, args.run, "actor", args.actor)
     watcher = weights_client(session, args.run, shapes, m["rejects"], stop, learner_key=args.learner_key)
-    publisher = declare_publisher(session, keys.traj(args.run, args.actor))  # blocks rather than drops
+    names = drone_names(args.actor, args.envs)
+    # blocks rather than drops; one chunk stream and one episode record per drone
+    traj_pubs = {n: declare_publisher(session, keys.traj(args.run, n)) for n in names}
     # how each episode ended, kept or dropped: the learner's training-safety record (episodes.jsonl)
-    episode_pub = declare_publisher(session, keys.episode(args.run, args.actor))
+    episode_pubs = {n: declare_publisher(session, keys.episode(args.run, n)) for n in names}
     from iarl.wire.telemetry import TelemetryTap
 
-    # the pilot console's view: at most 10 Hz, dropped under congestion, so it never slows the flight
-    telemetry = TelemetryTap(session, args.run, args.actor, env)
+    # Sequence numbers and episode ids start from the wall clock (ms) so a restarted actor never reuses one;
+    # each drone's stream starts 10^9 further on, so the drones' ids never meet either.
+    first_id = int(time.time() * 1000) * 1000
+    drones: list[Drone] = []
+    for slot, name in enumerate(names):
+        env = NavigationEnv(cfg=sim_cfg, scenes=scenes)
+        drones.append(
+            Drone(
+                slot=slot,
+                name=name,
+                env=env,
+                rng=np.random.default_rng([args.seed, zlib.crc32(name.encode())]),
+                credit=CreditClient(session, args.run, name, stop, m),
+                # the pilot console's view: at most 10 Hz, dropped under congestion, so it never slows the flight
+                telemetry=TelemetryTap(session, args.run, name, env),
+                seq=first_id + slot * 10**9,
+                episode_id=first_id + slot * 10**9,
+            )
+        )
     expert = (
         RemoteExpert(session, args.run, args.actor, args.expert_timeout, args.expert_wait, stop, m)
         if algorithms.spec(args.algo).needs_expert
         else None
     )
-    credit = CreditClient(session, args.run, args.actor, stop, m)
     # SL's and DAgger's pi_theta is the regressor's mean (iarl.algorithms, learns_sigma)
     flies_mean = algorithms.spec(args.algo).policy_mode == "mean"
     # IARL drops collided episodes (the paper's ~5%), so its chunks wait for the episode's end; the others
@@ -256,12 +242,43 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         and algo_cfg.drop_collided_iarl_episodes
     )
 
-    def publish(chunk) -> None:
-        publisher.put(codec.encode_chunk(chunk))
+    def publish(name: str, chunk) -> None:
+        traj_pubs[name].put(codec.encode_chunk(chunk, limits))
         m["chunks"].inc()
 
-    # Sequence numbers and episode ids start from the wall clock (ms) so a restarted actor never reuses one.
-    seq = episode_id = int(time.time() * 1000) * 1000
+    def episode_ended(d: Drone, stats, interrupted: bool) -> None:
+        m["episodes"].inc()
+        m["interventions"].inc(stats.interventions)
+        if stats.collision:
+            m["collisions"].inc()
+        # an episode cut short by the stop did not end: it stays out of the learner's record
+        if interrupted and not stats.collision:
+            return
+        episode_pubs[d.name].put(
+            codec.encode_episode(
+                codec.EpisodeEnd(
+                    actor=d.name,
+                    episode=d.recorder.episode,
+                    version=d.recorder.version,
+                    scenario=d.scenario,
+                    steps=stats.steps,
+                    interventions=stats.interventions,
+                    collision=stats.collision,
+                    success=stats.success,
+                    kept=not (stats.collision and hold_episodes),
+                    reward=stats.reward,
+                )
+            )
+        )
+        log.debug(
+            "%s episode %d: %d steps, IR %.2f, collision %s",
+            d.name,
+            d.recorder.episode,
+            stats.steps,
+            stats.intervention_rate,
+            stats.collision,
+        )
+
     try:
         fetch_start = time.monotonic()
         w = fetch_weights(watcher, args.weights_wait)
@@ -271,11 +288,15 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         state = {"version": w.version}
         m["version"].set(w.version)
         log.info(
-            "flying with weights version %d (fetched in %.2fs)", w.version, time.monotonic() - fetch_start
+            "flying %d drone(s) with weights version %d (fetched in %.2fs)",
+            args.envs,
+            w.version,
+            time.monotonic() - fetch_start,
         )
 
-        def use_weights(version: int) -> None:
-            """Load weights of at least `version` (the broadcast, or weights/latest if it is late)."""
+        def use_weights(version: int) -> int:
+            """Load weights of at least `version` (the broadcast, or weights/latest if it is late); the version
+            loaded (the one held when stopped)."""
             deadline = time.monotonic() + 2.0
             while state["version"] < version and not stop.is_set():
                 nw = watcher.take_newer(state["version"])
@@ -289,96 +310,32 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
                     runner.load_weights(nw.tensors)
                     state["version"] = nw.version
                     m["version"].set(nw.version)
+            return state["version"]
 
-        episodes = 0
-        while not stop.is_set() and (args.max_episodes == 0 or episodes < args.max_episodes):
-            held: list = []
-            recorder = ChunkRecorder(
-                args.actor,
-                episode_id,
-                state["version"],
-                -1,
-                held.append if hold_episodes else publish,
-                seq_start=seq,
-            )
-
-            def before_step(obs, recorder=recorder) -> None:
-                if credit.remaining <= 0:
-                    recorder.cut(obs)  # what was flown under the spent grant goes out before we ask
-                    version = credit.acquire()
-                    if version is None:
-                        raise InterruptedError
-                    if version > state["version"]:
-                        use_weights(version)
-                        recorder.version = state["version"]
-                credit.spend()
-                m["frames"].inc()
-
-            scene = scenes[int(rng.integers(len(scenes)))]
-            recorder.scenario = scene.index
-            t0 = time.perf_counter()
-            try:
-                stats = run_episode(
-                    env,
-                    runner,
-                    expert,
-                    rng,
-                    scene=scene,
-                    deterministic=flies_mean,
-                    recorder=recorder,
-                    should_stop=stop.is_set,
-                    before_step=before_step,
-                    on_transition=telemetry.hook(recorder),
-                )
-            except InterruptedError:
-                break
-            seq += recorder.chunks
-            episode_id += 1
-            episodes += 1
-            m["episodes"].inc()
-            m["interventions"].inc(stats.interventions)
-            m["fps"].set(stats.steps / max(time.perf_counter() - t0, 1e-9))
-            if stats.collision:
-                m["collisions"].inc()
-            kept = not (stats.collision and hold_episodes)
-            # an episode cut short by the stop did not end: it stays out of the learner's record
-            if stats.collision or not stop.is_set():
-                episode_pub.put(
-                    codec.encode_episode(
-                        codec.EpisodeEnd(
-                            actor=args.actor,
-                            episode=recorder.episode,
-                            version=recorder.version,
-                            scenario=scene.index,
-                            steps=stats.steps,
-                            interventions=stats.interventions,
-                            collision=stats.collision,
-                            success=stats.success,
-                            kept=kept,
-                            reward=stats.reward,
-                        )
-                    )
-                )
-            if not kept:
-                m["dropped_collided"].inc(len(held))
-                m["dropped_collided_frames"].inc(sum(len(c) for c in held))
-                continue
-            for chunk in held:
-                publish(chunk)
-            log.debug(
-                "episode %d: %d steps, IR %.2f, collision %s",
-                episode_id,
-                stats.steps,
-                stats.intervention_rate,
-                stats.collision,
-            )
+        fleet = Fleet(
+            drones,
+            runner,
+            expert,
+            scenes,
+            version=w.version,
+            use_weights=use_weights,
+            publish=publish,
+            episode_ended=episode_ended,
+            hold_episodes=hold_episodes,
+            flies_mean=flies_mean,
+            stop=stop,
+            m=m,
+            max_episodes=args.max_episodes,
+        )
+        fleet.run()
     finally:
-        publisher.undeclare()
-        episode_pub.undeclare()
-        telemetry.close()
+        for pub in (*traj_pubs.values(), *episode_pubs.values()):
+            pub.undeclare()
+        for d in drones:
+            d.telemetry.close()
+            d.env.close()
         watcher.close()
         token.undeclare()
         session.close()
-        env.close()
     log.info("stopped")
     return 0

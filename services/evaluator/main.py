@@ -26,6 +26,7 @@ from iarl.report import read_jsonl
 from services.common import (
     add_eval_policy_flag,
     add_sim_flag,
+    add_split_flag,
     add_standard_args,
     limit_threads,
     open_zenoh,
@@ -76,8 +77,9 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         help="must match the learner's (default: chunk)",
     )
     p.add_argument(
-        "--scenes", type=int, default=10, help="how many of the 10 test scenes to fly (default: 10)"
+        "--scenes", type=int, default=10, help="how many of the split's 10 scenes to fly (default: 10)"
     )
+    add_split_flag(p)
     p.add_argument(
         "--max-evals", type=int, default=0, help="stop after this many evaluations (0 = run until stopped)"
     )
@@ -157,7 +159,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     expert = Expert(gate=gate, mode="gated", seed=args.seed)
     runner = PolicyRunner(ModelConfig(), args.seq_mode)
     shapes = {k: v.shape for k, v in runner.export_weights().items()}
-    test_scenes = scen.split(scen.generate())[1][: args.scenes]
+    test_scenes = scen.subset(scen.generate(), args.split)[: args.scenes]
     env = NavigationEnv(cfg=sim_from_flags(args.sim), scenes=test_scenes)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

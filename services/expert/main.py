@@ -1,6 +1,8 @@
 """`iarl expert serve`: one actor's simulated expert as a Zenoh queryable (`iarl/<run>/expert/<actor>`).
 
-The actor asks with its drone's privileged state every step; the answer is (g, a_ref, p). Zenoh's callback
+The actor asks with its drone's privileged state every step; the answer is (g, a_ref, p). An actor flying K
+drones (`iarl actor --envs K`) asks for all K in one batch query (`expert_batch_query`): the expert keeps one
+simulated pilot per drone and G's predictions for the K states are one XGBoost call. Zenoh's callback
 only queues the query; this process's worker thread answers, so a slow step never blocks Zenoh.
 
 Under load its own actor comes first. In a cluster with access control (`iarl up`, iarl.wire.acl) only the
@@ -61,7 +63,7 @@ def _serve(args: argparse.Namespace, stop: threading.Event) -> int:
     import numpy as np
 
     from iarl import metrics
-    from iarl.expert.expert import Expert
+    from iarl.expert.expert import Expert, act_batch
     from iarl.expert.gate import GateModel
     from iarl.expert.gate_fit import ensure_default_gate
     from iarl.sim.drone import DroneState
@@ -75,6 +77,17 @@ def _serve(args: argparse.Namespace, stop: threading.Event) -> int:
     if args.expert_mode == "gated":
         gate = GateModel(args.gate) if args.gate else GateModel(ensure_default_gate(log=log.info))
     expert = Expert(gate=gate, mode=args.expert_mode, seed=args.seed)
+    # an actor flying K drones (`iarl actor --envs K`) asks for all of them at once: one simulated pilot per
+    # drone slot, made on the slot's first query (slot 0 is the single-drone actor's own expert)
+    drones: dict[int, Expert] = {0: expert}
+
+    def drone_expert(slot: int) -> Expert:
+        if slot not in drones:
+            drones[slot] = Expert(
+                gate=gate, mode=args.expert_mode, seed=[args.seed, slot], scenes=expert.scenes
+            )
+        return drones[slot]
+
     start_metrics(args.metrics_port, args.metrics_host)
     queries = metrics.counter("iarl_expert_queries_total", "expert queries answered", ["actor"]).labels(
         args.actor
@@ -89,6 +102,36 @@ def _serve(args: argparse.Namespace, stop: threading.Event) -> int:
         "iarl_expert_queries_dropped_total", "queries dropped: queue full", ["actor"]
     ).labels(args.actor)
     rejects = metrics.Rejections("expert_query", log)
+
+    def decode_query(payload: bytes) -> tuple[codec.ExpertBatchQuery, bool]:
+        """A batch query as it is, a single drone's as a batch of one in slot 0; and whether it was single."""
+        try:
+            return codec.decode_expert_batch_query(payload, known_actors={args.actor}), False
+        except codec.WireError as e:
+            if e.reason != "bad_schema":
+                raise
+        q = codec.decode_expert_query(payload, known_actors={args.actor})
+        batch = codec.ExpertBatchQuery(
+            q.actor, q.query_id, np.zeros(1, np.int32), np.array([q.scenario]), np.array([q.step]),
+            q.pos[None], q.vel[None], q.att[None],
+        )  # fmt: skip
+        return batch, True
+
+    def encode_reply(req: codec.ExpertBatchQuery, single: bool, decisions: list) -> bytes:
+        if single:
+            d = decisions[0]
+            return codec.encode_expert_reply(
+                codec.ExpertReply(req.query_id, d.g, np.asarray(d.a_ref, np.float32), float(d.p))
+            )
+        return codec.encode_expert_batch_reply(
+            codec.ExpertBatchReply(
+                req.query_id,
+                req.slot,
+                np.array([d.g for d in decisions], np.uint8),
+                np.stack([np.asarray(d.a_ref, np.float32) for d in decisions]),
+                np.array([d.p for d in decisions], np.float32),
+            )
+        )
 
     session = open_zenoh(args)
     stale = metrics.counter(
@@ -117,27 +160,32 @@ def _serve(args: argparse.Namespace, stop: threading.Event) -> int:
             t0 = time.perf_counter()
             try:
                 payload = query.payload.to_bytes() if query.payload is not None else b""
-                req = codec.decode_expert_query(payload, known_actors={args.actor})
+                req, single = decode_query(payload)
             except codec.WireError as e:
                 rejects.reject(e.reason, e.detail)
                 query.drop()
                 continue
-            if req.scenario >= len(expert.scenes):
-                rejects.reject("bad_value", f"scenario {req.scenario} does not exist")
+            if int(np.max(req.scenario)) >= len(expert.scenes):
+                rejects.reject("bad_value", f"scenario {int(np.max(req.scenario))} does not exist")
                 query.drop()
                 continue
-            roll, pitch, yaw = (float(v) for v in req.att)
-            state = DroneState(*(float(v) for v in req.pos), *(float(v) for v in req.vel), roll, pitch, yaw)
-            if req.step == 0 or req.scenario != expert.scenario:
-                expert.reset(req.scenario)  # a new episode: the simulated pilot starts fresh
-            d = expert.act(Privileged(scenario=req.scenario, step=req.step, state=state))
-            reply = codec.encode_expert_reply(
-                codec.ExpertReply(req.query_id, d.g, np.asarray(d.a_ref, np.float32), float(d.p))
-            )
-            query.reply(query.key_expr, reply)
+            slots = [int(s) for s in req.slot]
+            privs = []
+            for i, slot in enumerate(slots):
+                e = drone_expert(slot)
+                roll, pitch, yaw = (float(v) for v in req.att[i])
+                state = DroneState(
+                    *(float(v) for v in req.pos[i]), *(float(v) for v in req.vel[i]), roll, pitch, yaw
+                )
+                scenario, step = int(req.scenario[i]), int(req.step[i])
+                if step == 0 or scenario != e.scenario:
+                    e.reset(scenario)  # a new episode: the simulated pilot starts fresh
+                privs.append(Privileged(scenario=scenario, step=step, state=state))
+            decisions = act_batch([drones[s] for s in slots], privs)
+            query.reply(query.key_expr, encode_reply(req, single, decisions))
             query.drop()
-            queries.inc()
-            interventions.inc(d.g)
+            queries.inc(len(slots))
+            interventions.inc(sum(d.g for d in decisions))
             latency.observe(time.perf_counter() - t0)
     finally:
         token.undeclare()

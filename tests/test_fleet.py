@@ -1,0 +1,156 @@
+"""K drones per actor (`iarl actor --envs K`): the batched forward, the batched expert and its wire messages,
+the per-drone access rules, and a live cluster whose one actor flies three drones."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from cluster_util import Proc, free_port
+
+from iarl.config import DEPTH_H, DEPTH_W, N_FEATURES
+from iarl.policy.model import BatchPolicyRunner, PolicyRunner
+from iarl.wire import acl, codec, keys
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def test_a_batched_forward_gives_each_drone_what_its_own_runner_gives() -> None:
+    k = 5
+    singles = [PolicyRunner() for _ in range(k)]
+    weights = singles[0].export_weights()
+    for r in singles:
+        r.load_weights(weights)
+    batch = BatchPolicyRunner(k, weights=weights)
+    data = np.random.default_rng(0)
+    for t in range(40):
+        # some drones park (no grant) on some steps, and drone 2 starts a new episode at step 20
+        flying = [i for i in range(k) if (t + i) % 4 != 0]
+        if t == 20:
+            singles[2].reset()
+            batch.reset(2)
+        depth = data.random((k, DEPTH_H, DEPTH_W), dtype=np.float32)
+        feats = data.random((k, N_FEATURES), dtype=np.float32)
+        starts = [singles[i].chunk_start_state() for i in flying]
+        assert np.allclose(starts, [batch.chunk_start_state(i) for i in flying], atol=1e-5)
+        want = [singles[i].step(depth[i], feats[i], np.random.default_rng([t, i])) for i in flying]
+        eps = np.stack([np.random.default_rng([t, i]).standard_normal(2) for i in flying])
+        action, logp, mu = batch.step(np.array(flying), depth[flying], feats[flying], eps)
+        assert np.allclose(action, [w[0] for w in want], atol=1e-5)
+        assert np.allclose(logp, [w[1] for w in want], atol=1e-4)
+        assert np.allclose(mu, [w[2] for w in want], atol=1e-5)
+    # the mean, for SL and DAgger
+    action, _, mu = batch.step(np.arange(k), depth, feats, None, deterministic=True)
+    assert np.array_equal(action, mu)
+
+
+def test_the_batched_expert_decides_as_k_separate_experts(default_gate, scenes) -> None:
+    from iarl.expert.expert import Expert, act_batch
+    from iarl.expert.gate import GateModel
+    from iarl.sim.env import NavigationEnv
+
+    gate = GateModel(default_gate)
+    k = 4
+    alone = [Expert(gate=gate, seed=[0, i]) for i in range(k)]
+    together = [Expert(gate=gate, seed=[0, i], scenes=alone[0].scenes) for i in range(k)]
+    envs = [NavigationEnv(scenes=scenes[:90]) for _ in range(k)]
+    try:
+        for i, env in enumerate(envs):
+            env.reset(seed=i, options={"scene": scenes[i * 7]})
+        data = np.random.default_rng(1)
+        for _ in range(60):
+            privs = [env.privileged() for env in envs]
+            want = [e.act(p) for e, p in zip(alone, privs, strict=True)]
+            got = act_batch(together, privs)
+            for w, g in zip(want, got, strict=True):
+                assert w.g == g.g and np.allclose(w.a_ref, g.a_ref) and w.p == pytest.approx(g.p, abs=1e-6)
+            for env in envs:
+                env.step(np.clip(data.normal(0.0, 1.0, 2), -1, 1))
+    finally:
+        for env in envs:
+            env.close()
+
+
+def _batch_query(slots) -> codec.ExpertBatchQuery:
+    k = len(slots)
+    z = np.zeros((k, 3))
+    return codec.ExpertBatchQuery("actor0", 7, np.array(slots), np.arange(k), np.zeros(k), z, z, z)
+
+
+def test_batch_queries_and_replies_round_trip_and_bad_ones_are_refused_with_a_reason() -> None:
+    q = codec.decode_expert_batch_query(codec.encode_expert_batch_query(_batch_query([0, 3, 5])))
+    assert q.slot.tolist() == [0, 3, 5] and q.scenario.tolist() == [0, 1, 2] and q.pos.shape == (3, 3)
+    reply = codec.ExpertBatchReply(
+        7, q.slot, np.array([0, 1, 0]), np.full((3, 2), 0.5), np.array([0, 1, 0.2])
+    )
+    r = codec.decode_expert_batch_reply(codec.encode_expert_batch_reply(reply), query_id=7, slot=[0, 3, 5])
+    assert r.g.tolist() == [0, 1, 0] and r.a_ref.shape == (3, 2)
+    with pytest.raises(codec.WireError) as e:
+        codec.decode_expert_batch_reply(codec.encode_expert_batch_reply(reply), query_id=8)
+    assert e.value.reason == "stale"
+    with pytest.raises(codec.WireError) as e:
+        codec.decode_expert_batch_reply(codec.encode_expert_batch_reply(reply), query_id=7, slot=[0, 3, 4])
+    assert e.value.reason == "bad_value"
+    # a duplicated drone, or more drones than an actor may fly, never reaches the expert
+    for slots, reason in (([1, 1], "bad_value"), (list(range(65)), "bad_shape")):
+        raw = codec.encode_expert_batch_query(_batch_query(slots))
+        with pytest.raises(codec.WireError) as e:
+            codec.decode_expert_batch_query(raw)
+        assert e.value.reason in (reason, "oversized")
+    # a single drone's query is not a batch
+    single = codec.encode_expert_query(
+        codec.ExpertQuery("actor0", 1, 0, 0, np.zeros(3), np.zeros(3), np.zeros(3))
+    )
+    with pytest.raises(codec.WireError) as e:
+        codec.decode_expert_batch_query(single)
+    assert e.value.reason == "bad_schema"
+
+
+def test_an_actors_login_may_use_its_own_drones_keys_and_no_one_elses() -> None:
+    assert keys.drone_names("actor0", 1) == ["actor0"]
+    assert keys.drone_names("actor0", 3) == ["actor0-0", "actor0-1", "actor0-2"]
+    drones = {"actor0": keys.drone_names("actor0", 3)}
+    ids = acl.cluster_identities(["actor0", "actor1"], drones=drones)
+    rules = {i.user: acl.role_rules("r", i) for i in ids}
+
+    def allowed(user: str, message: str, key: str) -> bool:
+        return any(message in r["messages"] and key in r["key_exprs"] for r in rules[user])
+
+    assert allowed("actor0", "put", "iarl/r/traj/actor0-2")
+    assert allowed("actor0", "query", "iarl/r/grant/actor0-1")
+    assert allowed("actor0", "query", "iarl/r/expert/actor0")  # one expert service for all its drones
+    assert not allowed("actor0", "put", "iarl/r/traj/actor0")  # it flies drones 0..2, not itself
+    assert not allowed("actor0", "put", "iarl/r/traj/actor1")
+    assert not allowed("actor1", "put", "iarl/r/traj/actor0-0")
+    assert allowed("actor1", "put", "iarl/r/traj/actor1")  # a single-drone actor keeps its keys
+    with pytest.raises(ValueError):
+        acl.Identity("expert0", "expert", "actor0", ("actor0-0",))
+
+
+@pytest.mark.slow
+def test_one_actor_flying_three_drones_trains_the_learner_through_the_access_rules(tmp_path) -> None:
+    """`iarl up --envs 3`, secure: three drones' independent episodes and chunk streams reach the learner."""
+    port = free_port()
+    run = f"fleet-{port}"
+    argv = ["up", "--preset", "smoke", "--actors", "1", "--envs", "3", "--total-frames", "1500"]
+    argv += ["--iteration-frames", "500", "--eval-scenes", "1", "--port", str(port)]
+    argv += ["--runs-dir", str(tmp_path), "--run", run, "--quiet"]
+    up = Proc("up", argv, tmp_path)
+    try:
+        rc = up.proc.wait(timeout=420)
+    finally:
+        up.stop()
+    assert rc == 0, up.text()[-3000:]
+    run_dir = tmp_path / run
+    versions = [json.loads(line) for line in (run_dir / "versions.jsonl").read_text().splitlines()]
+    assert max(v["version"] for v in versions) >= 3, versions  # three iterations of 500 frames
+    episodes = [json.loads(line) for line in (run_dir / "episodes.jsonl").read_text().splitlines()]
+    drones = {e["actor"] for e in episodes}
+    assert drones <= {"actor0-0", "actor0-1", "actor0-2"} and len(drones) >= 2, drones
+    ids = [e["episode"] for e in episodes]
+    assert len(ids) == len(set(ids))  # each drone's own episode ids, never shared
+    learner_log = (run_dir / "logs" / "learner.log").read_text()
+    assert "rejected" not in learner_log and "denied" not in learner_log.lower(), learner_log[-2000:]
+    actor_log = (run_dir / "logs" / "actor0.log").read_text()
+    assert "flying 3 drone(s)" in actor_log
