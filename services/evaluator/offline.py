@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import threading
 from pathlib import Path
@@ -52,7 +53,7 @@ def main(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace, stop: threading.Event) -> int:
     # batch-1 inference: a second thread only waits at every op's barrier (and thrashes next to other work)
     limit_threads(1)
-    from iarl.algos import load_checkpoint
+    from iarl.algos import CheckpointError, load_checkpoint
     from iarl.config import ModelConfig
     from iarl.evaluation import evaluate
     from iarl.expert.expert import Expert
@@ -65,20 +66,21 @@ def _eval(args: argparse.Namespace, stop: threading.Event) -> int:
     if args.episodes_per_scene < 1:
         raise ServiceError(f"--episodes-per-scene must be at least 1, not {args.episodes_per_scene}")
     path = Path(args.checkpoint)
-    if not path.is_file():
+    if not os.path.lexists(path):  # a folder or a dangling symlink is there: load_checkpoint says which
         raise ServiceError(f"checkpoint {path} not found: the learner writes <run-dir>/checkpoints/latest.pt")
-    try:
-        ckpt = load_checkpoint(path)
-    except (ValueError, RuntimeError) as e:
-        raise ServiceError(f"{path} is not a readable iarl checkpoint: {e}") from None
     runner = PolicyRunner(ModelConfig(), args.seq_mode)
+    try:
+        # checked against the model, so weights of another shape are the same one line as the learner's
+        ckpt = load_checkpoint(path, model=runner.model)
+    except CheckpointError as e:
+        raise ServiceError(str(e)) from None
     runner.model.load_state_dict(ckpt["state"]["model"])
     gate = (
         GateModel(args.gate)
         if args.gate
         else GateModel(ensure_default_gate(log=lambda m: print(m, file=sys.stderr)))
     )
-    version = int(ckpt["extra"].get("version", 0))
+    version = ckpt["extra"].get("version", 0)  # checked by load_checkpoint where present
     deterministic = algorithms.policy_mode(args.eval_policy, ckpt.get("algo")) == "mean"
     if args.episodes_per_scene > 1:  # evaluate_seeds builds its own env and experts
         return _pooled(args, runner, version, str(gate.path), deterministic, stop)

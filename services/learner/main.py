@@ -363,18 +363,23 @@ class Learner:
 
 def _resume(ckpt_path: Path, algo: Any) -> tuple[int, int, dict[str, set[int]]]:
     """(version, frames trained, consumed seqs) of the checkpoint on disk, loaded into `algo`; (0, 0, {}) with
-    none."""
-    from iarl.algos import load_checkpoint
+    none. Anything at `ckpt_path` that is not a usable checkpoint (a folder, a dangling symlink, a file with a bad
+    field) is a ServiceError of one line: starting fresh over it would silently drop the run's training so far."""
+    from iarl.algos.base import CheckpointError, restore_checkpoint
 
-    if not ckpt_path.is_file():
+    folder = ckpt_path.parent
+    if os.path.lexists(folder) and not folder.is_dir():
+        # nothing could be saved there: every iteration would fail to checkpoint, and so none would be acked
+        raise ServiceError(f"{folder} is not a folder: the learner keeps its checkpoints there; move it away")
+    if not os.path.lexists(ckpt_path):  # lexists: a dangling symlink is there, and an error below
         return 0, 0, {}
     try:
-        ckpt = load_checkpoint(ckpt_path)
-        algo.load_state_dict(ckpt["state"])
-        consumed = ranges_to_seqs(ckpt["extra"].get("consumed", {}))
-    except (ValueError, RuntimeError, KeyError, TypeError) as e:
-        raise ServiceError(f"cannot resume from {ckpt_path}: {e}; move it away to start fresh") from None
-    version, frames_total = int(ckpt["extra"]["version"]), int(ckpt["extra"]["frames_total"])
+        ckpt = restore_checkpoint(ckpt_path, algo, require_extra=("version", "frames_total"))
+    except CheckpointError as e:
+        raise ServiceError(str(e)) from None
+    extra = ckpt["extra"]  # version, frames_total and consumed are checked by restore_checkpoint
+    version, frames_total = extra["version"], extra["frames_total"]
+    consumed = ranges_to_seqs(extra.get("consumed", {}))
     log.info("resumed from %s: version %d, %d frames trained", ckpt_path, version, frames_total)
     return version, frames_total, consumed
 

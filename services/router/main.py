@@ -2,8 +2,10 @@
 
     python -m services.router.main --listen tcp/127.0.0.1:7447
 
-It prints one line once it listens, serves until SIGINT or SIGTERM, then closes and exits 0. A bad flag, a port
-in use or an unreadable user/password file prints one line and exits 2.
+It prints one line once it listens, saying what it serves (TLS, mutual TLS or plaintext) and whether it
+authenticates, serves until SIGINT or SIGTERM, then closes and exits 0. A bad flag, a port in use or an unreadable
+user/password file prints one line and exits 2, before anything listens; so do TLS settings beside a listener they
+would not secure (a tcp/ endpoint with --tls-cert serves plaintext), and a tls/ endpoint without a certificate.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from iarl import metrics
 from iarl.wire import session as wire
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+TLS_SCHEMES = ("tls/", "quic/")  # the endpoints Zenoh's transport/link/tls settings apply to
 EXIT_USAGE = 2
 
 
@@ -130,6 +133,25 @@ def is_loopback(endpoint: str) -> bool:
         return False  # a host name: it may resolve to any interface
 
 
+def _tls_flags(args: argparse.Namespace) -> list[tuple[str, object]]:
+    """(label, value) of each TLS setting; the label names the env variable too, since compose sets them so."""
+    return [
+        ("--tls-cert (env IARL_ROUTER_TLS_CERT)", args.tls_cert),
+        ("--tls-key (env IARL_ROUTER_TLS_KEY)", args.tls_key),
+        ("--tls-ca (env IARL_TLS_CA)", args.tls_ca),
+        ("--mtls (env IARL_MTLS)", args.mtls),
+    ]
+
+
+def transport_label(args: argparse.Namespace, kw: dict) -> str:
+    """What the listeners serve, for the banner: said from the settings actually passed to Zenoh."""
+    if "tls" not in kw:
+        return "plaintext: traffic is not encrypted"
+    if kw["tls"].get("enable_mtls"):
+        return f"mutual TLS: clients need a certificate signed by {args.tls_ca}"
+    return "TLS: encrypted, clients are not asked for a certificate"
+
+
 def _config(args: argparse.Namespace) -> dict:
     """Keyword arguments of wire.open_session from the flags; ValueError with one line when they are wrong."""
     listen = args.listen or [DEFAULT_LISTEN]
@@ -137,6 +159,16 @@ def _config(args: argparse.Namespace) -> dict:
         wire.check_endpoint(ep)
         if ep.rsplit(":", 1)[-1] == "0":
             raise ValueError(f"{ep}: give the router an explicit port, the other services need to know it")
+    # Zenoh applies the TLS settings to tls/ and quic/ links only: with a tcp/ (or any other) listener beside
+    # them the router would serve that one in plaintext while the operator believes it encrypted. Refuse.
+    tls_given = [label for label, value in _tls_flags(args) if value]
+    plain = [ep for ep in listen if not ep.startswith(TLS_SCHEMES)]
+    if tls_given and plain:
+        rest = plain[0].split("/", 1)[1]
+        raise ValueError(
+            f"{', '.join(tls_given)} given, but {plain[0]} would serve plaintext (TLS applies to tls/ and "
+            f"quic/ endpoints only): listen on tls/{rest} instead, or drop the TLS settings"
+        )
     exposed = [ep for ep in listen if not is_loopback(ep)]
     if exposed and not args.usrpwd_file and not args.insecure:
         raise ValueError(
@@ -174,7 +206,7 @@ def _config(args: argparse.Namespace) -> dict:
             if not args.tls_ca:
                 raise ValueError("--mtls needs --tls-ca: the CA that signed the clients' certificates")
             kw["tls"] |= {"root_ca_certificate": os.path.abspath(args.tls_ca), "enable_mtls": True}
-    elif any(ep.startswith(("tls/", "quic/")) for ep in listen):
+    elif any(ep.startswith(TLS_SCHEMES) for ep in listen):
         raise ValueError("a tls/ or quic/ listen endpoint needs --tls-cert and --tls-key")
     elif args.mtls:
         raise ValueError("--mtls needs a tls/ listen endpoint with --tls-cert and --tls-key")
@@ -208,10 +240,9 @@ def run(args: argparse.Namespace) -> int:
         security = "usrpwd authentication" if args.usrpwd_file else "INSECURE: no authentication"
         if args.usrpwd_file and "access_control" not in kw:
             security += ", no access control"
-        if "tls" in kw:
-            security += ", mTLS" if args.mtls else ", TLS"
         print(
-            f"iarl router listening on {', '.join(kw['listen'])} ({security}; zenoh id {session.zid()})",
+            f"iarl router listening on {', '.join(kw['listen'])} ({transport_label(args, kw)}; {security}; "
+            f"zenoh id {session.zid()})",
             flush=True,
         )
         while not stop.wait(1.0):
