@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from iarl import algorithms
 from iarl.algorithms import expert_flies_training, policy_mode
 from iarl.config import SimConfig, sim_config
 
@@ -300,11 +301,35 @@ def _plt():
     return plt
 
 
+# Figure 3's panels: the eval line's key and its title; the last two are the table's own metric (Normal-Test
+# collisions) and the share of Normal Tests that reached the goal
+CURVE_PANELS = (
+    ("r_nt", "R_NT (Normal Test)"),
+    ("r_iat", "R_IAT (Intervention Aided Test)"),
+    ("ir", "IR (log scale below 1%: symlog)"),
+    ("collision_rate_nt", "Normal-Test collisions"),
+    ("success_rate_nt", "Normal-Test success"),
+)
+IR_LINE = 0.01  # the paper's IARL figure: IR below 1%
+
+
 def figure_curves(pairs: Sequence[Pair], out: Path, references: dict | None = None) -> Path:
-    """Figure 3: R_NT, R_IAT and IR against frames trained; a line per method (mean over seeds, on the
-    versions every seed evaluated at the same frame count or the union interpolated) and a min-max band."""
+    """Figure 3 (`curves_figure`) written to `out/figure3_curves.png`."""
     plt = _plt()
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    fig = curves_figure(pairs, references)
+    path = out / "figure3_curves.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def curves_figure(pairs: Sequence[Pair], references: dict | None = None):
+    """Figure 3: R_NT, R_IAT, IR, Normal-Test collisions and success against frames trained; a line per method
+    (mean over seeds, on the versions every seed evaluated at the same frame count or the union interpolated)
+    and a min-max band. The IR axis is linear below 0.1% and logarithmic above, so values under the 1% line
+    stay apart."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(CURVE_PANELS), figsize=(5 * len(CURVE_PANELS), 4.2))
     for algo in sorted({p.algo for p in pairs}, key=_order):
         mine = [p for p in pairs if p.algo == algo]
         curves = []
@@ -317,12 +342,12 @@ def figure_curves(pairs: Sequence[Pair], out: Path, references: dict | None = No
             continue
         grid = np.unique(np.concatenate([c[0] for c in curves]))
         grid = grid[grid <= min(c[0].max() for c in curves)]  # frames every seed reached
-        for ax, key in zip(axes, ("r_nt", "r_iat", "ir"), strict=True):
-            ys = np.array([np.interp(grid, x, [e[key] for e in rows]) for x, rows in curves])
+        for ax, (key, _title) in zip(axes, CURVE_PANELS, strict=True):
+            ys = np.array([np.interp(grid, x, [e.get(key, np.nan) for e in rows]) for x, rows in curves])
             (line,) = ax.plot(grid, ys.mean(0), label=PAPER_LABELS.get(algo, algo))
             if len(curves) > 1:
                 ax.fill_between(grid, ys.min(0), ys.max(0), color=line.get_color(), alpha=0.2, linewidth=0)
-    for ax, title in zip(axes, ("R_NT (Normal Test)", "R_IAT (Intervention Aided Test)", "IR"), strict=True):
+    for ax, (_key, title) in zip(axes, CURVE_PANELS, strict=True):
         ax.set_title(title)
         ax.set_xlabel("frames trained")
         ax.grid(alpha=0.3)
@@ -339,14 +364,17 @@ def figure_curves(pairs: Sequence[Pair], out: Path, references: dict | None = No
             axes[2].axhline(
                 references["expert_ir"]["ir"], color="0.4", ls=":", lw=1, label="pi_ref through G"
             )
-        axes[2].legend(fontsize=8)
-    axes[2].yaxis.set_major_formatter(lambda v, _pos: f"{100 * v:.1f}%")
+    axes[2].axhline(IR_LINE, color="tab:red", ls="-", lw=0.8, alpha=0.6, label="1% (the paper's IARL)")
+    axes[2].set_yscale("symlog", linthresh=1e-3)
+    axes[2].set_ylim(bottom=0)
+    axes[2].legend(fontsize=8)
+    for i in (2, 3, 4):
+        axes[i].yaxis.set_major_formatter(lambda v, _pos: f"{100 * v:.1f}%" if v < 0.1 else f"{100 * v:.0f}%")
+    for i in (3, 4):
+        axes[i].set_ylim(-0.02, 1.02)
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    path = out / "figure3_curves.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return fig
 
 
 TRAINING_BIN = 20_000  # frames per bin of the training IR panel
@@ -379,7 +407,8 @@ def figure_training_safety(pairs: Sequence[Pair], out: Path) -> Path | None:
     """The paper's safety claim during training, from each pair's `episodes.jsonl`: crashed training episodes
     (cumulative) and the expert's share of the steps flown (per 20,000 frames) against frames collected, a line
     per pair (none on the right for a method whose expert flies every training step, SL: its share is 1 by
-    construction). None when no pair has the record."""
+    construction, nor for one with no expert, RL: its 0% is by construction too). None when no pair has the
+    record."""
     recorded = [(p, read_jsonl(p.path / "episodes.jsonl")) for p in pairs if p.training]
     if not recorded:
         return None
@@ -399,7 +428,9 @@ def figure_training_safety(pairs: Sequence[Pair], out: Path) -> Path | None:
             label=label,
         )
         colours.setdefault(p.algo, line.get_color())
-        if not expert_flies_training(p.algo):  # its share is 1 by construction: no line to read
+        # none for SL, whose expert flies every step (its share is 1 by construction), nor for a method with no
+        # expert in the loop (RL), whose 0% is no measurement
+        if not expert_flies_training(p.algo) and algorithms.spec(p.algo).needs_expert:
             xs, ys = training_ir_bins(rows)
             axes[1].plot(xs, ys, marker=".", color=colours[p.algo], label=label)
     axes[0].set_title("Training episodes crashed (cumulative)")

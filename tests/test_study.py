@@ -89,6 +89,24 @@ def test_figures_are_written_and_not_empty(tmp_path) -> None:
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_figure_3_draws_the_tables_metric_and_separates_ir_below_one_percent(tmp_path) -> None:
+    _write_pair(tmp_path, "iarl-s0", [_row(v, 0.02 / (v + 1), 0.1) for v in range(6)], 1000)
+    _write_pair(tmp_path, "dagger-s0", [_row(v, 0.004, 0.3) for v in range(6)], 1000)
+    fig = report.curves_figure(report.load_study(tmp_path))
+    titles = [ax.get_title() for ax in fig.axes]
+    assert any("Normal-Test collisions" in t for t in titles) and any(
+        "Normal-Test success" in t for t in titles
+    )
+    ir = next(ax for ax in fig.axes if ax.get_title().startswith("IR"))
+    assert ir.get_yscale() == "symlog"  # 0.4% and 0.2% stay apart, as they would not on a 0-10% linear axis
+    assert any(list(line.get_ydata()) == [0.01, 0.01] for line in ir.get_lines())  # the 1% line
+    collisions = next(ax for ax in fig.axes if ax.get_title() == "Normal-Test collisions")
+    dagger = next(
+        line for line in collisions.get_lines() if line.get_label() == report.PAPER_LABELS["dagger"]
+    )
+    assert np.allclose(dagger.get_ydata(), 0.3)
+
+
 def test_figure_4_flies_each_method_as_its_tests_do_and_the_table_holds_finished_pairs(
     tmp_path, monkeypatch
 ) -> None:

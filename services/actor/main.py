@@ -25,7 +25,6 @@ import zlib
 from iarl import algorithms
 from iarl.wire.msg_expert_batch import MAX_DRONES
 from services.actor.credit import CreditClient
-from services.actor.remote_expert import RemoteExpert
 from services.actor.shared import actor_metrics
 from services.common import (
     add_sim_flag,
@@ -149,6 +148,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     from iarl.wire.keys import drone_names
     from iarl.wire.session import declare_alive, declare_publisher
     from services.actor.fleet import Drone, Fleet
+    from services.actor.remote_expert import RemoteExpert
 
     check_name(args.actor, "actor")
     check_name(args.run, "run")
