@@ -5,6 +5,7 @@ the ack messages, and flow control's rule for when collected chunks make an iter
 from __future__ import annotations
 
 import dataclasses
+import tracemalloc
 from collections import Counter
 
 import msgpack
@@ -13,11 +14,19 @@ import pytest
 from algo_util import SMALL, small_cfg, small_chunks
 from prometheus_client import REGISTRY
 
+from iarl.config import SEQ_LEN
 from iarl.flow import GrantLedger
-from iarl.trajectory import Chunk
+from iarl.trajectory import STEP_ARRAYS, Chunk
 from iarl.wire import codec, keys
 from iarl.wire.codec import GrantRequest
-from services.learner.ingest import Ingest, IngestMetrics, ack_messages
+from services.learner.ingest import (
+    CUT_SLACK,
+    FRAMES_PER_ROW,
+    ROW_SLACK,
+    Ingest,
+    IngestMetrics,
+    ack_messages,
+)
 
 RUN = "ingest-test"
 HIDDEN = SMALL.lstm_hidden
@@ -45,7 +54,10 @@ class Recorder:
 
 
 def make_ingest(
-    mode: str = "chunk", max_lag: int = 2, consumed: dict[str, set[int]] | None = None
+    mode: str = "chunk",
+    max_lag: int = 2,
+    consumed: dict[str, set[int]] | None = None,
+    grant_frames: int = 100,
 ) -> tuple[Ingest, Recorder]:
     rec = Recorder()
     ingest = Ingest(
@@ -55,6 +67,7 @@ def make_ingest(
         max_lag=max_lag,
         consumed=consumed,
         metrics=rec.hooks(),
+        grant_frames=grant_frames,
     )
     return ingest, rec
 
@@ -239,6 +252,158 @@ def test_chunk_mode_needs_the_lstm_state_rows_of_the_learners_width() -> None:
     # window mode carries no state: rows 0 are what it wants
     window, _ = make_ingest("window")
     assert offer(window, dataclasses.replace(chunks("window")[0], seq=12)).outcome == "accepted"
+
+
+# --- short chunks: memory follows frames, not chunks -----------------------------------------------------------
+
+
+def steps(c: Chunk, t: int, end: str | None = None, **kw: object) -> Chunk:
+    """`c` kept to its first `t` steps (`kw` replaces other fields); `end`: "terminated" or "truncated" on its last
+    step, an episode's end, else none (a cut, as an actor makes when its grant is spent)."""
+    arrays = {name: getattr(c, name)[:t].copy() for name in STEP_ARRAYS}
+    arrays["terminated"] = np.zeros(t, np.uint8)
+    arrays["truncated"] = np.zeros(t, np.uint8)
+    if end is not None:
+        arrays[end][-1] = 1
+    return dataclasses.replace(c, **arrays, **kw)
+
+
+@pytest.mark.parametrize("kind", ["cut", "episode_end", "alternating"])
+def test_3000_one_frame_chunks_are_refused_counted_and_hold_no_memory(kind: str) -> None:
+    """One iteration of 3,000 valid one-frame chunks grew a learner by 980 MB: each became a row of SEQ_LEN steps
+    (here in window mode, each also carries its 24 frames of context, ~130 kB decoded)."""
+    ingest, rec = make_ingest("window")
+    base = chunks("window")[1]
+    assert base.context_depth.shape[0] == SEQ_LEN - 1
+    key = keys.traj(RUN, base.actor)
+    # valid messages, packed once: each offer below changes only the seq and episode numbers
+    one_frame = {end: _fields(steps(base, 1, end, t0=SEQ_LEN)) for end in (None, "terminated", "truncated")}
+    held: list[Chunk] = []  # what Collection would hold for the iteration
+    tracemalloc.start()
+    try:
+        before, _ = tracemalloc.get_traced_memory()
+        for i in range(3000):
+            end = {"cut": None, "episode_end": "terminated", "alternating": (None, "truncated")[i % 2]}[kind]
+            payload = msgpack.packb(
+                one_frame[end] | {"seq": 1000 + i, "episode": 1000 + i}, use_bin_type=True
+            )
+            v = ingest.offer(payload, key, 0)
+            if v.outcome == "accepted":
+                held.append(v.chunk)
+            else:
+                assert v.reason == "short_chunk", v
+        grown, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    n = len(held)
+    # cuts: at most CUT_SLACK + one per 100 frames + one per episode end; rows (of any kind): at most ROW_SLACK
+    # + one per FRAMES_PER_ROW frames, which stops the episode ends too
+    row_cap = max(r for r in range(1, 100) if r <= ROW_SLACK + r / FRAMES_PER_ROW)
+    assert n == {"cut": CUT_SLACK, "episode_end": row_cap, "alternating": row_cap}[kind]
+    assert rec.rejected == {"short_chunk": 3000 - n}
+    assert rec.dropped == {"short_chunk": 3000 - n}  # one frame each
+    assert len(rec.accepted) == n
+    # held: a few chunks of 130 kB; before this rule, 3,000 of them (~400 MB)
+    assert grown - before < 100 * 2**20, grown - before
+    assert peak - before < 100 * 2**20, peak - before
+
+
+def test_a_cut_chunk_and_an_episode_end_short_chunk_are_still_accepted() -> None:
+    ingest, rec = make_ingest()
+    full = chunks()[0]
+    assert len(full) == SEQ_LEN
+    stream = [
+        # a joining actor's first grant is the epoch's last few frames: it flies 3 and its grant is spent
+        steps(full, 3, seq=0, episode=0, t0=0),
+        steps(full, 22, "terminated", seq=1, episode=0, t0=3),  # then the episode ends: a collision
+        *(dataclasses.replace(full, seq=2 + i, episode=1, t0=25 * i) for i in range(3)),
+        steps(full, 10, seq=5, episode=1, t0=75),  # a slice of 100 frames after the 3: spent, cut
+        steps(full, 7, "truncated", seq=6, episode=1, t0=85),  # the next slice: the episode hits its limit
+    ]
+    for c in stream:
+        v = offer(ingest, c)
+        assert (v.outcome, v.reason) == ("accepted", None), (c.seq, v)
+    assert [seq for _, seq, _ in rec.accepted] == [c.seq for c in stream]
+    assert not rec.rejected and not rec.dropped
+    # the same actor cutting more often than its frames explain is refused, and only its short chunks are
+    for i in range(CUT_SLACK + 2):
+        offer(ingest, steps(full, 1, seq=10 + i, episode=2, t0=i))
+    assert rec.rejected["short_chunk"] >= 1
+    assert offer(ingest, dataclasses.replace(full, seq=30, episode=2, t0=20)).outcome == "accepted"
+    # another actor, or the next epoch (a new learner version), has its own count
+    other = dataclasses.replace(steps(full, 1, seq=40, episode=2, t0=0), actor="actor-1")
+    assert offer(ingest, other).outcome == "accepted"
+    assert offer(ingest, steps(full, 1, seq=41, episode=2, t0=30, version=1), version=1).outcome == "accepted"
+
+
+def _fly(seed: int, *, hold: bool, drones: int = 4, epochs: int = 10, slice_frames: int = 100) -> list:
+    """What actors publish, in order, as (learner version, chunk): each drone flies grant slices of
+    `slice_frames` frames, its chunk split every SEQ_LEN steps, at an episode's end and at a cut when a slice is
+    spent; the last slice of a drone's epoch may be partial. With `hold` (IARL) an episode's chunks are published
+    only at its end and a collided one (half of them) never; episodes last 6..600 steps, half of them under 40."""
+    rng = np.random.default_rng(seed)
+    base = chunks()[0]
+    out: list[tuple[int, Chunk]] = []
+    state = [{"seq": 0, "episode": 0, "t": 0, "len": 0, "rows": 0, "t0": 0, "held": [], "crash": False}]
+    state = [dict(state[0], held=[]) for _ in range(drones)]
+
+    def new_episode(d: dict) -> None:
+        d["episode"] += 1
+        d["t"] = d["rows"] = d["t0"] = 0
+        d["len"] = int(rng.integers(6, 40) if rng.random() < 0.5 else rng.integers(40, 601))
+        d["crash"] = bool(rng.random() < 0.5)
+
+    def flush(d: dict, name: str, version: int, learner: int, end: str | None) -> None:
+        if d["rows"] == 0:
+            return
+        c = steps(base, d["rows"], end, actor=name, seq=d["seq"], episode=d["episode"], t0=d["t0"])
+        c = dataclasses.replace(c, version=version)
+        d["seq"] += 1
+        d["t0"] += d["rows"]
+        d["rows"] = 0
+        if not hold:
+            out.append((learner, c))
+            return
+        d["held"].append(c)
+        if end is not None:
+            if not d["crash"]:
+                out.extend((learner, h) for h in d["held"])
+            d["held"] = []
+
+    for d in state:
+        new_episode(d)
+    for version in range(epochs):
+        for i, d in enumerate(state):
+            name = f"actor-{i}"
+            n_slices = int(rng.integers(1, 6))
+            for k in range(n_slices):
+                frames = slice_frames if k < n_slices - 1 else int(rng.integers(1, slice_frames + 1))
+                for _ in range(frames):
+                    d["t"] += 1
+                    d["rows"] += 1
+                    if d["t"] == d["len"]:
+                        flush(d, name, version, version, "terminated" if d["crash"] else "truncated")
+                        new_episode(d)
+                    elif d["rows"] == SEQ_LEN:
+                        flush(d, name, version, version, None)
+                flush(d, name, version, version, None)  # the grant is spent: cut
+    return out
+
+
+@pytest.mark.parametrize("hold", [False, True])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_every_chunk_actors_make_is_accepted(seed: int, hold: bool) -> None:
+    """Chunks as actors cut them (grant slices spent, episodes ending, IARL's held and dropped episodes) all pass
+    the short-chunk bounds: the rule refuses only what no actor makes."""
+    ingest, rec = make_ingest(max_lag=10)
+    stream = _fly(seed, hold=hold)
+    cuts = sum(1 for _, c in stream if len(c) < SEQ_LEN and not c.ends_episode)
+    ends = sum(1 for _, c in stream if c.ends_episode and len(c) < SEQ_LEN)
+    assert cuts > 20 and ends > 20  # the stream has plenty of both
+    for learner_version, c in stream:
+        v = offer(ingest, c, version=learner_version)
+        assert (v.outcome, v.reason) == ("accepted", None), (c.actor, c.seq, len(c), v)
+    assert not rec.rejected and len(rec.accepted) == len(stream)
 
 
 # --- unknown and invalid messages, counted by reason -----------------------------------------------------------

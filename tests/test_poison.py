@@ -18,7 +18,7 @@ from algo_util import SMALL, small_batch, small_cfg, small_chunks
 from iarl.algos import iarl as iarl_mod
 from iarl.algos import make_algorithm
 from iarl.algos.batch import Batch
-from iarl.config import ACTION_DIM, SimConfig
+from iarl.config import ACTION_DIM, DEPTH_H, DEPTH_W, SimConfig
 from iarl.metrics import Rejections
 from iarl.sim.env import base_reward
 from iarl.trajectory import (
@@ -239,6 +239,213 @@ def test_a_container_where_a_number_belongs_is_refused_before_it_is_built() -> N
     for _ in range(3):
         level = [level] * 15
     assert reason_of(_with_extra_field("seq", level)) == "bad_value"
+
+
+# --- wide trees in known fields: bounded by the schema before anything is built ----------------------------------
+
+# A message's error text is logged (once per reason) and kept: it says what a value is, never spells it out.
+MAX_MESSAGE_CHARS = 200
+
+
+@pytest.mark.parametrize(
+    ("where", "reason"),
+    [("shape", "bad_shape"), ("data", "bad_value"), ("field", "bad_value"), ("scalar", "bad_value")],
+)
+def test_a_wide_tree_in_a_known_field_is_refused_with_a_counted_reason_and_a_short_message(
+    where: str, reason: str
+) -> None:
+    from iarl.bench.transport import wide_tree_chunk
+
+    good = encode_chunk(small_chunks(1)[0])
+    # ~3 M small ints in lists of 16 (msgpack's own limit lets every list through), under the 4 MiB limit
+    data, ints = wide_tree_chunk(good, where)
+    assert ints > 3_000_000 and 3.9e6 < len(data) <= codec.MAX_BYTES["traj"]
+    rej = Rejections("traj_wide_tree_test", logging.getLogger("test_poison"))
+    tracemalloc.start()
+    try:
+        with pytest.raises(WireError) as e:
+            decode_chunk(data, hidden=SMALL.lstm_hidden)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    rej.count(e.value)
+    assert rej.counts == {reason: 1}
+    assert len(str(e.value)) <= MAX_MESSAGE_CHARS, str(e.value)
+    # building the tree would take > 25 MB of list pointers: refused, it costs the payload's copy at most
+    assert peak < 2 * len(data), peak
+    assert decode_chunk(good, hidden=SMALL.lstm_hidden).seq == 0  # the field's good value is fine
+
+
+def _tree(width: int, depth: int) -> list:
+    node: list = list(range(width))
+    for _ in range(depth):
+        node = [node] * width
+    return node
+
+
+def _good_messages() -> dict[str, tuple[bytes, object]]:
+    """A valid message of every schema, with its decoder."""
+    return {
+        "traj": (encode_chunk(small_chunks(1)[0]), lambda b: decode_chunk(b, hidden=SMALL.lstm_hidden)),
+        "weights": (codec.encode_weights(1, {"w": np.zeros(3, np.float32)}), codec.decode_weights),
+        "expert_query": (
+            codec.encode_expert_query(codec.ExpertQuery("a", 1, 2, 3, np.zeros(3), np.zeros(3), np.zeros(3))),
+            codec.decode_expert_query,
+        ),
+        "expert_reply": (
+            codec.encode_expert_reply(codec.ExpertReply(1, 0, np.zeros(2, np.float32), 0.5)),
+            codec.decode_expert_reply,
+        ),
+        "eval": (
+            codec.encode_eval(codec.EvalResult(1, 1.0, 2.0, 0.1, 0.0, 1.0, 2, {"r_nt": [1.0, 2.0]})),
+            codec.decode_eval,
+        ),
+        "ack": (codec.encode_ack("a", [1, 2, 5]), codec.decode_ack),
+        "grant_request": (codec.encode_grant_request(codec.GrantRequest("a", 1, 0)), codec.decode_grant_request),
+        "grant": (codec.encode_grant(codec.Grant(1, 2, 100, "open")), codec.decode_grant),
+        "episode": (
+            codec.encode_episode(codec.EpisodeEnd("a", 1, 2, 3, 40, 5, True, False, False, -1.5)),
+            codec.decode_episode,
+        ),
+        "telemetry": (
+            codec.encode_telemetry(
+                codec.Telemetry(
+                    actor="a", backend="sim", episode=1, step=2, scenario=3, version=4, t=1.7e9,
+                    pos=np.zeros(3), vel=np.zeros(3), att=np.zeros(3),
+                    depth=np.zeros((DEPTH_H, DEPTH_W), np.uint8), action=np.zeros(2), a_ref=np.zeros(2),
+                    g=0, p=0.1, reward=0.0, interventions=0,
+                )
+            ),
+            codec.decode_telemetry,
+        ),
+    }  # fmt: skip
+
+
+def _places(msg: dict) -> list[tuple[str, ...]]:
+    """Every place of a message where a value sits: each field, and each key of its array objects and maps (a
+    series of eval's per_scene, a tensor of weights and the keys of its array object)."""
+    out: list[tuple[str, ...]] = []
+    for name, value in msg.items():
+        out.append((name,))
+        if isinstance(value, dict):
+            for key, inner in value.items():
+                out.append((name, key))
+                if isinstance(inner, dict):
+                    out.extend((name, key, k) for k in inner)
+    return out
+
+
+def _put(msg: dict, place: tuple[str, ...], value: object) -> dict:
+    out = dict(msg)
+    if len(place) == 1:
+        out[place[0]] = value
+    else:
+        out[place[0]] = _put(msg[place[0]], place[1:], value)
+    return out
+
+
+def test_every_schema_refuses_a_wide_tree_anywhere_without_building_it() -> None:
+    """Every message family's decoder goes through the same walk: a tree of small ints, as large as the
+    schema's byte limit lets it be, put in place of any value of a valid message is refused with a reason of
+    REASONS and a short message, and what it builds stays a small part of the payload."""
+    from iarl.wire.schemas import CONTAINER_LIMITS, SCHEMA_VERSIONS
+
+    goods = _good_messages()
+    assert set(goods) >= set(SCHEMA_VERSIONS) - {"expert_batch_query", "expert_batch_reply"}
+    for schema, (good, decode) in goods.items():
+        decode(good)  # the untouched message is fine
+        msg = msgpack.unpackb(good, raw=False)
+        budget = min(codec.MAX_BYTES[schema], 4 * 2**20) - len(good) - 64
+        width = min(16, CONTAINER_LIMITS[schema][1])
+        depth = 0
+        while len(msgpack.packb(_tree(width, depth + 1))) <= budget:
+            depth += 1
+        tree = _tree(width, depth)
+        for place in _places(msg):
+            data = msgpack.packb(_put(msg, place, tree), use_bin_type=True)
+            tracemalloc.start()
+            try:
+                with pytest.raises(WireError) as e:
+                    decode(data)
+                _, peak = tracemalloc.get_traced_memory()
+            finally:
+                tracemalloc.stop()
+            where = f"{schema} {'.'.join(place)}"
+            assert e.value.reason in codec.REASONS, where
+            assert len(str(e.value)) <= MAX_MESSAGE_CHARS, (where, str(e.value))
+            assert peak < 2 * len(data) + 2**20, (where, peak)
+
+
+def test_a_big_binary_where_a_name_or_a_number_belongs_is_refused_without_being_spelled_out() -> None:
+    big = b"\xff" * (3 * 2**20)
+    msg = msgpack.unpackb(encode_chunk(small_chunks(1)[0]), raw=False)
+    for place, want in (
+        (("actor",), "bad_value"),
+        (("schema",), "bad_schema"),
+        (("seq",), "bad_value"),
+        (("reward", "dtype"), "bad_dtype"),
+    ):
+        reason, message = reason_and_message(msgpack.packb(_put(msg, place, big), use_bin_type=True))
+        assert reason == want, place
+        assert len(message) <= MAX_MESSAGE_CHARS, (place, message)
+
+
+def reason_and_message(data: bytes) -> tuple[str, str]:
+    with pytest.raises(WireError) as e:
+        decode_chunk(data, hidden=SMALL.lstm_hidden)
+    return e.value.reason, str(e.value)
+
+
+def test_a_field_refused_before_the_schema_name_is_bad_schema_and_after_it_keeps_its_reason() -> None:
+    msg = msgpack.unpackb(encode_chunk(small_chunks(1)[0]), raw=False)
+    assert list(msg)[:2] == ["schema", "v"]  # what every encoder writes first
+    after = {**msg, "junk": 1}
+    before = {"junk": 1, **msg}
+    assert reason_of(msgpack.packb(after, use_bin_type=True)) == "unknown_field"
+    assert reason_of(msgpack.packb(before, use_bin_type=True)) == "bad_schema"
+    # a field of the schema in another order is fine: only what is refused depends on where it stands
+    reordered = {k: msg[k] for k in [*list(msg)[2:], "schema", "v"]}
+    assert decode_chunk(msgpack.packb(reordered, use_bin_type=True), hidden=SMALL.lstm_hidden).seq == 0
+    # a version read before a wrong schema name is still a schema error, and a wrong version after a right one
+    assert reason_of(msgpack.packb({"v": 9, **msg, "schema": "weights"}, use_bin_type=True)) == "bad_schema"
+    assert reason_of(msgpack.packb({**msg, "v": 9}, use_bin_type=True)) == "bad_version"
+    assert reason_of(msgpack.packb({k: v for k, v in msg.items() if k != "v"}, use_bin_type=True)) == (
+        "bad_version"
+    )
+    # a list at the top is no message, whatever it holds: refused without walking it
+    assert reason_of(msgpack.packb([_tree(16, 4)] * 3)) == "bad_schema"
+
+
+def test_the_schema_walk_bounds_agree_with_the_decoders() -> None:
+    from iarl.wire import msg_control, msg_eval, schemas
+
+    assert schemas.MAX_SERIES_LEN == msg_eval.MAX_SCENES
+    assert schemas.MAX_ACK_ITEMS == msg_control.MAX_ACK_RANGES
+    assert schemas.CONTAINER_LIMITS["weights"][2] == schemas.MAX_TENSORS
+    assert schemas.CONTAINER_LIMITS["eval"][2] == schemas.MAX_SERIES
+    # the longest legal eval series and ack still decode, and one more item is refused
+    n = msg_eval.MAX_SCENES
+    e = codec.decode_eval(
+        codec.encode_eval(codec.EvalResult(1, 0.0, 0.0, 0.0, 0.0, 0.0, n, {"r": [0.5] * n}))
+    )
+    assert len(e.per_scene["r"]) == n
+    acked = list(range(0, 2 * msg_control.MAX_ACK_RANGES, 2))  # every seq its own range
+    assert len(codec.decode_ack(codec.encode_ack("a", acked)).ranges) == msg_control.MAX_ACK_RANGES
+    msg = msgpack.unpackb(codec.encode_ack("a", acked), raw=False)
+    msg["seqs"].append(10**9)
+    with pytest.raises(WireError) as err:
+        codec.decode_ack(msgpack.packb(msg, use_bin_type=True))
+    assert err.value.reason == "bad_value"
+
+
+def test_describe_says_what_a_value_is_in_a_few_words() -> None:
+    from iarl.wire.fields import describe
+
+    assert describe(3) == "3" and describe(None) == "None"
+    assert describe("x" * 1000) == repr("x" * 32) + "..."
+    assert describe(b"\x00" * 10**6) == "1000000 bytes"
+    assert describe([[1] * 10] * 10**5) == "a list of 100000"
+    assert describe({"a": 1}) == "a map of 1"
 
 
 # --- the clamped ratio -------------------------------------------------------------------------------------------

@@ -11,10 +11,18 @@ both phases measure delivered, fully-processed chunks. `ratio` = codec chunks/s 
 Then a ~2 MB weights message (about 0.5 M float32 parameters, shaped like the policy and value nets) is
 broadcast several times, one at a time, timing encode -> put -> subscriber -> decode (hash verified); and the
 late-joiner path (`weights/latest` queryable + `query`) is timed too.
+
+`rejection_cost` (no Zenoh; also part of `run`) times how long the decoder takes to refuse a chunk whose one known
+field holds a tree of 16-item lists of small ints as large as the byte limit allows (4.2 MB, 3.4 M ints: in an
+array object's shape, in its data, as the field itself, and in a number's place), against an accepted chunk's
+decode. Building that tree in full to refuse it once took 0.4-0.7 s against 0.34 ms, and 60 of them in 6 s
+starved a learner of every good chunk; the decoder now walks each field by its schema and stops at the first
+container it cannot hold, so the ratio should stay near 1 (well within 10).
 """
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import statistics
 import threading
@@ -22,6 +30,7 @@ import time
 from collections.abc import Callable
 from importlib import metadata
 
+import msgpack
 import numpy as np
 import zenoh
 
@@ -91,6 +100,103 @@ def make_weights(seed: int = 0) -> dict[str, np.ndarray]:
         shapes[f"{net}.head.bias"] = (out,)
     shapes["policy.log_sigma"] = (2,)
     return {name: (rng.standard_normal(s) * 0.05).astype(np.float32) for name, s in shapes.items()}
+
+
+# where `wide_tree_chunk` puts the tree: an array object's shape (a list of at most 8 sizes), its data (bytes),
+# the whole field (an array object), or a scalar field (a number)
+WIDE_TREE_PLACES = ("shape", "data", "field", "scalar")
+_TREE_WIDTH = 16  # the traj schema's msgpack max_array_len: the widest list msgpack itself lets through
+
+
+def _tree(depth: int) -> list:
+    """A complete tree of `_TREE_WIDTH`-item lists, `depth` levels above lists of small ints (shared sublists:
+    cheap to build, packed in full)."""
+    node: list = list(range(_TREE_WIDTH))
+    for _ in range(depth):
+        node = [node] * _TREE_WIDTH
+    return node
+
+
+def wide_tree_chunk(data: bytes, where: str = "shape", field: str | None = None) -> tuple[bytes, int]:
+    """The valid `traj` message `data` with a tree of small ints put at `where` (`WIDE_TREE_PLACES`) of the
+    known array `field` (default: the message's last, so the decoder reads every other field first; the scalar
+    place uses `seq`), filled greedily to just under the schema's byte limit; the message and how many ints it
+    holds. Every list is at most 16 items, so msgpack's own limits pass it."""
+    msg = msgpack.unpackb(data, raw=False)
+    if field is None:
+        field = [k for k, v in msg.items() if isinstance(v, dict)][-1]
+    budget = codec.MAX_BYTES["traj"] - len(data) - 64  # what the field's own bytes may grow by
+    top: list = []
+    ints = 0
+    for depth in range(4, -1, -1):  # subtrees of 1 M, 65 k, ... ints, largest first, while they fit
+        sub = _tree(depth)
+        size = len(msgpack.packb(sub))
+        while len(top) < _TREE_WIDTH and size <= budget:
+            top.append(sub)
+            budget -= size
+            ints += _TREE_WIDTH ** (depth + 1)
+    if where == "shape":
+        msg[field] = {**msg[field], "shape": top}
+    elif where == "data":
+        msg[field] = {**msg[field], "data": top}
+    elif where == "field":
+        msg[field] = top
+    elif where == "scalar":
+        msg["seq"] = top
+    else:
+        raise ValueError(f"where must be one of {WIDE_TREE_PLACES}, not {where!r}")
+    return msgpack.packb(msg, use_bin_type=True), ints
+
+
+def _median_s(fn: Callable[[], object], reps: int) -> float:
+    fn()  # warm: the first call pays for imports and caches
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def rejection_cost(reps: int = 30) -> dict:
+    """Median seconds to refuse each wide-tree chunk (`wide_tree_chunk`) against an accepted chunk's decode,
+    with the same checks the learner runs; `worst_ratio` is the largest rejection over acceptance."""
+    chunk = make_chunk()
+    hidden = chunk.state.shape[1]
+    good = codec.encode_chunk(chunk)
+
+    def decode(b: bytes) -> Chunk:
+        return codec.decode_chunk(b, hidden=hidden, known_actors={ACTOR}, expect_actor=ACTOR)
+
+    accept_s = _median_s(lambda: decode(good), reps)
+    trees = {}
+    for where in WIDE_TREE_PLACES:
+        payload, ints = wide_tree_chunk(good, where)
+        try:
+            decode(payload)
+            raise RuntimeError(f"the wide-tree chunk ({where}) was accepted")
+        except codec.WireError as e:
+            err = e
+
+        def refuse(payload: bytes = payload) -> None:
+            with contextlib.suppress(codec.WireError):
+                decode(payload)
+
+        reject_s = _median_s(refuse, reps)
+        trees[where] = {
+            "bytes": len(payload),
+            "ints": ints,
+            "reject_us": reject_s * 1e6,
+            "ratio": reject_s / accept_s,
+            "reason": err.reason,
+            "message_chars": len(str(err)),
+        }
+    return {
+        "accepted_bytes": len(good),
+        "accepted_decode_us": accept_s * 1e6,
+        "wide_tree": trees,
+        "worst_ratio": max(t["ratio"] for t in trees.values()),
+    }
 
 
 def _throughput(
@@ -256,6 +362,7 @@ def _query_round_trip(answer_session: zenoh.Session, ask_session: zenoh.Session,
 
 def run(seconds: float = 5.0) -> dict:
     """Measure chunk throughput (codec vs raw Zenoh) and weights-broadcast latency; return the figures."""
+    rejection = rejection_cost()  # no Zenoh: first, on a quiet process
     port = wire.free_tcp_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     phase = max(0.5, seconds * 0.4)
@@ -305,6 +412,7 @@ def run(seconds: float = 5.0) -> dict:
         "raw": raw,
         "codec": {**full, "encode_us": enc_us, "decode_us": dec_us},
         "ratio": full["chunks_per_s"] / raw["chunks_per_s"] if raw["chunks_per_s"] else None,
+        "rejection": rejection,
         "weights": weights,
         "expert_query": expert_query,
     }

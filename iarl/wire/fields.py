@@ -6,16 +6,18 @@ with the raw little-endian bytes, and only the dtypes of `DTYPES` are accepted. 
 
 A decoder trusts nothing: before unpacking it bounds the payload size of its schema, msgpack itself is told the
 largest string, binary, array and map it may build (so a 10-byte message cannot ask for a 4 GiB allocation), the
-top-level map is read one field at a time so an unknown field, or a container where a number belongs, is refused
-before its value is built (`FIELDS`), and every field is checked for type, range, dtype, shape and finiteness; a
-chunk's values must lie where the environment and the policy can put them (`iarl.trajectory.ChunkLimits`). Any
-failure raises `WireError`, whose `reason` is a short stable label for the rejection metric
-(`iarl.metrics.Rejections`).
+top-level map is read one field at a time and each field's raw msgpack is walked by what the schema says it holds
+(`FIELDS`: a scalar, an array object, a list or map of a bounded size), so an unknown field, a container where a
+number belongs, or a list longer or deeper than the field can hold is refused before any of it is built and the
+read stops there: a rejection costs what an acceptance does. Every field is then checked for type, range, dtype,
+shape and finiteness; a chunk's values must lie where the environment and the policy can put them
+(`iarl.trajectory.ChunkLimits`). Any failure raises `WireError`, whose `reason` is a short stable label for the
+rejection metric (`iarl.metrics.Rejections`).
 
 The per-schema tables (versions, byte and container limits, `FIELDS`) are `iarl.wire.schemas`; each schema's
 encoder and decoder is in a `msg_*` module of `iarl.wire`, built from the helpers here: `pack`, `unpack`,
 `get_field`, `get_int`, `get_float`, `get_name`, `get_array`, `number`, `check_actor`, `encode_array` and
-`decode_array`.
+`decode_array`; error messages describe received values with `describe` (a type and a length), never in full.
 """
 
 from __future__ import annotations
@@ -28,7 +30,17 @@ import msgpack
 import numpy as np
 
 from iarl.wire.keys import NAME_RE
-from iarl.wire.schemas import CONTAINER_LIMITS, FIELDS, MAX_BYTES, SCHEMA_VERSIONS
+from iarl.wire.schemas import (
+    ARRAY,
+    CONTAINER_LIMITS,
+    FIELDS,
+    MAX_BYTES,
+    SCALAR,
+    SCHEMA_VERSIONS,
+    FieldKind,
+    ListOf,
+    MapOf,
+)
 
 # Stable labels of `WireError.reason`: the values of the `reason` label of the rejection counters.
 REASONS = (
@@ -52,6 +64,7 @@ REASONS = (
     "bad_signature",  # weights whose signature does not verify with the learner's public key
     "wrong_run",  # weights signed for another run
     "version_jump",  # a weights version too far ahead of the one the receiver holds (iarl.wire.weights_client)
+    "short_chunk",  # a chunk shorter than SEQ_LEN beyond what cuts and episode ends explain (learner Ingest)
 )
 
 _ARRAY_KEYS = frozenset(("dtype", "shape", "data"))
@@ -129,8 +142,139 @@ def _is_str(b: int) -> bool:
     return 0xA0 <= b <= 0xBF or b in (0xD9, 0xDA, 0xDB)
 
 
+_BIN_HEADER = {0xC4: 1, 0xC5: 2, 0xC6: 4}  # bin8/16/32: the size of the length that follows
+
+
+def describe(x: Any) -> str:
+    """A short description of a received value for an error message, never its whole text: the message is
+    logged and kept, and turning a 4 MB value into a string to cut it to 80 characters costs what building it did.
+    """
+    if x is None or isinstance(x, (bool, int, float)):
+        text = repr(x)
+        return text if len(text) <= 32 else text[:29] + "..."
+    if isinstance(x, str):
+        return repr(x[:32]) + ("..." if len(x) > 32 else "")
+    if isinstance(x, (bytes, bytearray, memoryview)):
+        return f"{len(x)} bytes"
+    if isinstance(x, (list, tuple)):
+        return f"a list of {len(x)}"
+    if isinstance(x, dict):
+        return f"a map of {len(x)}"
+    return f"a {type(x).__name__}"
+
+
+def _header_name(b: int) -> str:  # what a container header announces, for messages
+    return "a map" if _is_map(b) else "a list"
+
+
+class _Reader:
+    """Walks one message's raw msgpack by the kinds of `iarl.wire.schemas.FIELDS`: every container's header is
+    read and its element count checked against the field's own bound before any of it is unpacked, and the walk
+    descends only as deep as the kind does, so a field can never cost more than the most the schema allows it.
+    """
+
+    def __init__(self, unpacker: msgpack.Unpacker, buf: bytes | bytearray | memoryview, max_str: int) -> None:
+        self.u = unpacker
+        self.buf = buf
+        self.max_str = max_str
+
+    def peek(self) -> int:
+        pos = self.u.tell()
+        if pos >= len(self.buf):
+            raise msgpack.OutOfData
+        return self.buf[pos]
+
+    def read(self, kind: FieldKind, name: str) -> Any:
+        if kind == SCALAR:
+            return self.scalar(name)
+        if kind == ARRAY:
+            return self.array_object(name)
+        b = self.peek()
+        if not _is_container(b):
+            return self.u.unpack()  # a scalar where a list or map belongs: the decoder names what it wanted
+        if isinstance(kind, ListOf):
+            if _is_map(b):
+                raise WireError("bad_value", f"{name} must be a list, got a map")
+            n = self.u.read_array_header()
+            if n > kind.max_len:
+                raise WireError(kind.reason, f"{name}: a list of {n} items, at most {kind.max_len}")
+            if kind.item == SCALAR:
+                # the long lists (eval's series, ack's seqs): one call per item, no descent
+                return [self.scalar(name) for _ in range(n)]
+            return [self.read(kind.item, name) for _ in range(n)]
+        if isinstance(kind, MapOf):
+            if not _is_map(b):
+                raise WireError("bad_value", f"{name} must be a map, got a list")
+            n = self.u.read_map_header()  # read_map_header does not apply max_map_len itself
+            if n > kind.max_len:
+                raise WireError("oversized", f"{name}: a map of {n} entries, at most {kind.max_len}")
+            out = {}
+            for _ in range(n):
+                key = self.key(name)
+                out[key] = self.read(kind.value, f"{name}[{key[:64]!r}]")
+            return out
+        raise TypeError(f"unknown field kind {kind!r}")  # a mistake in iarl.wire.schemas, not in the message
+
+    def scalar(self, name: str, reason: str = "bad_value") -> Any:
+        b = self.peek()
+        if _is_container(b):
+            raise WireError(reason, f"{name} must be a number or a string, got {_header_name(b)}")
+        size = _BIN_HEADER.get(b)
+        if size is not None:
+            # only an array object's data is a long binary (the schema's byte limit bounds that one)
+            pos = self.u.tell() + 1
+            n = int.from_bytes(self.buf[pos : pos + size], "big")
+            if n > self.max_str:
+                raise WireError(reason, f"{name} is a binary of {n} bytes, at most {self.max_str} here")
+        return self.u.unpack()
+
+    def key(self, name: str) -> str:
+        if not _is_str(self.peek()):
+            raise WireError("bad_value", f"{name}: a map key is not a string")
+        return self.u.unpack()
+
+    def array_object(self, name: str) -> Any:
+        b = self.peek()
+        if not _is_container(b):
+            return self.u.unpack()  # decode_array refuses it as "not an array"
+        if not _is_map(b):
+            raise WireError("bad_value", f"{name} is not an array ({{dtype, shape, data}}), got a list")
+        n = self.u.read_map_header()
+        if n > len(_ARRAY_KEYS):
+            raise WireError("unknown_field", f"{name}: array object of {n} entries, only dtype, shape, data")
+        obj: dict[str, Any] = {}
+        for _ in range(n):
+            key = self.key(name)
+            if key not in _ARRAY_KEYS:
+                raise WireError("unknown_field", f"{name}: array object has unknown field {key[:32]!r}")
+            b = self.peek()
+            if key == "data":
+                if _is_container(b):
+                    raise WireError("bad_value", f"{name}: data is not binary, got {_header_name(b)}")
+                obj[key] = self.u.unpack()  # bounded by max_bin_len, the schema's byte limit
+            elif key == "dtype":
+                obj[key] = self.scalar(f"{name}: dtype", "bad_dtype")
+            elif not _is_container(b):  # a shape that is no list: decode_array refuses it
+                obj[key] = self.scalar(f"{name}: shape", "bad_shape")
+            elif _is_map(b):
+                raise WireError("bad_shape", f"{name}: shape is a map, not a list of sizes")
+            else:
+                ndim = self.u.read_array_header()
+                if ndim > _MAX_NDIM:
+                    raise WireError("bad_shape", f"{name}: shape of {ndim} sizes, at most {_MAX_NDIM}")
+                obj[key] = [self.scalar(f"{name}: a shape size", "bad_shape") for _ in range(ndim)]
+        return obj
+
+
 def unpack(data: Any, schema: str) -> dict:
-    """The top-level map of a `schema` message, read within that schema's limits and fields (or WireError)."""
+    """The top-level map of a `schema` message, read within that schema's limits and fields (or WireError).
+
+    The map is read one field at a time and each known field is walked by its kind (`FIELDS`, `_Reader`), so a
+    rejection costs about what an acceptance does: the first field that is unknown, repeated, or of the wrong
+    build ends the read at once, nothing after it is parsed. Its reason is its own once the message's schema
+    name has been read; a field refused before that is `bad_schema`, as nothing says what the map is (every
+    encoder here writes the schema and version first).
+    """
     buf = _as_bytes(data)
     limit = MAX_BYTES[schema]
     if len(buf) > limit:
@@ -139,6 +283,8 @@ def unpack(data: Any, schema: str) -> dict:
         raise WireError("not_msgpack", "empty payload")
     max_str, max_array, max_map = CONTAINER_LIMITS[schema]
     fields = FIELDS[schema]
+    version = SCHEMA_VERSIONS[schema]
+    # msgpack's own limits stay as a second bound under the walk of _Reader
     unpacker = msgpack.Unpacker(
         raw=False,
         strict_map_key=True,
@@ -150,13 +296,23 @@ def unpack(data: Any, schema: str) -> dict:
         max_map_len=max_map,
         max_ext_len=0,  # no extension types (timestamps included) are part of any schema
     )
+    reader = _Reader(unpacker, buf, max_str)
     msg: dict[str, Any] = {}
-    unknown: list[str] = []
-    misplaced: list[str] = []
+    schema_ok = False
+    bad_version: WireError | None = None  # a wrong version read before the schema name: schema comes first
+
+    def refuse(e: WireError) -> WireError:
+        if schema_ok:
+            return e
+        return WireError("bad_schema", f"before its schema name, the message has {e.reason}: {e.detail}")
+
     try:
         unpacker.feed(buf)
         if not _is_map(buf[0]):
-            # not a message; walk it without building objects only to tell garbage from another type
+            if _is_container(buf[0]):
+                # a list is no message whatever it holds: refused unwalked, as it may be a tree
+                raise WireError("bad_schema", "message is a msgpack list, not a map")
+            # a scalar (skipped in O(1), never built) or garbage: tell the two apart
             unpacker.skip()
             if unpacker.tell() != len(buf):
                 raise WireError("not_msgpack", "trailing data after the msgpack object")
@@ -165,38 +321,40 @@ def unpack(data: Any, schema: str) -> dict:
         if n > max_map:  # read_map_header does not apply max_map_len itself
             raise WireError("oversized", f"{schema}: {n} fields, at most {max_map}")
         for _ in range(n):
-            if not _is_str(buf[unpacker.tell()]):
+            if not _is_str(reader.peek()):
                 raise WireError("not_msgpack", "a message field name is not a string")
             name = unpacker.unpack()
-            kind = "scalar" if name in ("schema", "v") else fields.get(name)
             if name in msg:
-                misplaced.append(f"{name[:64]!r} appears twice")
-                unpacker.skip()
-            elif kind is None:
-                unknown.append(name)
-                unpacker.skip()  # parsed in C, never built: an unknown field costs no allocation
-            elif kind == "scalar" and _is_container(buf[unpacker.tell()]):
-                misplaced.append(f"{name} must be a number or a string, got a container")
-                unpacker.skip()
-            else:
-                msg[name] = unpacker.unpack()
+                raise refuse(WireError("bad_value", f"field {name[:64]!r} appears twice"))
+            kind = SCALAR if name in ("schema", "v") else fields.get(name)
+            if kind is None:  # refused for its name: its value is never parsed, let alone built
+                raise refuse(
+                    WireError("unknown_field", f"{schema} message has an unknown field {name[:64]!r}")
+                )
+            try:
+                msg[name] = value = reader.read(kind, name)
+            except WireError as e:
+                raise refuse(e) from None
+            if name == "schema":
+                if value != schema:
+                    raise WireError("bad_schema", f"expected schema {schema!r}, got {describe(value)}")
+                schema_ok = True
+                if bad_version is not None:
+                    raise bad_version
+            elif name == "v" and (not isinstance(value, int) or isinstance(value, bool) or value != version):
+                bad_version = WireError("bad_version", f"{schema} version {describe(value)} is not {version}")
+                if schema_ok:
+                    raise bad_version
         if unpacker.tell() != len(buf):
             raise WireError("not_msgpack", "trailing data after the msgpack map")
     except WireError:
         raise
     except Exception as e:
         raise _msgpack_error(e, schema) from None
-    got = msg.get("schema")
-    if got != schema:
-        raise WireError("bad_schema", f"expected schema {schema!r}, got {str(got)[:64]!r}")
-    v = msg.get("v")
-    if not isinstance(v, int) or isinstance(v, bool) or v != SCHEMA_VERSIONS[schema]:
-        raise WireError("bad_version", f"{schema} version {str(v)[:32]!r} is not {SCHEMA_VERSIONS[schema]}")
-    if unknown:
-        names = ", ".join(repr(x[:64]) for x in unknown[:3])
-        raise WireError("unknown_field", f"{schema} message has {len(unknown)} unknown field(s): {names}")
-    if misplaced:
-        raise WireError("bad_value", misplaced[0])
+    if not schema_ok:
+        raise WireError("bad_schema", f"expected schema {schema!r}, got none")
+    if "v" not in msg:
+        raise WireError("bad_version", f"{schema} message has no version, want {version}")
     return msg
 
 
@@ -233,7 +391,7 @@ def get_float(msg: dict, name: str, lo: float | None = None, hi: float | None = 
 def get_name(msg: dict, name: str) -> str:
     x = get_field(msg, name)
     if not isinstance(x, str) or NAME_RE.fullmatch(x) is None:
-        raise WireError("bad_value", f"{name} {str(x)[:80]!r} is not a valid name ([A-Za-z0-9_-]{{1,64}})")
+        raise WireError("bad_value", f"{name} {describe(x)} is not a valid name ([A-Za-z0-9_-]{{1,64}})")
     return x
 
 
@@ -267,11 +425,11 @@ def decode_array(
     if not isinstance(obj, dict) or not obj.keys() >= _ARRAY_KEYS:
         raise WireError("bad_value", f"{name} is not an array ({{dtype, shape, data}})")
     if len(obj) != len(_ARRAY_KEYS):
-        extra = sorted(str(k)[:32] for k in obj.keys() - _ARRAY_KEYS)
+        extra = sorted(describe(k) for k in list(obj.keys() - _ARRAY_KEYS)[:3])
         raise WireError("unknown_field", f"{name}: array object has unknown field(s) {extra[:3]}")
     dt, shp, raw = obj["dtype"], obj["shape"], obj["data"]
     if not isinstance(dt, str) or dt not in DTYPES:
-        raise WireError("bad_dtype", f"{name}: dtype {str(dt)[:32]!r} is not one of {', '.join(DTYPES)}")
+        raise WireError("bad_dtype", f"{name}: dtype {describe(dt)} is not one of {', '.join(DTYPES)}")
     allowed = (dtype,) if isinstance(dtype, str) else dtype
     if allowed is not None and dt not in allowed:
         raise WireError("bad_dtype", f"{name}: dtype {dt}, want {' or '.join(allowed)}")
@@ -281,7 +439,7 @@ def decode_array(
         or not all(isinstance(d, int) and not isinstance(d, bool) and 0 <= d <= 2**31 for d in shp)
     ):
         raise WireError(
-            "bad_shape", f"{name}: shape {str(shp)[:80]} is not a list of at most {_MAX_NDIM} sizes"
+            "bad_shape", f"{name}: shape {describe(shp)} is not a list of at most {_MAX_NDIM} sizes"
         )
     if not isinstance(raw, bytes):
         raise WireError("bad_value", f"{name}: data is not binary")

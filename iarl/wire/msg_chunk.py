@@ -101,5 +101,6 @@ def decode_chunk(
     except ChunkError as e:  # the contract of iarl.trajectory: its reason is one of REASONS
         raise WireError(e.reason, e.detail) from None
     except ValueError as e:
-        raise WireError("bad_value", str(e)) from None
+        # not one of check's own (numpy's, say): its text is no contract, so it is cut short
+        raise WireError("bad_value", str(e)[:200]) from None
     return chunk

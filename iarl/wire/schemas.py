@@ -7,6 +7,8 @@ schema's fields. A new schema is added here first: a schema without a `FIELDS` e
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 from iarl.trajectory import STEP_ARRAYS
 
 MiB = 1024 * 1024
@@ -54,32 +56,67 @@ CONTAINER_LIMITS: dict[str, tuple[int, int, int]] = {
     "telemetry": (256, 8, 32),
 }
 
-# The fields of each schema besides "schema" and "v": name -> "scalar" (a number or a string: a map or an array
-# there is refused before it is unpacked) or "container" (an array object, a map or a list). Any other field is
-# `unknown_field`: unread data would otherwise cost memory and CPU without ever being counted.
-_S, _C = "scalar", "container"
-FIELDS: dict[str, dict[str, str]] = {
+# What each field of a schema holds, so that `iarl.wire.fields.unpack` walks a field's raw msgpack by it and
+# refuses a value of the wrong build, or a container with more elements than the field can ever need, before
+# anything of it is built. A bound per field, not only msgpack's per-container limits: a 16-item limit still
+# lets a tree of 16-item lists nest 3 M small ints into 3.9 MB, and building that tree to refuse it cost 0.4-0.7 s
+# where an accepted chunk costs 0.35 ms.
+SCALAR = "scalar"  # a number, a string (at most the schema's max_str_len), a short binary, nil or a bool
+ARRAY = "array"  # an array object {"dtype", "shape", "data"} (iarl.wire.fields.decode_array)
+
+
+@dataclass(frozen=True)
+class ListOf:
+    """A list of at most `max_len` items of kind `item`; a longer one is refused with `reason`."""
+
+    item: FieldKind
+    max_len: int
+    reason: str = "oversized"
+
+
+@dataclass(frozen=True)
+class MapOf:
+    """A map of at most `max_len` string keys to values of kind `value`."""
+
+    value: FieldKind
+    max_len: int
+
+
+FieldKind = str | ListOf | MapOf
+
+# Limits of the few fields that are neither scalars nor array objects; each decoder checks the same numbers
+# (tests/test_poison.py holds them equal).
+MAX_TENSORS = 4096  # weights: tensors of one model
+MAX_SERIES = 64  # eval: per-scene series
+MAX_SERIES_LEN = 100_000  # eval: values of one series, iarl.wire.msg_eval.MAX_SCENES
+MAX_ACK_ITEMS = 10_000  # ack: seqs or [lo, hi] ranges, iarl.wire.msg_control.MAX_ACK_RANGES
+
+# The fields of each schema besides "schema" and "v" (themselves scalars). Any other field is `unknown_field`:
+# unread data would otherwise cost memory and CPU without ever being counted.
+_S, _A = SCALAR, ARRAY
+FIELDS: dict[str, dict[str, FieldKind]] = {
     "traj": {
         **dict.fromkeys(("actor", "episode", "seq", "version", "scenario", "t0"), _S),
-        **dict.fromkeys(STEP_ARRAYS, _C),  # the chunk's per-step arrays (iarl.trajectory)
-        **dict.fromkeys(("next_depth", "next_features", "state", "context_depth", "context_features"), _C),
+        **dict.fromkeys(STEP_ARRAYS, _A),  # the chunk's per-step arrays (iarl.trajectory)
+        **dict.fromkeys(("next_depth", "next_features", "state", "context_depth", "context_features"), _A),
     },
     # run and sig: the learner's Ed25519 signature over (run, version, hash), see `weights_signed_bytes`
-    "weights": {"version": _S, "hash": _S, "tensors": _C, "run": _S, "sig": _S},
+    "weights": {"version": _S, "hash": _S, "tensors": MapOf(_A, MAX_TENSORS), "run": _S, "sig": _S},
     "expert_query": {
         **dict.fromkeys(("actor", "query_id", "scenario", "step"), _S),
-        "pos": _C,
-        "vel": _C,
-        "att": _C,
+        "pos": _A,
+        "vel": _A,
+        "att": _A,
     },
-    "expert_reply": {"query_id": _S, "g": _S, "p": _S, "a_ref": _C},
+    "expert_reply": {"query_id": _S, "g": _S, "p": _S, "a_ref": _A},
     "eval": {
         **dict.fromkeys(
             ("version", "n_scenes", "r_nt", "r_iat", "ir", "collision_rate_nt", "success_rate_nt"), _S
         ),
-        "per_scene": _C,
+        "per_scene": MapOf(ListOf(_S, MAX_SERIES_LEN), MAX_SERIES),
     },
-    "ack": {"actor": _S, "seqs": _C},
+    # an item is a seq (a scalar) or an inclusive [lo, hi] range
+    "ack": {"actor": _S, "seqs": ListOf(ListOf(_S, 2, "bad_value"), MAX_ACK_ITEMS, "bad_value")},
     "grant_request": dict.fromkeys(("actor", "epoch", "flown"), _S),
     "grant": dict.fromkeys(("epoch", "version", "limit", "state"), _S),
     "episode": dict.fromkeys(
@@ -100,10 +137,24 @@ FIELDS: dict[str, dict[str, str]] = {
     "telemetry": {
         **dict.fromkeys(("actor", "backend", "episode", "step", "scenario", "version", "t"), _S),
         **dict.fromkeys(("g", "p", "reward", "interventions"), _S),
-        **dict.fromkeys(("pos", "vel", "att", "depth", "action", "a_ref"), _C),
+        **dict.fromkeys(("pos", "vel", "att", "depth", "action", "a_ref"), _A),
     },
 }
 if set(SCHEMA_VERSIONS) - set(
     FIELDS
 ):  # a new schema must say which fields it has, or every message is refused
     raise RuntimeError(f"schemas.FIELDS lacks the schemas {sorted(set(SCHEMA_VERSIONS) - set(FIELDS))}")
+
+
+def _valid_kind(kind: object) -> bool:
+    if isinstance(kind, ListOf):
+        return _valid_kind(kind.item)
+    if isinstance(kind, MapOf):
+        return _valid_kind(kind.value)
+    return kind in (SCALAR, ARRAY)
+
+
+# a kind the walk of iarl.wire.fields does not know would refuse every message of its schema, as garbage
+_bad_kinds = sorted(f"{s}.{f}" for s, fs in FIELDS.items() for f, k in fs.items() if not _valid_kind(k))
+if _bad_kinds:
+    raise RuntimeError(f"schemas.FIELDS has fields of no known kind: {_bad_kinds}")

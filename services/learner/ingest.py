@@ -5,9 +5,30 @@
 returns a `Verdict`, whose `chunk` is to be trained on when its `outcome` is "accepted": the message is decoded
 and validated (`iarl.wire.codec`), the key must name the chunk's actor, the LSTM state rows must be those of the
 learner's `--seq-mode`, the chunk must be at most `max_lag` versions old (and not from a version the learner has
-not made), and its (actor, seq) must be new.
+not made), and its (actor, seq) must be new. A chunk shorter than `SEQ_LEN` must be one an actor makes (below):
+the update gives every chunk a row of `SEQ_LEN` steps (`iarl.algos.batch.Batch`), so 3,000 valid one-frame
+chunks held 3,000 rows for 3,000 frames, and one such iteration grew the learner by 980 MB and took its update
+from 6-10 s to 28.5 s.
 Every message not accepted is counted through the injected `IngestMetrics` hooks, the same counters and labels
 the learner has always exported.
+
+Short chunks. An actor ends a chunk early only at an episode's end (terminated or truncated on its last step) or
+at a cut: when its grant of frames is spent (at most once per grant slice of `grant_frames`) or when its weights
+change (once per epoch; docs/architecture.md, "Flow control"). So, per actor and collection epoch (the learner's
+weights version: each epoch trains into the next one), with F the frames and E the episode ends accepted so far:
+
+- cuts (short, no episode end) are at most `CUT_SLACK + F // grant_frames + E`. The E term is IARL's: an episode
+  is published only at its end, a collided one never, so the frames of a slice spent on a dropped episode never
+  arrive while the cut of the episode flying at the slice's end does; each published episode brings at most one
+  such cut beyond its own frames / grant_frames. The slack holds the weights change's cut, an epoch's smaller
+  last slice and the floor.
+- rows (chunks of any length) are at most `ROW_SLACK + F / FRAMES_PER_ROW`, which bounds what E lets through:
+  an actor's rows in an iteration, and so the update's padded memory and time, follow its frames. The actors'
+  shortest episodes in the route study had 20 steps; an actor whose episodes all last 6 steps, cut at every
+  slice, still stays inside one row per 5 frames.
+
+A short chunk past either bound is refused as `short_chunk` and its frames counted dropped (never seen, so it
+is not acked either). Chunks of `SEQ_LEN` steps are never refused for this: they are the densest rows there are.
 
 The same object keeps the exactly-once bookkeeping (docs/architecture.md, "Flow control" and "Learner"): a
 chunk's seq is acked only once a checkpoint holding its update is on disk (`mark_trained`, then
@@ -21,8 +42,14 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable, Iterator
 
+from iarl.config import SEQ_LEN
 from iarl.trajectory import Chunk
 from iarl.wire import codec, keys
+
+GRANT_FRAMES = 100  # the learner's --grant-frames default: frames per grant slice (iarl.flow.GrantLedger)
+CUT_SLACK = 3  # cuts per actor and epoch beyond one per slice and one per episode end (see above)
+ROW_SLACK = 8  # rows per actor and epoch beyond one per FRAMES_PER_ROW frames
+FRAMES_PER_ROW = 5  # an actor's accepted frames per row it may hold, at the least (see above)
 
 
 def _nothing(*_args: object) -> None:
@@ -35,7 +62,8 @@ class IngestMetrics:
     the learner its Prometheus counters: `services/learner/main.py`)."""
 
     reject: Callable[[str, str], object] = _nothing  # (reason, detail): `metrics.Rejections("traj").reject`
-    frames_dropped: Callable[[str, int], object] = _nothing  # (reason "stale" | "duplicate", frames)
+    # (reason "stale" | "duplicate" | "short_chunk", frames)
+    frames_dropped: Callable[[str, int], object] = _nothing
     duplicate: Callable[[], object] = _nothing  # one chunk already received (same actor and seq)
     accepted: Callable[[Chunk, int], object] = _nothing  # (chunk, its version lag)
 
@@ -52,12 +80,24 @@ class Verdict:
     lag: int | None = None
 
 
+@dataclasses.dataclass
+class _Epoch:
+    """What one actor had accepted in the current collection epoch: the short-chunk bounds' inputs."""
+
+    frames: int = 0
+    rows: int = 0
+    ends: int = 0  # chunks ending an episode
+    cuts: int = 0  # short chunks not ending an episode
+
+
 class Ingest:
-    """Decode, validate, drop stale and duplicate chunks, and keep the ack bookkeeping of one learner.
+    """Decode, validate, drop stale, duplicate and unasked-for short chunks, and keep the ack bookkeeping of one
+    learner.
 
     `consumed`: {actor: seqs} of the chunks whose update is in the checkpoint on disk (what a resumed learner
     read back), exactly what has been acked. `state_rows`: 4 in chunk mode (the LSTM state at the chunk's
-    start), 0 in window mode. `hidden`: the LSTM width the state rows must have. Not thread-safe: the learner's
+    start), 0 in window mode. `hidden`: the LSTM width the state rows must have. `grant_frames`: the learner's
+    grant slice (--grant-frames), which bounds how often an actor cuts a chunk. Not thread-safe: the learner's
     own thread owns it.
     """
 
@@ -70,12 +110,19 @@ class Ingest:
         max_lag: int,
         consumed: dict[str, set[int]] | None = None,
         metrics: IngestMetrics | None = None,
+        grant_frames: int = GRANT_FRAMES,
     ) -> None:
+        if grant_frames < 1:
+            raise ValueError("grant_frames must be at least 1")
         self.run = run
         self.hidden = hidden
         self.state_rows = state_rows
         self.max_lag = max_lag
+        self.grant_frames = grant_frames
         self.metrics = metrics or IngestMetrics()
+        # the short-chunk bounds' counts per actor, for the epoch of the learner's weights version `_epoch`
+        self._epoch: int | None = None
+        self._epochs: dict[str, _Epoch] = {}
         # seqs whose update is in the checkpoint on disk: acked, and re-acked when they come again
         self.consumed: dict[str, set[int]] = {a: set(v) for a, v in (consumed or {}).items()}
         # consumed, plus accepted and not yet in a checkpoint on disk: a second copy of any of them is a duplicate
@@ -122,9 +169,41 @@ class Ingest:
                 # resends until it hears one; one still waiting for its checkpoint is acked once that is on disk
                 self.to_ack.setdefault(chunk.actor, []).append(chunk.seq)
             return Verdict("duplicate", None, chunk, lag)
+        refused = self._short_chunk(chunk, version)
+        if refused is not None:
+            # dropped, not seen: as for a stale chunk, the same seq may still come as an actor makes it
+            m.reject("short_chunk", refused)
+            m.frames_dropped("short_chunk", len(chunk))
+            return Verdict("rejected", "short_chunk", chunk, lag)
         seqs.add(chunk.seq)
         m.accepted(chunk, lag)
         return Verdict("accepted", None, chunk, lag)
+
+    def _short_chunk(self, chunk: Chunk, version: int) -> str | None:
+        """Count `chunk` into its actor's epoch, or say why it is a short chunk no actor makes (the bounds of
+        the module's docstring); a refused chunk is not counted."""
+        if version != self._epoch:  # a new collection epoch: each trains into a version of its own
+            self._epoch, self._epochs = version, {}
+        e = self._epochs.setdefault(chunk.actor, _Epoch())
+        t = len(chunk)
+        frames, rows = e.frames + t, e.rows + 1
+        ends = chunk.ends_episode
+        if t < SEQ_LEN:
+            if rows > ROW_SLACK + frames / FRAMES_PER_ROW:
+                return (
+                    f"{t}-step chunk of {chunk.actor}: {rows} rows for {frames} frames this epoch, at most "
+                    f"{ROW_SLACK} + one per {FRAMES_PER_ROW} frames"
+                )
+            cuts_allowed = CUT_SLACK + frames // self.grant_frames + e.ends
+            if not ends and e.cuts + 1 > cuts_allowed:
+                return (
+                    f"{t}-step chunk of {chunk.actor} ends no episode: cut {e.cuts + 1} this epoch, at most "
+                    f"{cuts_allowed} ({CUT_SLACK} + one per {self.grant_frames} frames + one per episode end)"
+                )
+        e.frames, e.rows = frames, rows
+        e.ends += int(ends)
+        e.cuts += int(t < SEQ_LEN and not ends)
+        return None
 
     # --- acks after checkpoints -----------------------------------------------------------------------------
 

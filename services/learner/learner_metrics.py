@@ -102,7 +102,8 @@ class LearnerMetrics:
             ),
             frames_dropped=metrics.counter(
                 "iarl_learner_frames_dropped_total",
-                "frames received and not trained on, by reason (stale: past --max-lag; duplicate)",
+                "frames received and not trained on, by reason (stale: past --max-lag; duplicate; short_chunk: "
+                "short chunks past what grant cuts and episode ends explain)",
                 ["reason"],
             ),
             frames_granted=metrics.counter("iarl_learner_frames_granted_total", "frames granted to actors"),
