@@ -296,6 +296,21 @@ def _good_messages() -> dict[str, tuple[bytes, object]]:
             codec.encode_expert_reply(codec.ExpertReply(1, 0, np.zeros(2, np.float32), 0.5)),
             codec.decode_expert_reply,
         ),
+        "expert_batch_query": (
+            codec.encode_expert_batch_query(
+                codec.ExpertBatchQuery(
+                    "a", 1, np.arange(2), np.array([3, 4]), np.zeros(2), np.zeros((2, 3)), np.zeros((2, 3)),
+                    np.zeros((2, 3)),
+                )
+            ),
+            codec.decode_expert_batch_query,
+        ),
+        "expert_batch_reply": (
+            codec.encode_expert_batch_reply(
+                codec.ExpertBatchReply(1, np.arange(2), np.array([0, 1]), np.zeros((2, 2)), np.array([0.1, 0.9]))
+            ),
+            codec.decode_expert_batch_reply,
+        ),
         "eval": (
             codec.encode_eval(codec.EvalResult(1, 1.0, 2.0, 0.1, 0.0, 1.0, 2, {"r_nt": [1.0, 2.0]})),
             codec.decode_eval,
@@ -351,7 +366,7 @@ def test_every_schema_refuses_a_wide_tree_anywhere_without_building_it() -> None
     from iarl.wire.schemas import CONTAINER_LIMITS, SCHEMA_VERSIONS
 
     goods = _good_messages()
-    assert set(goods) >= set(SCHEMA_VERSIONS) - {"expert_batch_query", "expert_batch_reply"}
+    assert set(goods) >= set(SCHEMA_VERSIONS)
     for schema, (good, decode) in goods.items():
         decode(good)  # the untouched message is fine
         msg = msgpack.unpackb(good, raw=False)

@@ -12,6 +12,8 @@ callers import `iarl.wire.codec` (or `from iarl.wire import codec`) and never ne
 - `iarl.wire.msg_weights`: `weights`, with the content hash and the signed bytes (`Weights`, `weights_hash`,
   `weights_signed_bytes`, `encode_weights`, `decode_weights`).
 - `iarl.wire.msg_expert`: `expert_query` / `expert_reply` (`ExpertQuery`, `ExpertReply`).
+- `iarl.wire.msg_expert_batch`: `expert_batch_query` / `expert_batch_reply`, the K drones of one actor in one
+  round trip (`ExpertBatchQuery`, `ExpertBatchReply`).
 - `iarl.wire.msg_eval`: `eval`, one evaluation's results (`EvalResult`).
 - `iarl.wire.msg_episode`: `episode`, how one training episode ended, kept or dropped (`EpisodeEnd`).
 - `iarl.wire.msg_control`: `ack` (`Ack`, `seq_ranges`) and flow control's `grant_request` / `grant`.
@@ -50,6 +52,14 @@ from iarl.wire.msg_expert import (
     decode_expert_reply,
     encode_expert_query,
     encode_expert_reply,
+)
+from iarl.wire.msg_expert_batch import (
+    ExpertBatchQuery,
+    ExpertBatchReply,
+    decode_expert_batch_query,
+    decode_expert_batch_reply,
+    encode_expert_batch_query,
+    encode_expert_batch_reply,
 )
 from iarl.wire.msg_telemetry import TELEMETRY_BACKENDS, Telemetry, decode_telemetry, encode_telemetry
 from iarl.wire.msg_weights import (
@@ -95,6 +105,8 @@ __all__ = [
     "Ack",
     "EpisodeEnd",
     "EvalResult",
+    "ExpertBatchQuery",
+    "ExpertBatchReply",
     "ExpertQuery",
     "ExpertReply",
     "Grant",
@@ -108,6 +120,8 @@ __all__ = [
     "decode_chunk",
     "decode_episode",
     "decode_eval",
+    "decode_expert_batch_query",
+    "decode_expert_batch_reply",
     "decode_expert_query",
     "decode_expert_reply",
     "decode_grant",
@@ -119,6 +133,8 @@ __all__ = [
     "encode_chunk",
     "encode_episode",
     "encode_eval",
+    "encode_expert_batch_query",
+    "encode_expert_batch_reply",
     "encode_expert_query",
     "encode_expert_reply",
     "encode_grant",

@@ -18,6 +18,9 @@ SCHEMA_VERSIONS: dict[str, int] = {
     "weights": 1,
     "expert_query": 1,
     "expert_reply": 1,
+    # the K drones of one actor (`iarl actor --envs K`) in one round trip (iarl.wire.msg_expert_batch)
+    "expert_batch_query": 1,
+    "expert_batch_reply": 1,
     "eval": 1,
     "ack": 1,
     "grant_request": 1,
@@ -34,6 +37,8 @@ MAX_BYTES: dict[str, int] = {
     "weights": 64 * MiB,
     "expert_query": 4096,
     "expert_reply": 4096,
+    "expert_batch_query": 16 * 1024,  # 64 drones of 9 float64 and 2 int32: ~5 KB
+    "expert_batch_reply": 8 * 1024,
     "eval": 1 * MiB,
     "ack": 256 * 1024,
     "grant_request": 1024,
@@ -48,6 +53,8 @@ CONTAINER_LIMITS: dict[str, tuple[int, int, int]] = {
     "weights": (256, 16, 4096),
     "expert_query": (256, 16, 32),
     "expert_reply": (256, 16, 32),
+    "expert_batch_query": (256, 16, 32),
+    "expert_batch_reply": (256, 16, 32),
     "eval": (256, 100_000, 64),
     "ack": (256, 20_000, 16),
     "grant_request": (256, 4, 16),
@@ -109,6 +116,11 @@ FIELDS: dict[str, dict[str, FieldKind]] = {
         "att": _A,
     },
     "expert_reply": {"query_id": _S, "g": _S, "p": _S, "a_ref": _A},
+    "expert_batch_query": {
+        **dict.fromkeys(("actor", "query_id"), _S),
+        **dict.fromkeys(("slot", "scenario", "step", "pos", "vel", "att"), _A),
+    },
+    "expert_batch_reply": {"query_id": _S, **dict.fromkeys(("slot", "g", "p", "a_ref"), _A)},
     "eval": {
         **dict.fromkeys(
             ("version", "n_scenes", "r_nt", "r_iat", "ir", "collision_rate_nt", "success_rate_nt"), _S

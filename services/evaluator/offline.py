@@ -14,6 +14,7 @@ from services.common import (
     ServiceError,
     add_eval_policy_flag,
     add_sim_flag,
+    add_split_flag,
     limit_threads,
     run_service,
     sim_from_flags,
@@ -30,7 +31,8 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         default="chunk",
         help="the checkpoint's sequence mode (default: chunk)",
     )
-    p.add_argument("--scenes", type=int, default=10, help="how many of the 10 test scenes (default: 10)")
+    p.add_argument("--scenes", type=int, default=10, help="how many of the split's 10 scenes (default: 10)")
+    add_split_flag(p, "both tests")
     add_eval_policy_flag(p, "both tests")
     p.add_argument("--seed", type=int, default=0, help="seed of G's draws and the policy's samples")
     p.add_argument(
@@ -85,7 +87,7 @@ def _eval(args: argparse.Namespace, stop: threading.Event) -> int:
     if args.episodes_per_scene > 1:  # evaluate_seeds builds its own env and experts
         return _pooled(args, runner, version, str(gate.path), deterministic, stop)
     expert = Expert(gate=gate, mode="gated", seed=args.seed)
-    scenes = scen.split(scen.generate())[1][: args.scenes]
+    scenes = scen.subset(scen.generate(), args.split)[: args.scenes]
     env = NavigationEnv(cfg=sim_from_flags(args.sim), scenes=scenes)
     report = evaluate(
         runner,
@@ -135,6 +137,7 @@ def _pooled(
         should_stop=stop.is_set,
         progress=progress,
         sim=sim_from_flags(args.sim),
+        split=args.split,
     )
     if reports is None:
         print("iarl eval: interrupted", file=sys.stderr)

@@ -43,7 +43,7 @@ import dataclasses
 from collections.abc import Callable, Iterator
 
 from iarl.config import SEQ_LEN
-from iarl.trajectory import Chunk
+from iarl.trajectory import Chunk, ChunkLimits
 from iarl.wire import codec, keys
 
 GRANT_FRAMES = 100  # the learner's --grant-frames default: frames per grant slice (iarl.flow.GrantLedger)
@@ -97,7 +97,8 @@ class Ingest:
     `consumed`: {actor: seqs} of the chunks whose update is in the checkpoint on disk (what a resumed learner
     read back), exactly what has been acked. `state_rows`: 4 in chunk mode (the LSTM state at the chunk's
     start), 0 in window mode. `hidden`: the LSTM width the state rows must have. `grant_frames`: the learner's
-    grant slice (--grant-frames), which bounds how often an actor cuts a chunk. Not thread-safe: the learner's
+    grant slice (--grant-frames), which bounds how often an actor cuts a chunk. `limits`: the physical bounds of
+    the run's SimConfig (`ChunkLimits.from_config`; default: the default world's). Not thread-safe: the learner's
     own thread owns it.
     """
 
@@ -111,6 +112,7 @@ class Ingest:
         consumed: dict[str, set[int]] | None = None,
         metrics: IngestMetrics | None = None,
         grant_frames: int = GRANT_FRAMES,
+        limits: ChunkLimits | None = None,
     ) -> None:
         if grant_frames < 1:
             raise ValueError("grant_frames must be at least 1")
@@ -119,6 +121,9 @@ class Ingest:
         self.state_rows = state_rows
         self.max_lag = max_lag
         self.grant_frames = grant_frames
+        # the run's world (its --sim overrides) bounds a chunk's values: a harsher collision penalty is a lower
+        # reward, not a forgery
+        self.limits = limits
         self.metrics = metrics or IngestMetrics()
         # the short-chunk bounds' counts per actor, for the epoch of the learner's weights version `_epoch`
         self._epoch: int | None = None
@@ -138,7 +143,7 @@ class Ingest:
         m = self.metrics
         chunk: Chunk | None = None
         try:
-            chunk = codec.decode_chunk(payload, hidden=self.hidden)
+            chunk = codec.decode_chunk(payload, hidden=self.hidden, limits=self.limits)
             # the router lets a login publish only on its own traj/<actor> (iarl.wire.acl): the key says who sent
             # it, and a chunk naming another actor would be trained (and acked) as that actor's
             if keys.actor_of_traj_key(self.run, key) != chunk.actor:

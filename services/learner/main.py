@@ -391,6 +391,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     from iarl.algos import make_algorithm
     from iarl.config import ModelConfig
     from iarl.flow import GrantLedger
+    from iarl.trajectory import ChunkLimits
     from iarl.wire import codec, keys
     from iarl.wire.session import (
         BoundedQueue,
@@ -438,6 +439,8 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         max_lag=algo_cfg.max_policy_lag,
         consumed=consumed,
         metrics=m.ingest_hooks(),
+        grant_frames=args.grant_frames,
+        limits=ChunkLimits.from_config(sim_from_flags(args.sim)),
     )
     session = open_zenoh(args)
     token = declare_alive(session, args.run, "learner", "learner")
