@@ -204,6 +204,22 @@ def _bench(args: argparse.Namespace) -> int:
             f"without {r['actor_rate_ratio']:.2f} (with a second fast client instead: "
             f"{r['actor_rate_ratio_second_fast_client']:.2f})"
         )
+    elif args.what == "collection":
+        from iarl.bench import collection
+
+        result = collection.run(
+            [int(k) for k in args.envs.split(",")], steps=max(50, int(args.seconds * 100))
+        )
+
+        def text(r: dict) -> str:
+            lines = []
+            for s in r["settings"]:
+                parts = ", ".join(f"{k} {v:.3f}" for k, v in s["per_frame_ms"].items())
+                lines.append(
+                    f"K={s['envs']}: {s['total_ms']:.2f} ms per frame ({parts}); bound "
+                    f"{s['frames_per_s_per_core_bound']:.0f} frames/s per core, {s['speedup_vs_first']:.2f}x K={r['settings'][0]['envs']}"
+                )
+            return "\n".join(lines)
     else:
         from iarl.bench import cluster
 
@@ -310,11 +326,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(_handler=_report)
 
     p = verbs.add_parser(
-        "bench", help="benchmarks: sim, learner, transport, cluster, console, priority, contention"
+        "bench",
+        help="benchmarks: sim, learner, transport, cluster, collection, console, priority, contention",
     )
     p.add_argument(
         "what",
-        choices=("sim", "learner", "transport", "cluster", "console", "priority", "contention"),
+        choices=("sim", "learner", "transport", "cluster", "collection", "console", "priority", "contention"),
         help="what to measure",
     )
     p.add_argument(
@@ -343,8 +360,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--envs",
         default="1,8",
-        help="drones per actor of bench cluster, a comma-separated list measured one after the other in the "
-        "same run (default: 1,8)",
+        help="drones per actor of bench cluster and bench collection, a comma-separated list measured one after "
+        "the other in the same run (default: 1,8)",
     )
     p.add_argument(
         "--preset", default="quick", help="preset whose sizes bench cluster trains with (default: quick)"
