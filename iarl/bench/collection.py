@@ -18,6 +18,7 @@ The sum is the CPU-and-wait cost of one frame on one actor; the bound of collect
 
 from __future__ import annotations
 
+import logging
 import tempfile
 import time
 from pathlib import Path
@@ -79,9 +80,15 @@ def _zenoh_round_trip(envs: int, privs: list, steps: int, log_dir: Path) -> floa
 
             remote = RemoteExpert(session, "bench", "a0", 2.0, 60.0, threading.Event(), _Quiet())
             slots = list(range(envs))
-            remote.decide(
-                slots, privs[:envs]
-            )  # the expert's start-up (its gate, the scene's plan) is not timed
+            # the expert's start-up (its gate, the scenes' plans) is not timed, nor said: the actor's "holding"
+            # warnings are for a cluster, not for a bench waiting on purpose
+            quiet = logging.getLogger("actor")
+            level = quiet.level
+            quiet.setLevel(logging.ERROR)
+            try:
+                remote.decide(slots, privs[:envs])
+            finally:
+                quiet.setLevel(level)
             return _per_call(lambda i: remote.decide(slots, privs[i % 50 : i % 50 + envs]), steps)
         finally:
             session.close()
