@@ -48,8 +48,7 @@ def flight(cluster):
         check_alive(f["sitl"], f["actor"])
         rec = read_record(f["record"])
         take = [e for e in mode_events(rec) if e["by"] == "pilot" and e["to"] == "ALTCTL"]
-        back = [e for e in mode_events(rec) if e["by"] == "pilot" and e["to"] == "OFFBOARD"]
-        back = [e for e in back if take and e["t"] > take[0]["t"]]  # not the hand-over at the start
+        back = [e for e in rec if e["type"] == "handback_switch" and take and e["t"] > take[0]["t"]]
         return back and any(e["t"] > back[0]["t"] + 2.0 for e in setpoints(rec))
 
     wait_for(handed_back_and_flying, 150, "the pilot's take-over and hand-back, then 2 s of flight", procs)
@@ -63,16 +62,22 @@ def test_end_to_end_arms_flies_offboard_and_records_the_pilots_takeover_as_g1_wi
     rec = read_record(flight["record"])
     modes = mode_events(rec)
     arm = next(e for e in rec if e["type"] == "arm")
-    # the actor takes the vehicle only on the pilot's hand-back (the mode switch to OFFBOARD), with a setpoint
+    # the actor takes the vehicle only on the pilot's hand-back (the mode switch to OFFBOARD), which the vehicle
+    # refuses without a setpoint stream, as PX4: the actor sends a setpoint and commands OFFBOARD on seeing it
     entry = next(e for e in modes if e["to"] == "OFFBOARD")
-    assert arm["by"] == "command" and entry["by"] == "pilot" and arm["t"] <= entry["t"]
-    assert not [e for e in setpoints(rec) if e["t"] < entry["t"]]  # nothing sent before the hand-back
+    handover = [e for e in rec if e["type"] == "handback_switch" and e["t"] < entry["t"]][-1]
+    refused = next(e for e in rec if e["type"] == "rejected" and e["t"] >= handover["t"])
+    assert arm["by"] == "command" and arm["t"] <= handover["t"]
+    assert refused["by"] == "pilot" and refused["t"] == handover["t"]
+    assert entry["by"] == "command" and handover["t"] < entry["t"] < handover["t"] + 1.0
+    assert not [e for e in setpoints(rec) if e["t"] < handover["t"]]  # nothing sent before the hand-back
+    assert not [e for e in modes if e["to"] == "OFFBOARD" and e["by"] == "pilot"]
     entry = {"t": setpoints(rec)[0]["t"]}  # the first flown OFFBOARD (the take-over windows count from it)
     take = next(e for e in modes if e["by"] == "pilot" and e["to"] == "ALTCTL")
-    back = next(e for e in modes if e["by"] == "pilot" and e["to"] == "OFFBOARD" and e["t"] > take["t"])
+    back = next(e for e in rec if e["type"] == "handback_switch" and e["t"] > take["t"])
     assert take["t"] - entry["t"] == pytest.approx(TAKEOVER_AT, abs=0.3)
-    # the actor stops sending once it sees the pilot's mode, and resumes after the hand-back
-    assert not [e for e in setpoints(rec) if take["t"] + 1.0 < e["t"] < back["t"]]
+    # the actor stops sending once it sees the pilot's switch, and resumes after the hand-back
+    assert not [e for e in setpoints(rec) if take["t"] + 0.2 < e["t"] < back["t"]]
     assert [e for e in setpoints(rec) if back["t"] < e["t"] < back["t"] + 1.0]
     assert not [e for e in modes if e["by"] == "failsafe"]
 

@@ -6,11 +6,13 @@ minimum hold and hysteresis). What the sticks do meanwhile: the reference policy
 `iarl.expert.expert.Expert`) or a fixed deflection, written as PWMs with the vehicle's RC calibration, so an
 actor that reads RC_CHANNELS and normalises them with RCx_MIN/TRIM/MAX recovers a_ref.
 
-How to hand back: "mode" flips the mode switch (RC_MAP_FLTMODE) to its OFFBOARD slot (the emulator accepts it;
-a real PX4 refuses Offboard without a live setpoint stream, so the actor commands it on seeing the switch),
-"channel" raises a hand-back switch channel for a second, on which the actor itself starts offboard (see the
-actor's --handback-channel). Every mode change of the pilot moves the mode switch first, so RC_CHANNELS shows
-it at once while HEARTBEAT shows the new mode up to a second later, as on PX4.
+How to hand back: "mode" flips the mode switch (RC_MAP_FLTMODE) to its OFFBOARD slot (the emulator, as PX4,
+refuses Offboard without a live setpoint stream and stays in the pilot's mode, so the actor commands Offboard on
+seeing the switch), "channel" raises a hand-back switch channel for a second, on which the actor itself starts
+offboard (see the actor's --handback-channel). Every mode change of the pilot moves the mode switch first, so
+the next RC_CHANNELS (PX4's 10 Hz stream, or the rate the actor asked for) shows it while HEARTBEAT shows the
+new mode up to a second later, as on PX4. A take-over window takes the vehicle from whatever mode the autopilot
+is in (OFFBOARD, or HOLD after a failsafe), as a safety pilot does.
 
 Scripted besides the windows: `handover_after` (the pilot hands the vehicle over that many seconds after it
 is armed, and again every HANDOVER_RETRY_S while it has not been flown in OFFBOARD: an actor only takes
@@ -25,6 +27,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from iarl.mavlink.px4 import PILOT_MODES
 from iarl.mavlink.vehicle import EmulatedVehicle
 from iarl.sim.drone import DroneState
 
@@ -103,7 +106,8 @@ class EmulatedPilot:
     def _hand_over(self, now: float) -> None:
         """The hand-back input: the mode switch to OFFBOARD, or a pulse of the hand-back channel."""
         if self.handback == "mode":
-            self.v.pilot_switch("OFFBOARD", now)
+            self.on_event({"type": "handback_switch", "t": now, "channel": self.v.mode_switch.channel})
+            self.v.pilot_switch("OFFBOARD", now)  # refused without a setpoint stream: the actor commands it
         else:
             self.v.set_channel(self.handback_channel, SWITCH_HIGH)
             self._pulse_until = now + HANDBACK_PULSE_S
@@ -115,7 +119,7 @@ class EmulatedPilot:
             self._landings.pop(0)
             self.in_control = False
             v.set_sticks(None)
-            if v.mode not in ("ALTCTL", "POSCTL", "STABILIZED", "MANUAL"):
+            if v.mode not in PILOT_MODES:
                 v.pilot_switch(self.pilot_mode, now)
             v.land(now)
         if self._handbacks and now - self.t0 >= self._handbacks[0] and self._pulse_until is None:
@@ -147,18 +151,13 @@ class EmulatedPilot:
         if v.first_offboard is None or not v.in_air:
             return
         want = self.wants_control(now)
-        if want and not self.in_control and v.mode == "OFFBOARD":
+        if want and not self.in_control and v.mode not in PILOT_MODES:
             self.in_control = True
             v.pilot_switch(self.pilot_mode, now)
             self.on_event({"type": "takeover", "t": now, "mode": v.mode})
         if not self.in_control:
             return
-        if v.mode not in (
-            "ALTCTL",
-            "POSCTL",
-            "STABILIZED",
-            "MANUAL",
-        ):  # someone else changed the mode: let go
+        if v.mode not in PILOT_MODES:  # someone else changed the mode: let go
             self.in_control = False
             v.set_sticks(None)
             return

@@ -13,8 +13,11 @@ stop offboard attitude control and switch modes:
   above hover climbs, below sinks).
 
 PX4 behaviours kept because the actor's safety depends on them: OFFBOARD is refused unless a setpoint arrived
-in the last 0.5 s; in OFFBOARD a setpoint stream silent for COM_OF_LOSS_T seconds falls back to HOLD; the
-pilot's modes fly the sticks. The physics is `iarl.sim.drone.Drone` (attitude, altitude and yaw loops at
+in the last 0.5 s, whether DO_SET_MODE or the pilot's mode switch asks for it (PX4 stays in its mode; the switch
+sits in the Offboard slot and, as PX4 acts on a change of slot only, the companion must then command Offboard);
+in OFFBOARD a setpoint stream silent for COM_OF_LOSS_T seconds falls back to HOLD; the pilot's modes fly the
+sticks; RC_CHANNELS is a periodic stream like every other (a moved switch shows in the next message, not at
+once), at 10 Hz until SET_MESSAGE_INTERVAL asks for another rate. The physics is `iarl.sim.drone.Drone` (attitude, altitude and yaw loops at
 240 Hz) and `iarl.sim.world.World` (contacts, ultrasonic rays, depth camera) in the simulation's frame;
 `iarl.mavlink.frames` converts to NED/FRD on the wire. Transport-free: the caller passes `send(bytes)`,
 feeds received datagrams to `receive` and calls `tick` often.
@@ -51,6 +54,17 @@ RATES = {
     "rc": 10.0,
 }
 OFFBOARD_SIGNAL_S = 0.5  # a setpoint this recent is needed to enter OFFBOARD
+# SET_MESSAGE_INTERVAL's message ids -> the streams of RATES (HEARTBEAT stays at its rate: PX4's is fixed)
+STREAM_OF_MSG_ID = {
+    mav.MAVLINK_MSG_ID_SYS_STATUS: "sys_status",
+    mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: "extended_sys_state",
+    mav.MAVLINK_MSG_ID_ATTITUDE: "attitude",
+    mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED: "local_position",
+    mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: "global_position",
+    mav.MAVLINK_MSG_ID_HOME_POSITION: "home",
+    mav.MAVLINK_MSG_ID_DISTANCE_SENSOR: "distance",
+    mav.MAVLINK_MSG_ID_RC_CHANNELS: "rc",
+}
 US_MIN_CM = 2
 ULTRASONIC = (
     (mav.MAV_SENSOR_ROTATION_YAW_270, 0),
@@ -159,6 +173,8 @@ class EmulatedVehicle:
         ranges: tuple[int, ...] = (270, 0, 90),
         hidden_params: tuple[str, ...] = (),
         takeoff_on_arm: bool = True,
+        rc_hz: float = RATES["rc"],
+        fixed_rates: bool = False,
     ) -> None:
         """`start`: (x, y, yaw) in the simulation's frame, also the local NED origin (default the scene's
         start); `stick_tilt`: the tilt a full stick commands in the pilot's modes (default the simulation's
@@ -168,7 +184,9 @@ class EmulatedVehicle:
         fitted, as yaw degrees (270 left, 0 front, 90 right); `hidden_params`: parameters never answered (a
         read of them times out, as over a lossy link); `takeoff_on_arm`: an armed command puts the vehicle in a
         hover at the flight height at once (the default: the take-off is not emulated), or with False leaves it
-        armed and idle on the ground, as PX4 before a take-off."""
+        armed and idle on the ground, as PX4 before a take-off; `rc_hz`: the RC_CHANNELS rate at start (PX4's 10
+        Hz); `fixed_rates`: SET_MESSAGE_INTERVAL is acknowledged but the rates stay (as a PX4 whose link has no
+        room for more), else a requested interval is honoured, as PX4 does."""
         base = sim or SimConfig()
         self.stick = stick or px4.StickMap()
         self.stick_tilt = base.max_tilt if stick_tilt is None else stick_tilt
@@ -191,7 +209,9 @@ class EmulatedVehicle:
         self.on_event = on_event or (lambda _e: None)
         self.mav = mav.MAVLink(_Writer(send), srcSystem=system_id, srcComponent=mav.MAV_COMP_ID_AUTOPILOT1)
         self.mav.robust_parsing = True
-        self.rates = dict(RATES, heartbeat=heartbeat_hz)
+        self.rates = dict(RATES, heartbeat=heartbeat_hz, rc=rc_hz)
+        self.default_rates = dict(self.rates)
+        self.fixed_rates = fixed_rates
         self._next = {name: now for name in self.rates}
         self.t_boot = now
         self.t_physics = now
@@ -240,26 +260,38 @@ class EmulatedVehicle:
         self.mode = name
         if name == "OFFBOARD":
             self._offboard_since = now  # the loss timer starts at the switch (a pilot's hand-back included)
-            fresh = self.setpoint is not None and now - self.setpoint.t <= OFFBOARD_SIGNAL_S
-            if self.first_offboard is None and fresh:
+            if self.first_offboard is None and self.offboard_signal(now):
                 self.first_offboard = now
         # a mode change takes the current altitude and heading as the ones to hold
         self.z_ref = max(self.drone.s.z, 0.2) if self.armed else self.cfg.height
         self.yaw_ref = self.drone.s.yaw
         # no HEARTBEAT at once: PX4's heartbeat stream keeps its rate, the new mode shows in the next one
 
-    def pilot_switch(self, name: str, now: float) -> None:
-        """The pilot moves the mode switch to `name`'s slot: RC_CHANNELS shows it at once, the mode follows
-        (as PX4 switches on a change of slot)."""
+    def offboard_signal(self, now: float) -> bool:
+        """A setpoint arrived in the last OFFBOARD_SIGNAL_S: PX4's condition for entering OFFBOARD."""
+        return self.setpoint is not None and now - self.setpoint.t <= OFFBOARD_SIGNAL_S
+
+    def pilot_switch(self, name: str, now: float) -> bool:
+        """The pilot moves the mode switch to `name`'s slot: the next RC_CHANNELS shows it (the stream keeps its
+        period, as PX4's), and the mode follows at once, as PX4 switches on a change of slot, except into
+        OFFBOARD without a setpoint stream, which PX4 refuses ("offboard signal not available"): the switch
+        stays in the Offboard slot and the mode where it was. False when refused."""
         sw = self.mode_switch
         if sw.channel and name in sw.slots:
             if sw.selected(self.rc) == name and self.mode != name:
+                if name == "OFFBOARD":
+                    return False  # no change of slot: PX4 does nothing
                 # PX4 changes mode only on a change of slot: a pilot whose switch already sits there flicks
                 # it to another of the pilot's modes
                 name = next(m for m in sw.slots if m in px4.PILOT_MODES and m != name)
             self.rc[sw.channel] = sw.pwm_for(name)
-            self._next["rc"] = now
+        if name == "OFFBOARD" and self.mode != name and not self.offboard_signal(now):
+            self.on_event(
+                {"type": "rejected", "t": now, "mode": name, "by": "pilot", "why": "no setpoint stream"}
+            )
+            return False
         self.set_mode(name, now, "pilot")
+        return True
 
     @property
     def in_air(self) -> bool:
@@ -276,8 +308,7 @@ class EmulatedVehicle:
         """The pilot's right stick at (pitch, roll) in [-1, 1] (None: centred), as PWMs on the mapped channels."""
         p, r = (0.0, 0.0) if a_ref is None else a_ref
         self.rc[self.stick.pitch_channel] = self.stick.pitch.pwm(p)
-        self.rc[self.stick.roll_channel] = self.stick.roll.pwm(r)
-        self._next["rc"] = min(self._next["rc"], self.t_physics)  # a new stick position goes out at once
+        self.rc[self.stick.roll_channel] = self.stick.roll.pwm(r)  # in the next RC_CHANNELS, as on PX4
 
     def set_channel(self, channel: int, pwm: int) -> None:
         self.rc[channel] = int(pwm)
@@ -319,12 +350,13 @@ class EmulatedVehicle:
                 self.on_event({"type": "arm" if arm else "disarm", "t": now, "by": "command"})
         elif c == mav.MAV_CMD_DO_SET_MODE:
             name = px4.mode_of_set_mode(msg.param2, msg.param3) if int(msg.param1) & 1 else "UNKNOWN"
-            fresh = self.setpoint is not None and now - self.setpoint.t <= OFFBOARD_SIGNAL_S
             if name == "UNKNOWN":
                 result = mav.MAV_RESULT_DENIED
-            elif name == "OFFBOARD" and not fresh:
+            elif name == "OFFBOARD" and not self.offboard_signal(now):
                 result = mav.MAV_RESULT_TEMPORARILY_REJECTED  # PX4: "offboard signal not available"
-                self.on_event({"type": "rejected", "t": now, "mode": name, "why": "no setpoint stream"})
+                self.on_event(
+                    {"type": "rejected", "t": now, "mode": name, "by": "command", "why": "no setpoint stream"}
+                )
             else:
                 self.set_mode(name, now, "command")
         elif c == mav.MAV_CMD_REQUEST_MESSAGE:
@@ -333,10 +365,12 @@ class EmulatedVehicle:
         elif c == mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             self._send_requested(mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION, now)
         elif c == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
-            pass  # accepted; the rates stay those of RATES
+            self._set_interval(int(msg.param1), float(msg.param2), now)
         else:
             result = mav.MAV_RESULT_UNSUPPORTED
-        if c != mav.MAV_CMD_SET_MESSAGE_INTERVAL and c != mav.MAV_CMD_REQUEST_MESSAGE:
+        if c == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
+            self.on_event({"type": "interval", "t": now, "message": int(msg.param1), "us": float(msg.param2)})
+        elif c != mav.MAV_CMD_REQUEST_MESSAGE:
             self.on_event(
                 {
                     "type": "command",
@@ -347,6 +381,16 @@ class EmulatedVehicle:
                 }
             )
         self._ack(msg, result)
+
+    def _set_interval(self, msg_id: int, interval_us: float, now: float) -> None:
+        """MAV_CMD_SET_MESSAGE_INTERVAL as PX4: interval in microseconds, 0 the default rate, -1 off (kept on
+        here: the actor needs every stream); with `fixed_rates` acknowledged and ignored."""
+        name = STREAM_OF_MSG_ID.get(msg_id)
+        if name is None or self.fixed_rates or interval_us < 0:
+            return
+        hz = self.default_rates[name] if interval_us == 0 else 1e6 / max(interval_us, 1e3)  # at most 1 kHz
+        self.rates[name] = hz
+        self._next[name] = min(self._next[name], now + 1.0 / hz)
 
     def _send_requested(self, msg_id: int, now: float) -> bool:
         if msg_id == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
@@ -398,8 +442,9 @@ class EmulatedVehicle:
             if msg.param_index < 0
             else (self._param_names[msg.param_index] if msg.param_index < len(self._param_names) else None)
         )
+        self.on_event({"type": "param_read", "t": now, "name": name, "answered": name in self.params})
         if name in self.params:
-            self._send_param(name)
+            self._send_param(name)  # a name it lacks: PX4 answers nothing (the reader times out)
 
     def _on_param_request_list(self, msg: Any, now: float) -> None:
         for name in self._param_names:

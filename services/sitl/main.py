@@ -15,12 +15,16 @@ The vehicle starts disarmed, on the ground, in `--start-mode` (or, with --armed,
 pilot's take-off); arming it puts it in a hover at the flight height at once (the take-off is not emulated).
 
 As PX4: HEARTBEAT at 1 Hz (`--heartbeat-hz`), strictly periodic, so a mode change shows up to a second late
-while the pilot's mode switch (RC_MAP_FLTMODE = 5 with COM_FLTMODE1..6) shows in RC_CHANNELS at once. Scripted
+while the pilot's mode switch (RC_MAP_FLTMODE = 5 with COM_FLTMODE1..6) shows in the next RC_CHANNELS (a
+periodic stream too: 10 Hz, or the rate SET_MESSAGE_INTERVAL asks). Scripted
 transitions for the actor's safety tests: `--handover-after` (the pilot hands the vehicle over once armed),
-`--land-at` (the pilot lands and stays armed), `--blackout` (the link goes silent both ways), `--ranges`
-(which range sensors are fitted), `--hide-param` (a parameter whose read times out) and `--arm-on-ground`
-(an armed command leaves the vehicle idle on the ground). SIGUSR1 makes the pilot work the hand-back input
-once, at a moment a test chooses.
+`--land-at` (the pilot lands and stays armed), `--blackout` (the link goes silent both ways),
+`--blackout-from-vehicle` (only the vehicle's messages are lost: the actor's still arrive), `--ranges` (which
+range sensors are fitted), `--hide-param` (a parameter PX4 lacks: its read is never answered), `--arm-on-ground`
+(an armed command leaves the vehicle idle on the ground), `--rc-hz` and `--fixed-rates` (the RC_CHANNELS rate,
+and a vehicle that ignores SET_MESSAGE_INTERVAL). As PX4, the pilot's switch to Offboard is refused without a
+setpoint stream (the actor must command it). SIGUSR1 makes the pilot work the hand-back input once, at a moment
+a test chooses.
 """
 
 from __future__ import annotations
@@ -197,6 +201,26 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         help="the MAVLink link goes silent both ways AT seconds after the first OFFBOARD for DURATION seconds; repeatable",
     )
     p.add_argument(
+        "--blackout-from-vehicle",
+        type=_window,
+        action="append",
+        default=[],
+        metavar="AT:DURATION",
+        help="only the vehicle's messages are lost (what the actor sends still arrives) AT seconds after the first "
+        "OFFBOARD for DURATION seconds; repeatable",
+    )
+    p.add_argument(
+        "--rc-hz",
+        type=float,
+        default=10.0,
+        help="RC_CHANNELS per second until SET_MESSAGE_INTERVAL asks otherwise (default: 10, as PX4)",
+    )
+    p.add_argument(
+        "--fixed-rates",
+        action="store_true",
+        help="acknowledge SET_MESSAGE_INTERVAL but keep the rates (a PX4 whose link has no room for more)",
+    )
+    p.add_argument(
         "--ranges",
         default="left,front,right",
         help="the range sensors fitted, of left,front,right (DISTANCE_SENSOR orientations 270, 0, 90); 'none' for none (default: all three)",
@@ -301,7 +325,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     from iarl.wire import keys
 
     keys.check_name(args.actor, "actor")
-    for name in ("depth_hz", "offboard_loss", "heartbeat_hz"):
+    for name in ("depth_hz", "offboard_loss", "heartbeat_hz", "rc_hz"):
         if getattr(args, name) <= 0:
             raise ServiceError(f"--{name.replace('_', '-')} must be positive")
     orient = {"left": 270, "front": 0, "right": 90}
@@ -326,6 +350,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             "blackout",
             "link_back",
             "handover",
+            "interval",
         ):
             log.info("%s", {k: v for k, v in event.items() if k != "type"} | {"event": event["type"]})
         if record is not None:
@@ -342,19 +367,21 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     peer = {"addr": args.target}
 
     t0 = time.monotonic()
-    blackout = {"on": False}
+    blackout = {"both": False, "from_vehicle": False}
 
     def in_blackout(now: float) -> bool:
+        """Update both outages; True while the link is down both ways (what arrives is lost too)."""
         first = vehicle.first_offboard
-        on = first is not None and any(w.at <= now - first < w.at + w.duration for w in args.blackout)
-        if on != blackout["on"]:
-            blackout["on"] = on
-            on_event({"type": "blackout" if on else "link_back", "t": now})
-        return on
+        for kind, windows in (("both", args.blackout), ("from_vehicle", args.blackout_from_vehicle)):
+            on = first is not None and any(w.at <= now - first < w.at + w.duration for w in windows)
+            if on != blackout[kind]:
+                blackout[kind] = on
+                on_event({"type": "blackout" if on else "link_back", "t": now, "direction": kind})
+        return blackout["both"]
 
     def send(data: bytes) -> None:
-        if blackout["on"]:
-            return  # the radio link is down: nothing goes out
+        if blackout["both"] or blackout["from_vehicle"]:
+            return  # the radio link is down (this way at least): nothing goes out
         # nobody listening yet (ICMP port unreachable) or a full buffer: MAVLink is lossy, as a radio link is
         with contextlib.suppress(OSError):
             sock.sendto(data, peer["addr"])
@@ -374,6 +401,8 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         ranges=tuple(orient[x] for x in fitted),
         hidden_params=tuple(args.hide_param),
         takeoff_on_arm=not args.arm_on_ground,
+        rc_hz=args.rc_hz,
+        fixed_rates=args.fixed_rates,
     )
     pilot = None
     if args.pilot != "none":
