@@ -2,8 +2,9 @@
 127.0.0.1 with a router and a learner (this module's `cluster`, started once): a fresh actor next to an armed
 vehicle in HOLD waits for the pilot's hand-back, a take-over at a 1 Hz HEARTBEAT is labelled from the switch and
 stops the setpoints, a landing refuses the next hand-back; --arm arms only once everything is present and
-disarms on exit; a hand-back refused in the air says why once; link blackout and a killed vehicle; a second
-actor on the vehicle's port, SIGINT in the connect wait, and an unreadable channel map.
+disarms on exit; a hand-back refused in the air says why once; link blackout and a killed vehicle (no mode
+command sent blind); a second actor on the vehicle's port, SIGINT in the connect wait, an unreadable channel map,
+and a PX4 without the optional RC_MAP_OFFB_SW (one request, no retries).
 """
 
 from __future__ import annotations
@@ -135,7 +136,7 @@ def test_takeover_at_1hz_heartbeat_is_labelled_from_the_switch_within_200ms_and_
 
 
 @pytest.mark.slow
-def test_pilot_lands_armed_and_raises_the_switch_no_offboard_and_the_refusal_logged(transitions):
+def test_pilot_lands_armed_and_raises_the_switch_no_offboard_and_the_refusal_logged(cluster, transitions):
     rec, text = transitions["rec"], transitions["log"]
     landed = next(e for e in rec if e["type"] == "landed")
     assert landed["armed"]
@@ -146,6 +147,21 @@ def test_pilot_lands_armed_and_raises_the_switch_no_offboard_and_the_refusal_log
     assert not [e for e in commands(rec, 176) if e["t"] > landed["t"] and e["params"][1] == 6]
     assert not [e for e in mode_events(rec) if e["t"] > landed["t"] and e["to"] == "OFFBOARD"]
     assert text.count("hand-back refused: on the ground") == 1
+    # the landing's steps are no expert data: the episode ends once the vehicle is down, none starts after
+    ends = [ln for ln in text.splitlines() if "ended (not recording under the pilot: " in ln]
+    assert len(ends) == 1 and "m below 0.5 m (landing or landed)" in ends[0]
+    assert " starts" not in text.split(ends[0], 1)[1]
+
+    def landing_episode():
+        chunks = cluster["tap"].of("trans")
+        last = [c for c in chunks if c.ends_episode]
+        return [c for c in chunks if c.episode == last[-1].episode] if last else None
+
+    g = np.concatenate(
+        [c.g for c in wait_for(landing_episode, 30, "the landing's chunks", [transitions["actor"]])]
+    )
+    trailing = len(g) - int(np.flatnonzero(g == 0)[-1]) - 1  # the landing take-over's g = 1 steps
+    assert trailing <= 2, f"{trailing} steps of the landing recorded as expert data"
 
 
 @pytest.mark.slow
@@ -260,7 +276,7 @@ def test_a_refused_handback_in_the_air_is_logged_with_its_reason_once_and_sends_
 
 
 @pytest.mark.slow
-def test_link_blackout_and_a_killed_vehicle_say_link_lost_once_each_with_bounded_holds(cluster):
+def test_link_blackout_and_a_killed_vehicle_say_link_lost_once_each_and_command_nothing_blind(cluster):
     udp = free_udp_port()
     sitl, record = sitl_proc(cluster, "link", udp, ["--armed", "--scene", "empty", "--pilot-stick", "0,0",
                                                     "--handover-after", "1", "--blackout", "2:4"])  # fmt: skip
@@ -277,25 +293,26 @@ def test_link_blackout_and_a_killed_vehicle_say_link_lost_once_each_with_bounded
     back = next(e for e in rec if e["type"] == "link_back")
     assert [e for e in setpoints(rec) if e["t"] < blackout["t"]]  # the actor was flying when the link went
     assert not [e for e in setpoints(rec) if e["t"] > back["t"]]  # no flying again without a hand-back
+    # no mode command while the pilot's switch could not be seen, nor after: PX4's offboard-loss failsafe
+    # (COM_OF_LOSS_T, 1 s here) ended Offboard, and the actor found the vehicle in HOLD after the return
+    assert not [e for e in commands(rec, 176) if e["t"] > blackout["t"]]
+    failsafe = [e for e in mode_events(rec) if e["by"] == "failsafe"]
+    assert [(e["from"], e["to"]) for e in failsafe] == [("OFFBOARD", "HOLD")]
+    assert blackout["t"] + 1.0 - 0.1 <= failsafe[0]["t"] <= blackout["t"] + 1.0 + 0.2
     sitl.kill()
     killed = time.monotonic()
-    wait_for(lambda: "giving up after" in actor.text(), 30, "the actor to give up", [actor], every=0.05)
+    wait_for(lambda: ": giving up" in actor.text(), 30, "the actor to give up", [actor], every=0.05)
     # --link-timeout, --link-lost-exit, --drain-timeout and a margin: the actor's own decision, timed at its
     # error line; the interpreter's exit after it (torch's teardown) takes seconds more on a loaded machine
     took = time.monotonic() - killed
     assert 1.0 + 5.0 - 0.2 <= took <= 1.0 + 5.0 + 1.0 + 2.0
     assert actor.proc.wait(timeout=30) == 2
     text = actor.text()
-    lost = [ln for ln in text.splitlines() if "vehicle link lost" in ln]
-    assert text.count("vehicle link lost: no MAVLink") == 2  # once per loss
-    assert "commanding Hold every 2s" in lost[0] and "the pilot had control" in lost[1]
-    # the blackout's Hold attempts: one at the loss, then at most one per 2 s
-    returned = next(ln for ln in text.splitlines() if "vehicle link back after" in ln)
-    lost_for = float(returned.split("vehicle link back after ")[1].split("s")[0])
-    attempts = int(returned.split("(")[1].split()[0])
-    assert 1 <= attempts <= lost_for / 2 + 1
-    gave_up = next(ln for ln in text.splitlines() if "giving up after" in ln)
-    assert int(gave_up.split("giving up after ")[1].split()[0]) <= 5 / 2 + 1  # one Hold per 2 s
+    lost = [ln for ln in text.splitlines() if "vehicle link lost: no MAVLink" in ln]
+    assert len(lost) == 2  # once per loss
+    assert "setpoints stopped and no mode command" in lost[0] and "the pilot had control" in lost[1]
+    assert text.count("after the link's return the vehicle is in HOLD: commanding nothing") == 1
+    assert "vehicle link lost for 5s (--link-lost-exit 5): giving up" in text
     # every stream stopped together: the hold is the link's, never a sensor's, however the streams' last
     # messages were spaced (the 10 Hz ranges used to go stale before the 1 s link timeout and take the blame)
     assert "range sensor" not in text and "ultrasonic" not in text and "position or attitude" not in text
@@ -345,3 +362,26 @@ def test_an_unreadable_channel_map_is_one_line_and_no_flight(cluster):
     assert "cannot read the vehicle parameter RC_MAP_ROLL" in text and "not flying" in text
     assert "Traceback" not in text and not setpoints(read_record(record))
     sitl.stop()
+
+
+@pytest.mark.slow
+def test_a_vehicle_without_the_optional_offboard_switch_parameter_costs_one_request_and_no_retries(cluster):
+    udp = free_udp_port()
+    # a PX4 without RC_MAP_OFFB_SW: it answers nothing for that name (MAVSDK's read would retry six times, 3 s)
+    sitl, record = sitl_proc(cluster, "nooffb", udp, ["--armed", "--scene", "empty", "--pilot", "none", "--no-zenoh",
+                                                      "--hide-param", "RC_MAP_OFFB_SW"])  # fmt: skip
+    actor = actor_proc(
+        cluster, "nooffb", ["--system-address", f"udpin://127.0.0.1:{udp}", "--connect-wait", "60"]
+    )
+    wait_for(lambda: "vehicle found" in actor.text(), 90, "the actor's vehicle parameters", [sitl, actor])
+    time.sleep(0.5)
+    assert actor.stop() == 0
+    sitl.stop()
+    rec, text = read_record(record), actor.text()
+    asked = [e for e in rec if e["type"] == "param_read" and e["name"] == "RC_MAP_OFFB_SW"]
+    assert len(asked) == 1 and not asked[0]["answered"]  # one request, never repeated
+    assert "vehicle parameter RC_MAP_OFFB_SW: no answer to its one request, this vehicle has none" in text
+    took = float(text.split("vehicle found (parameters read in ")[1].split("s)")[0])
+    assert took < 3.0  # all the parameters in less than the six retries alone took
+    found = next(ln for ln in text.splitlines() if "vehicle found" in ln)
+    assert "mode switch ch5" in found and "offboard switch" not in found  # flies with the mode switch alone

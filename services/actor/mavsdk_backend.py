@@ -17,6 +17,7 @@ import logging
 import os
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import NoReturn
 
@@ -153,6 +154,8 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         m["version"].set(w.version)
         log.info("weights version %d loaded; connecting to the vehicle on %s", w.version, args.system_address)
         vehicle = Vehicle(args, stop)
+        t_params = time.monotonic()
+        vehicle.ask_optional("RC_MAP_OFFB_SW")  # answered (or not) while the required ones are read
         stick, switch = vehicle.stick_map(), vehicle.mode_switch()
         if not args.handback_channel and "OFFBOARD" not in switch.slots and not switch.offboard_channel:
             raise ServiceError(
@@ -164,10 +167,12 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             if args.hover_thrust is not None
             else vehicle.param_float("MPC_THR_HOVER", "hover thrust", 0.5)
         )
-        guard = TakeoverGuard(switch)
+        guard = TakeoverGuard(switch)  # the state machine makes it wake its loop on a take-over
         vehicle.tel.on_rc_hook = guard.on_rc
         log.info(
-            "vehicle found: RC roll ch%d, pitch ch%d; mode switch ch%d (slots %s)%s; hand-back by %s; hover thrust %.2f",
+            "vehicle found (parameters read in %.1fs): RC roll ch%d, pitch ch%d; mode switch ch%d (slots %s)%s; "
+            "hand-back by %s; hover thrust %.2f",
+            time.monotonic() - t_params,
             stick.roll_channel,
             stick.pitch_channel,
             switch.channel,

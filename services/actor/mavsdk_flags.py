@@ -14,9 +14,12 @@ and after a lost link it flies only once it has watched the pilot's hand-back ha
 switch, or the mode switch to its OFFBOARD slot, seen off then on), and only through one entry gate (armed,
 in the air, inside --alt-band and the geofence, fresh depth / ranges / position / RC, weights loaded). A refused
 entry is logged with its reason once. The take-over is read from RC_CHANNELS (the mode switch of RC_MAP_FLTMODE
-with COM_FLTMODE1..6, or RC_MAP_OFFB_SW) the moment it arrives, besides HEARTBEAT (1 Hz on PX4): from then on
-no setpoint goes out, the steps are g = 1 and the sticks (RC_MAP_ROLL / RC_MAP_PITCH with RCx_MIN / TRIM / MAX
-/ REV / DZ) are a_ref. A channel map that cannot be read is said in one line and the actor does not fly.
+with COM_FLTMODE1..6, or RC_MAP_OFFB_SW), asked of the vehicle at 20 Hz (SET_MESSAGE_INTERVAL; PX4 streams 10
+Hz), and decided the moment the message arrives, not at the next decision, besides HEARTBEAT (1 Hz on PX4):
+from then on no setpoint goes out, the steps are g = 1 and the sticks (RC_MAP_ROLL / RC_MAP_PITCH with RCx_MIN /
+TRIM / MAX / REV / DZ) are a_ref, as long as the vehicle is in the air (a landed vehicle's steps are not
+recorded). A channel map that cannot be read is said in one line and the actor does not fly; the optional
+RC_MAP_OFFB_SW is asked once, and its absence costs no retries.
 
 Observations, built exactly as the simulation's (`iarl.sim.sensors.Sensors.encode`): the depth image of the
 companion computer's camera from Zenoh (`iarl/<run>/depth/<actor>`, format in `iarl.mavlink.depth`), the
@@ -29,10 +32,14 @@ Safety: it arms only with --arm, only once everything needed to fly is present (
 position, RC, weights), and disarms on exit if it armed and the vehicle never left the ground. Stale
 observations (depth older than --max-obs-age, ultrasonic, position or RC likewise) or a learner gone for
 --max-learner-gap make it hold: a level setpoint at once, PX4's Hold mode after --hold-timeout. Leaving the
---geofence box around the entry point ends offboard and commands Hold. When every stream from the vehicle
+--geofence box around the entry point ends offboard and commands Hold. The pilot's take-over always wins: no
+Hold goes out unless a fresh RC_CHANNELS shows the pilot's switch away from the pilot's modes (else the actor
+stops its setpoints and PX4's offboard-loss failsafe ends Offboard). When every stream from the vehicle
 (HEARTBEAT, telemetry, RC, ranges) stopped together for half of --max-obs-age, the cause is the link, not a
-sensor: it holds level, and no MAVLink for --link-timeout is "vehicle link lost" (said once): setpoints stop,
-Hold is commanded once every LINK_HOLD_PERIOD_S (2 s) if the actor had control, and the actor exits after
+sensor: it holds level, and no MAVLink for --link-timeout is "vehicle link lost" (said once): setpoints stop and
+no command goes out while the pilot's switch cannot be seen (PX4's offboard-loss failsafe, COM_OF_LOSS_T then
+COM_OBL_ACT, ends Offboard; set COM_OBL_ACT to Hold); after the link's return Hold is commanded only if a
+HEARTBEAT from after it still shows Offboard with the switch away from the pilot's modes; the actor exits after
 --link-lost-exit (or waits; 0).
 One actor per vehicle connection: a second on the same port exits with one line. SIGINT / SIGTERM stop it
 within a second in every wait.

@@ -4,7 +4,14 @@ per decision (10 Hz) with a `Snapshot` of the vehicle; the transitions are drawn
 Before the states, every tick: the Zenoh inputs are drained, the link is watched (a lost link overrides every
 state: `_watch_link`), and --arm is looked after (`_arming`). Every way into offboard goes through
 `_try_entry`, the one entry gate; every way out to PX4's Hold through `_hold`, after which the actor waits for
-a hand-back it watched.
+a hand-back it watched. Every Hold passes `hold_refusal` (services/actor/mavsdk_safety.py) on a snapshot taken
+just before it goes out: the pilot's take-over always wins, and a Hold the actor cannot know to be safe (the
+link lost, RC_CHANNELS stale, the pilot's switch in a pilot's mode) is not sent; the setpoints stop instead and
+PX4's offboard-loss failsafe, which acts only on a vehicle still in Offboard, ends it.
+
+A take-over in RC_CHANNELS is decided when the message arrives: the take-over guard (MAVSDK's thread) blocks
+the setpoints and wakes the loop, which makes the pilot's first step at once and steps on from there, instead
+of at the next 10 Hz tick; a HEARTBEAT showing a pilot's mode, when it comes first, wakes it too.
 """
 
 from __future__ import annotations
@@ -24,6 +31,8 @@ from services.actor.mavsdk_safety import (
     State,
     TakeoverGuard,
     entry_refusal,
+    hold_refusal,
+    pilot_step_refusal,
     reason_key,
 )
 from services.actor.mavsdk_telemetry import US_NAMES, Snapshot
@@ -39,7 +48,8 @@ HANDBACK_OFF_PWM = 1300
 HB_PERIOD_S = (
     1.5  # a heartbeat this much after an event is surely from after it (PX4 sends HEARTBEAT at 1 Hz)
 )
-LINK_HOLD_PERIOD_S = 2.0  # with the link lost, Hold is commanded at most once per this period
+LINK_RECHECK_S = 2.5  # after the link's return, how long to wait for a HEARTBEAT (1 Hz) sent after it
+RC_RATE_CHECK_N = 20  # RC_CHANNELS messages whose spacing tells the rate the vehicle streams them at
 LINK_SILENT = "vehicle link silent"  # a hold's reason while nothing comes from the vehicle
 IN_CONTROL = (
     State.FLYING,
@@ -98,7 +108,18 @@ class MavsdkActor:
         self.link_lost_since: float | None = None
         self.link_quiet = False  # nothing from the vehicle for half of --max-obs-age, at the last tick
         self.link_back_t = -math.inf  # when the vehicle was last heard again after such a silence
-        self.link_hold_t, self.link_holds, self.had_control = -math.inf, 0, False
+        self.had_control = False  # the actor was in control when the link was lost
+        self.silence_t = -math.inf  # the last message from the vehicle before the link was lost
+        self.recheck_until: float | None = None  # after the link's return: the vehicle's mode still to check
+        # set by the take-over guard when RC_CHANNELS shows the pilot's switch, or by a HEARTBEAT with a new
+        # pilot's mode (it can come first: PX4 sends it with the mode of the moment, RC_CHANNELS on its period)
+        self.wake = threading.Event()
+        if guard is not None:
+            guard.on_seen = self.wake.set
+        if vehicle is not None:
+            vehicle.tel.on_mode_hook = self._on_mode
+        self.rc_rate_said = False
+        self.started_t = time.monotonic()
         self.we_armed, self.left_ground = False, False
         self.arm_sent_t: float | None = None
         self.handlers = {
@@ -119,7 +140,8 @@ class MavsdkActor:
         tick = time.monotonic()
         while not self.stop.is_set() and not (a.max_episodes and self.episodes.episodes >= a.max_episodes):
             tick += dt
-            self.stop.wait(max(0.0, tick - time.monotonic()))
+            if self._sleep_until(tick):
+                tick = time.monotonic()  # the pilot's first step is now; the steps go on 0.1 s apart from it
             if time.monotonic() - tick > 1.0:  # far behind (a long stall): resynchronise
                 tick = time.monotonic()
             now = time.monotonic()
@@ -128,13 +150,37 @@ class MavsdkActor:
             self._track_link(now)
             if not self._watch_link(now):
                 continue
+            v.keep_rc_rate(now)
+            self._say_rc_rate()
             s = v.tel.snapshot()
+            self._after_link_return(now, s)
             self._arming(now, s)
             if self.we_armed and s.in_air:
                 self.left_ground = True
             rc_fresh = now - s.rc_t <= a.max_obs_age
             edge = self.handback.update(s.rc, rc_fresh)
             self.handlers[self.state](now, s, rc_fresh, edge)
+
+    def _on_mode(self, mode: str) -> None:
+        from iarl.mavlink import px4
+
+        if mode in px4.PILOT_MODES:
+            self.wake.set()
+
+    def _sleep_until(self, t: float) -> bool:
+        """Wait until `t` (monotonic) or `stop`; True, early, when the take-over guard saw the pilot's switch
+        in RC_CHANNELS (or a HEARTBEAT showed a pilot's mode) while the actor has the vehicle: the take-over is
+        decided on the message's arrival (its period is the whole of the delay), not at the next tick. Slices
+        of 50 ms keep `stop` honoured."""
+        while not self.stop.is_set():
+            left = t - time.monotonic()
+            if left <= 0:
+                return False
+            if self.wake.wait(min(left, 0.05)):
+                self.wake.clear()
+                if self.state in IN_CONTROL:
+                    return True
+        return False
 
     # --- the states -------------------------------------------------------------------------------------------
     def _waiting(self, now: float, s: Snapshot, rc_fresh: bool, edge: bool) -> None:
@@ -217,7 +263,10 @@ class MavsdkActor:
         if edge and self._try_entry(now, s, "the pilot's hand-back"):
             return
         a_ref = self.stick.a_ref(s.rc) if rc_fresh else None
-        problem = self._problem(now, s)
+        # a landed vehicle's steps (and the landing's last metre) are no demonstration: not expert data
+        problem = self._problem(now, s) or pilot_step_refusal(
+            armed=s.armed, in_air=s.in_air, altitude=s.altitude, floor=self.args.alt_band[0]
+        )
         if problem is not None or a_ref is None:
             if self.episodes.episode is not None:
                 self._end_episode(f"not recording under the pilot: {problem or 'no stick positions'}")
@@ -235,10 +284,17 @@ class MavsdkActor:
         if refusal is not None:
             log.warning("%s refused: %s", why, refusal)
             return False
+        # the one mode command not judged by `hold_refusal`: it answers the pilot's own hand-back, seen this
+        # tick in a fresh RC_CHANNELS (the gate wants it fresh). With the mode switch as the hand-back input,
+        # the switch must still select Offboard in what arrived since this tick's snapshot; with
+        # --handback-channel the mode switch stays in a pilot's slot by design, the hand-back switch decides
+        latest = self.vehicle.tel.snapshot()
+        if not self.args.handback_channel and self._handback_on(latest.rc) is not True:
+            log.warning("%s refused: the pilot's switch left Offboard again", why)
+            return False
         self._fix_frame(s)
-        self.guard.arm(
-            s.rc
-        )  # the switch's position at entry: any move to a pilot mode from here is a take-over
+        # the switch's position at entry: any move to a pilot mode from here is a take-over
+        self.guard.arm(latest.rc)
         self._level()  # PX4 needs a setpoint before it enters offboard
         self.vehicle.set_mode("OFFBOARD")
         self.enter_sent_t, self.hb_confirmed = now, False  # heartbeats from before this entry say nothing
@@ -291,10 +347,61 @@ class MavsdkActor:
         self._level()
 
     def _hold(self, now: float, why: str) -> None:
-        """End offboard into PX4's Hold; the actor waits for a fresh hand-back after it."""
+        """End offboard into PX4's Hold (if `hold_refusal` allows); the actor waits for a fresh hand-back after
+        it, sending no setpoints."""
         self._end_episode(f"hold: {why}")
-        self.vehicle.set_mode("HOLD")
+        self._command_hold(why)
         self._wait_for_handback()
+
+    def _command_hold(self, why: str) -> bool:
+        """Command Hold, judged on a snapshot taken now, just before it goes out (an RC_CHANNELS that arrived
+        since the tick's snapshot counts). Refused: said, and nothing sent; the actor's setpoints stop (it
+        waits), so PX4's offboard-loss failsafe ends Offboard by itself, and only if the pilot has not taken
+        the vehicle. True: sent."""
+        now = time.monotonic()
+        s = self.vehicle.tel.snapshot()
+        refusal = self._hold_refusal(now, s)
+        if refusal is not None:
+            log.warning(
+                "not commanding Hold (%s): %s; no setpoints, the vehicle's offboard-loss failsafe ends offboard",
+                why,
+                refusal,
+            )
+            return False
+        self.vehicle.set_mode("HOLD")
+        return True
+
+    def _hold_refusal(self, now: float, s: Snapshot) -> str | None:
+        from iarl.mavlink import px4
+
+        # a HEARTBEAT counts once it is surely from after the entry (one showing OFFBOARD, or a full period on)
+        counts = self.hb_confirmed or s.hb_t - self.enter_sent_t > HB_PERIOD_S
+        return hold_refusal(
+            link_up=self.link_lost_since is None and now - s.link_t <= self.args.link_timeout,
+            rc_age=now - s.rc_t,
+            max_rc_age=self.args.max_obs_age,
+            taken_over=self.guard.blocked(),
+            pilot_selects=self._pilot_selects(s.rc),
+            pilot_mode=s.mode if s.mode in px4.PILOT_MODES and counts else None,
+        )
+
+    def _pilot_selects(self, rc: dict) -> str | None:
+        """The pilot's mode that the pilot's switches give the pilot now (None: none). With the mode switch as
+        the hand-back input any pilot's slot is the pilot's; with --handback-channel the pilot leaves the mode
+        switch in a pilot's slot while the actor flies, so only a move from its slot at the entry counts. The
+        offboard switch on (older PX4) selects Offboard whatever the mode switch says."""
+        from iarl.mavlink import px4
+
+        sw = self.switch
+        offb = sw.offboard_on(rc)
+        if offb:
+            return None
+        sel = sw.selected(rc)
+        if sel in px4.PILOT_MODES and (not self.args.handback_channel or self.guard.moved_from_entry(rc)):
+            return sel
+        if offb is False and self.guard.entry_offb:
+            return "the mode switch's mode (the offboard switch off)"
+        return None
 
     def _wait_for_handback(self) -> None:
         """To WAITING: the take-over guard off, and a switch left on must be seen off again to count."""
@@ -307,33 +414,61 @@ class MavsdkActor:
 
     # --- before the states: the link and --arm ----------------------------------------------------------------
     def _watch_link(self, now: float) -> bool:
-        """False while the vehicle link is lost: said once, Hold once per LINK_HOLD_PERIOD_S if the actor had
-        control, and past --link-lost-exit the actor gives up."""
+        """False while the vehicle link is lost: said once, no command of any kind while it lasts, and past
+        --link-lost-exit the actor gives up.
+
+        Why no Hold while the link is lost: nothing from the vehicle means no RC_CHANNELS, so the actor cannot
+        know the pilot has not just taken over, and a Hold reaching the vehicle (only the vehicle's half of the
+        link may be down) would take it from them: PX4 obeys a command whatever the switch says, and acts on
+        the switch only when it moves again. The actor stops its setpoints instead, and PX4's offboard-loss
+        failsafe (COM_OF_LOSS_T, then COM_OBL_ACT) ends Offboard within a second or so; it acts only on a
+        vehicle still in Offboard, so it never overrides a pilot. After the return, `_after_link_return`
+        checks the vehicle's mode on fresh telemetry."""
         a, v = self.args, self.vehicle
         silent = now - v.tel.link_t()
         if silent > a.link_timeout:
             if self.link_lost_since is None:
                 self._link_lost(now, silent)
-            if self.had_control and now - self.link_hold_t >= LINK_HOLD_PERIOD_S:
-                self.link_hold_t = now
-                if v.set_mode("HOLD"):
-                    self.link_holds += 1
             if a.link_lost_exit and now - self.link_lost_since > a.link_lost_exit:
                 raise ServiceError(
-                    f"vehicle link lost for {now - self.link_lost_since:.0f}s (--link-lost-exit {a.link_lost_exit:g}): giving up after {self.link_holds} Hold attempts"
+                    f"vehicle link lost for {now - self.link_lost_since:.0f}s (--link-lost-exit {a.link_lost_exit:g}): giving up"
                 )
             return False
         if self.link_lost_since is not None:
             log.info(
-                "vehicle link back after %.1fs (%d Hold attempts): waiting for the pilot's hand-back",
+                "vehicle link back after %.1fs: %s; waiting for the pilot's hand-back",
                 now - self.link_lost_since,
-                self.link_holds,
+                "its mode is checked in the next HEARTBEAT"
+                if self.had_control
+                else "the pilot had control, commanding nothing",
             )
-            self.link_lost_since, self.link_holds = None, 0
+            self.link_lost_since = None
             if self.had_control:
-                v.set_mode("HOLD")  # whatever it did meanwhile, it is not flown by this actor any more
+                self.recheck_until = now + LINK_RECHECK_S
             self.had_control = False
+            v.rc_rate_again()  # the vehicle may have rebooted meanwhile, forgetting the rate asked of it
         return True
+
+    def _after_link_return(self, now: float, s: Snapshot) -> None:
+        """After a lost link, the actor having had control: Hold once if a HEARTBEAT sent after the return
+        still shows OFFBOARD (the link came back before PX4's failsafe acted) and `hold_refusal` allows it on an
+        RC_CHANNELS from after the return. Any other mode (the failsafe's, or the pilot's) is left as it is."""
+        if self.recheck_until is None:
+            return
+        if self.state is not State.WAITING:  # the pilot handed back since: the actor flies it again
+            self.recheck_until = None
+            return
+        if s.hb_t <= self.silence_t or s.rc_t <= self.silence_t:
+            if now > self.recheck_until:
+                log.info("no HEARTBEAT within %.1fs of the link's return: commanding nothing", LINK_RECHECK_S)
+                self.recheck_until = None
+            return
+        self.recheck_until = None
+        if s.mode != "OFFBOARD":
+            log.info("after the link's return the vehicle is in %s: commanding nothing", s.mode)
+            return
+        log.warning("after the link's return the vehicle is still in OFFBOARD, unflown: Hold")
+        self._command_hold("offboard left unflown by the lost link")
 
     def _track_link(self, now: float) -> None:
         """Note when the vehicle is heard again after a silence: its streams resume one by one, and until
@@ -346,12 +481,15 @@ class MavsdkActor:
     def _link_lost(self, now: float, silent: float) -> None:
         a = self.args
         self.link_lost_since = now
+        self.silence_t = self.vehicle.tel.link_t()
         self.had_control = self.state in IN_CONTROL
+        self.recheck_until = None
         log.warning(
             "vehicle link lost: no MAVLink from the vehicle for %.1fs (--link-timeout %.1f); %s",
             silent,
             a.link_timeout,
-            f"commanding Hold every {LINK_HOLD_PERIOD_S:.0f}s until it answers"
+            "setpoints stopped and no mode command while the pilot's switch cannot be seen: the vehicle's "
+            "offboard-loss failsafe ends offboard (COM_OBL_ACT), a pilot who takes over keeps it"
             if self.had_control
             else "the pilot had control: commanding nothing",
         )
@@ -487,6 +625,31 @@ class MavsdkActor:
             return f"geofence: {fwd:+.1f} m forward, {right:+.1f} m right, {self.frame.d0 - s.down:+.1f} m up of the entry point"
         return None
 
+    def _say_rc_rate(self) -> None:
+        """Once: the rate RC_CHANNELS arrives at, which bounds how late a take-over is seen."""
+        from services.actor.mavsdk_vehicle import RC_RATE_HZ
+
+        if self.rc_rate_said:
+            return
+        answer = self.vehicle.acks.get("rc-rate")  # (result, when): the rate applies from then on
+        if answer is None and time.monotonic() - self.started_t < 5.0:
+            return
+        hz = self.vehicle.tel.rc_hz(RC_RATE_CHECK_N, answer[1] + 0.2 if answer else -math.inf)
+        if hz is None:
+            return
+        self.rc_rate_said = True
+        if hz < 0.8 * RC_RATE_HZ:
+            log.warning(
+                "RC_CHANNELS arrive at %.0f Hz though %.0f Hz was asked (%s): a take-over is seen up to %.0f ms "
+                "after the switch moves",
+                hz,
+                RC_RATE_HZ,
+                answer[0] if answer else "no answer",
+                1000.0 / hz,
+            )
+        else:
+            log.info("RC_CHANNELS arrive at %.0f Hz (asked %.0f Hz)", hz, RC_RATE_HZ)
+
     def _guard_seen_t(self) -> float:
         seen = self.guard.seen()
         return seen[0] if seen is not None else -math.inf
@@ -544,9 +707,9 @@ class MavsdkActor:
             log.info("stopping: ending offboard, Hold")
             self._level()
             t = time.monotonic()
-            v.set_mode("HOLD")
-            while v.ack("mode-HOLD", t) is None and time.monotonic() - t < 1.0:
-                time.sleep(0.05)
+            if self._command_hold("stopping"):
+                while v.ack("mode-HOLD", t) is None and time.monotonic() - t < 1.0:
+                    time.sleep(0.05)
         if self.we_armed and not self.left_ground:
             t = time.monotonic()
             v.arm(False)

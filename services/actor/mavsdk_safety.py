@@ -11,6 +11,17 @@ test) as a state machine.
 WAITING is also where the actor starts: it never takes the vehicle by itself, only on a hand-back transition
 it saw happen (the hand-back input seen off, then on), so an armed vehicle sitting in HOLD, or a hand-back
 switch left high, is not a hand-back. The same gate (`entry_refusal`) guards every way into offboard.
+
+The pilot's take-over always wins: every Hold the actor would command passes `hold_refusal` first, which wants
+a fresh RC_CHANNELS showing the pilot's switch away from the pilot's modes, and no take-over seen. What the
+actor cannot see it does not command: with the vehicle link lost (no RC_CHANNELS, no HEARTBEAT) a Hold might
+reach a vehicle the pilot has just taken, so none is sent; the actor stops its setpoints instead, and PX4's own
+offboard-loss failsafe (COM_OF_LOSS_T, then COM_OBL_ACT: set it to Hold) ends Offboard. That failsafe acts only
+while the vehicle is still in Offboard, so it can never undo a pilot's switch. After the link's return, Hold
+is commanded only if a HEARTBEAT sent after the return still shows Offboard and a fresh RC_CHANNELS shows the
+switch away from the pilot's modes (`services.actor.mavsdk_machine`, `_after_link_return`).
+Steps the pilot flies are recorded as expert data only in the air (`pilot_step_refusal`): a landed vehicle's
+steps (sticks centred, on the ground) are no demonstration of the task.
 """
 
 from __future__ import annotations
@@ -66,6 +77,49 @@ def entry_refusal(f: Fitness) -> str | None:
     return None
 
 
+def hold_refusal(
+    *,
+    link_up: bool,
+    rc_age: float,
+    max_rc_age: float,
+    taken_over: bool,
+    pilot_selects: str | None,
+    pilot_mode: str | None,
+) -> str | None:
+    """Why the actor must not command Hold now (None: it may). `rc_age`: seconds since the last RC_CHANNELS;
+    `taken_over`: the take-over guard saw the pilot's switch move; `pilot_selects`: the pilot's mode the switch
+    gives the pilot now (None: none); `pilot_mode`: a pilot's mode a HEARTBEAT shows the vehicle in, one that
+    counts (sent after the entry or the link's return), else None.
+
+    A stale reading authorises nothing: the switch may have moved since, and PX4 acts on a command it receives
+    whatever the switch says, so a Hold would take the vehicle from a pilot who has just taken it."""
+    if not link_up:
+        return "the vehicle link is lost: the pilot's switch cannot be seen"
+    if rc_age > max_rc_age:
+        return f"RC_CHANNELS {rc_age:.1f}s old: the pilot's switch cannot be seen"
+    if taken_over:
+        return "the pilot took over"
+    if pilot_selects is not None:
+        return f"the pilot's switch selects {pilot_selects}"
+    if pilot_mode is not None:
+        return f"the vehicle is in {pilot_mode}, the pilot's"
+    return None
+
+
+def pilot_step_refusal(*, armed: bool, in_air: bool, altitude: float, floor: float) -> str | None:
+    """Why a step flown by the pilot is not recorded as expert data (None: it is). On the ground (PX4's land
+    detector, EXTENDED_SYS_STATE), disarmed, or below `floor` (the bottom of --alt-band, where the policy never
+    flies: the landing's last metre, and the land detector's delay after touch-down) the sticks demonstrate
+    nothing of the task."""
+    if not armed:
+        return "disarmed"
+    if not in_air:
+        return "landed"
+    if altitude < floor:
+        return f"altitude {altitude:.2f} m below {floor:g} m (landing or landed)"
+    return None
+
+
 class Notice:
     """Logs a condition when it starts or changes kind, not every tick: `say(key, text)` logs only when `key`
     differs from the last one said; `clear()` forgets it."""
@@ -118,8 +172,9 @@ class TakeoverGuard:
     a move of the mode switch to another assigned slot that is not OFFBOARD (PX4 changes mode on a change of
     slot), or the offboard switch going off, is the pilot's take-over."""
 
-    def __init__(self, switch) -> None:
+    def __init__(self, switch, on_seen=None) -> None:
         self.switch = switch  # iarl.mavlink.px4.ModeSwitch
+        self.on_seen = on_seen  # called (on MAVSDK's thread) the moment a take-over is seen: wakes the actor
         self.lock = threading.Lock()
         self.active = False
         self.entry_slot: int | None = None
@@ -148,20 +203,33 @@ class TakeoverGuard:
             self.active = False
 
     def on_rc(self, rc: dict, now: float) -> None:
+        if self._watch(rc, now) and self.on_seen is not None:
+            self.on_seen()
+
+    def _watch(self, rc: dict, now: float) -> bool:
+        """True when this RC_CHANNELS is the take-over."""
         sw = self.switch
         with self.lock:
             if not self.active or self.seen_t is not None:
-                return
+                return False
             slot = sw.slot(rc)
             if slot is not None and slot != self.entry_slot:
                 mode = sw.slots[slot - 1]
                 if mode is not None and mode != "OFFBOARD":
                     self.seen_t, self.seen_mode = now, mode
-                    return
+                    return True
                 self.entry_slot = slot  # an unassigned slot or OFFBOARD: PX4 stays; watch from here
             offb = sw.offboard_on(rc)
             if self.entry_offb and offb is False:
                 self.seen_t, self.seen_mode = now, "the offboard switch off"
+                return True
+            return False
+
+    def moved_from_entry(self, rc: dict) -> bool:
+        """The mode switch is in another slot than at the last entry (or there was none)."""
+        with self.lock:
+            slot = self.switch.slot(rc)
+            return slot is not None and slot != self.entry_slot
 
     def seen(self) -> tuple[float, str] | None:
         with self.lock:

@@ -5,6 +5,7 @@ callback threads (`Telemetry`), and the typed copy of all of it at one instant t
 
 from __future__ import annotations
 
+import collections
 import json
 import math
 import threading
@@ -82,6 +83,8 @@ class Telemetry:
     ranges_t: list = field(default_factory=lambda: [-math.inf] * 3)
     other_orientations: set = field(default_factory=set)  # DISTANCE_SENSORs of orientations not used
     on_rc_hook: Callable[[dict, float], None] | None = None
+    on_mode_hook: Callable[[str], None] | None = None  # a new mode in HEARTBEAT, on MAVSDK's thread
+    rc_arrivals: collections.deque = field(default_factory=lambda: collections.deque(maxlen=64))
 
     def snapshot(self) -> Snapshot:
         with self.lock:
@@ -113,10 +116,13 @@ class Telemetry:
             msg.component_id != 1 or int(f.get("autopilot", 8)) == 8
         ):  # the autopilot's, not a camera's or a GCS's
             return
+        mode = px4.mode_name(int(f.get("custom_mode", 0)))
         with self.lock:
-            self.mode = px4.mode_name(int(f.get("custom_mode", 0)))
+            changed, self.mode = mode != self.mode, mode
             self.armed = bool(int(f.get("base_mode", 0)) & 128)  # MAV_MODE_FLAG_SAFETY_ARMED
             self.hb_t = time.monotonic()
+        if changed and self.on_mode_hook is not None:
+            self.on_mode_hook(mode)
 
     def on_in_air(self, in_air: Any, _ud: Any = None) -> None:
         self.in_air = bool(in_air)
@@ -139,8 +145,17 @@ class Telemetry:
         now = time.monotonic()
         with self.lock:
             self.rc, self.rc_t = rc, now
+            self.rc_arrivals.append(now)
         if self.on_rc_hook is not None:
             self.on_rc_hook(rc, now)  # the take-over guard sees the switch here, not at the next tick
+
+    def rc_hz(self, n: int, since: float = -math.inf) -> float | None:
+        """The rate of the last `n` RC_CHANNELS that arrived after `since` (None until there are as many)."""
+        with self.lock:
+            t = [x for x in self.rc_arrivals if x > since][-n:]
+        if len(t) < n or t[-1] <= t[0]:
+            return None
+        return (len(t) - 1) / (t[-1] - t[0])
 
     def on_distance(self, msg: Any, _ud: Any = None) -> None:
         f = json.loads(msg.fields_json)

@@ -18,6 +18,7 @@ import json
 import logging
 import math
 import socket
+import struct
 import threading
 import time
 from collections.abc import Callable
@@ -38,7 +39,10 @@ MAV_RESULT = {
     5: "in progress",
 }
 RC_CHANNELS_ID = 65
-RC_RATE_HZ = 20.0  # asked of the autopilot, so the pilot's switch is seen within 50 ms
+RC_RATE_HZ = 20.0  # asked of the autopilot, so the pilot's switch is seen within 50 ms (PX4 streams 10 Hz)
+RC_RATE_TRIES = 3  # SET_MESSAGE_INTERVAL for RC_CHANNELS, sent again while not accepted, at most this often
+RC_RATE_RETRY_S = 3.0
+OPTIONAL_WAIT_S = 0.5  # an optional parameter unanswered this long (and 3 round trips) is absent
 
 
 class Interrupted(Exception):
@@ -172,8 +176,14 @@ class Vehicle:
         self.acks: dict[str, tuple[str, float]] = {}  # command name -> (result, when)
         self._ack_lock = threading.Lock()
         self._t_boot = time.monotonic()
-        # PX4 streams RC_CHANNELS at a few Hz on a companion link: ask for RC_RATE_HZ
-        self.command("rc-rate", MAV_CMD_SET_MESSAGE_INTERVAL, RC_CHANNELS_ID, 1e6 / RC_RATE_HZ)
+        self._slowest_read = 0.0  # the longest a required parameter read took: the link's round trip, roughly
+        self._optional: dict[str, float] = {}  # optional parameter -> when its one request went out
+        self._answers: dict[str, float] = {}  # PARAM_VALUE of those, by name (int32 bytewise, as PX4 sends)
+        self.direct.subscribe_message("PARAM_VALUE", self._on_param_value)
+        # PX4 streams RC_CHANNELS at 10 Hz (some links less): ask for RC_RATE_HZ, so the pilot's switch shows
+        # within 50 ms; the request is repeated while not accepted (keep_rc_rate) and after a lost link
+        self._rc_rate_tries, self._rc_rate_t = 0, -math.inf
+        self.keep_rc_rate(time.monotonic())
 
     @staticmethod
     def _install_log(mavsdk: Any, level_name: str) -> None:
@@ -190,15 +200,82 @@ class Vehicle:
 
         mavsdk.log_subscribe(handler)
 
+    # --- the RC_CHANNELS rate ---------------------------------------------------------------------------------
+    def keep_rc_rate(self, now: float) -> None:
+        """Ask for RC_CHANNELS at RC_RATE_HZ (MAV_CMD_SET_MESSAGE_INTERVAL, what MAVSDK's set_rate_* send),
+        again every RC_RATE_RETRY_S while the autopilot has not accepted it, RC_RATE_TRIES times at most.
+        Called every tick; returns at once."""
+        if self._rc_rate_tries >= RC_RATE_TRIES or now - self._rc_rate_t < RC_RATE_RETRY_S:
+            return
+        if self._rc_rate_tries and self.ack("rc-rate", self._rc_rate_t) == "accepted":
+            self._rc_rate_tries = RC_RATE_TRIES  # done
+            return
+        if self.command("rc-rate", MAV_CMD_SET_MESSAGE_INTERVAL, RC_CHANNELS_ID, 1e6 / RC_RATE_HZ):
+            self._rc_rate_tries += 1
+            self._rc_rate_t = now
+
+    def rc_rate_again(self) -> None:
+        """After a lost link: the vehicle may have rebooted, forgetting the rate; ask again."""
+        self._rc_rate_tries, self._rc_rate_t = 0, -math.inf
+
     # --- parameters (each read bounded, interruptible) ------------------------------------------------------
     def _param(self, name: str, kind: str) -> float:
         get = self.param.get_param_int if kind == "int" else self.param.get_param_float
+        t = time.monotonic()
         try:
-            return wait_call(lambda: get(name), self.stop, f"param {name}", 10.0)
+            value = wait_call(lambda: get(name), self.stop, f"param {name}", 10.0)
         except Interrupted:
             raise
         except Exception as e:  # MAVSDK's ParamError (TIMEOUT, WRONG_TYPE, ...) or our TimeoutError
             raise LookupError(str(e)) from None
+        self._slowest_read = max(self._slowest_read, time.monotonic() - t)
+        return value
+
+    def ask_optional(self, *names: str) -> None:
+        """One PARAM_REQUEST_READ per name, now, through MavlinkDirect, so the answers come in while the
+        required parameters are read (`optional_int` collects them).
+
+        PX4 answers nothing for a name it lacks (RC_MAP_OFFB_SW, absent from recent PX4), so absence shows
+        only as silence. MAVSDK's own read times out and retries six times (3 s), and its parameter queue holds
+        every other read behind it: a missing optional parameter would cost 3 s at every start. Read here
+        once, its silence costs nothing while the required reads run."""
+        for name in names:
+            if name in self._optional:
+                continue
+            self._optional[name] = time.monotonic()
+            fields = {"target_system": self.sysid, "target_component": 1, "param_id": name, "param_index": -1}
+            try:
+                self.direct.send_message(
+                    self.Message("PARAM_REQUEST_READ", 0, 0, self.sysid, 1, json.dumps(fields))
+                )
+            except Exception as e:  # the link is checked by the required reads
+                log.debug("optional parameter %s not asked: %s", name, e)
+
+    def _on_param_value(self, msg: Any, _ud: Any = None) -> None:
+        f = json.loads(msg.fields_json)
+        name = str(f.get("param_id", "")).rstrip("\x00")
+        if name in self._optional and name not in self._answers:
+            value = float(f.get("param_value", 0.0))
+            if int(f.get("param_type", 9)) != 9:  # not REAL32: PX4 sends an integer's bytes in the float
+                value = float(struct.unpack("<i", struct.pack("<f", value))[0])
+            self._answers[name] = value
+
+    def optional_int(self, name: str) -> int | None:
+        """An optional parameter (None: this vehicle lacks it). Its one request (sent by `ask_optional`, here if
+        not yet) is awaited until OPTIONAL_WAIT_S after it went out, or three of the slowest required read's
+        round trips if longer: past that, a link that answered every required read did not lose this one
+        answer, the vehicle has no such parameter. Never retried."""
+        self.ask_optional(name)
+        deadline = self._optional[name] + max(OPTIONAL_WAIT_S, 3.0 * self._slowest_read)
+        while name not in self._answers and time.monotonic() < deadline:
+            if self.stop.is_set():
+                raise Interrupted(f"param {name}")
+            time.sleep(0.02)
+        value = self._answers.get(name)
+        if value is None:
+            log.info("vehicle parameter %s: no answer to its one request, this vehicle has none", name)
+            return None
+        return int(value)
 
     def param_int(self, name: str, why: str) -> int:
         """A required integer parameter: a read that fails is said in one line, and the actor does not fly."""
@@ -217,12 +294,6 @@ class Vehicle:
                 log.info("vehicle parameter %s unreadable (%s): using %g", name, e, default)
                 return default
             raise ServiceError(f"cannot read the vehicle parameter {name} ({e}): {why}; not flying") from None
-
-    def optional_int(self, name: str) -> int | None:
-        try:
-            return int(self._param(name, "int"))
-        except LookupError:
-            return None
 
     def _calibration(self, ch: int, what: str):
         from iarl.mavlink import px4
