@@ -110,3 +110,28 @@ def granting_learner_argv(run_dir: Path, common: list[str]) -> list[str]:
     test of the actors' side needs from a learner."""
     return ["learner", "--algo", "dagger", "--preset", "smoke", "--iteration-frames", "100000",
             "--total-frames", "10000000", "--run-dir", str(run_dir), "--threads", "1", *common]  # fmt: skip
+
+
+def run_smoke_up(
+    tmp_path: Path, flags: list[str], timeout: float = 420.0
+) -> tuple[Path, list[dict], list[dict]]:
+    """`iarl up --preset smoke` with `flags` (1,500 frames in iterations of 500, one test scene) to its end, as a
+    user runs it: its run folder, its versions.jsonl and its episodes.jsonl; fails with the log's tail."""
+    import json
+
+    port = free_port()
+    run = f"up-{port}"
+    argv = ["up", "--preset", "smoke", *flags, "--total-frames", "1500", "--iteration-frames", "500"]
+    argv += ["--eval-scenes", "1", "--port", str(port), "--runs-dir", str(tmp_path), "--run", run, "--quiet"]
+    up = Proc("up", argv, tmp_path)
+    try:
+        rc = up.proc.wait(timeout=timeout)
+    finally:
+        up.stop()
+    assert rc == 0, up.text()[-3000:]
+    run_dir = tmp_path / run
+
+    def lines(name: str) -> list[dict]:
+        return [json.loads(line) for line in (run_dir / name).read_text().splitlines()]
+
+    return run_dir, lines("versions.jsonl"), lines("episodes.jsonl")

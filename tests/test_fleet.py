@@ -3,11 +3,9 @@ the per-drone access rules, and a live cluster whose one actor flies three drone
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
-from cluster_util import Proc, free_port
+from cluster_util import run_smoke_up
 
 from iarl.config import DEPTH_H, DEPTH_W, N_FEATURES
 from iarl.policy.model import BatchPolicyRunner, PolicyRunner
@@ -131,21 +129,8 @@ def test_an_actors_login_may_use_its_own_drones_keys_and_no_one_elses() -> None:
 @pytest.mark.slow
 def test_one_actor_flying_three_drones_trains_the_learner_through_the_access_rules(tmp_path) -> None:
     """`iarl up --envs 3`, secure: three drones' independent episodes and chunk streams reach the learner."""
-    port = free_port()
-    run = f"fleet-{port}"
-    argv = ["up", "--preset", "smoke", "--actors", "1", "--envs", "3", "--total-frames", "1500"]
-    argv += ["--iteration-frames", "500", "--eval-scenes", "1", "--port", str(port)]
-    argv += ["--runs-dir", str(tmp_path), "--run", run, "--quiet"]
-    up = Proc("up", argv, tmp_path)
-    try:
-        rc = up.proc.wait(timeout=420)
-    finally:
-        up.stop()
-    assert rc == 0, up.text()[-3000:]
-    run_dir = tmp_path / run
-    versions = [json.loads(line) for line in (run_dir / "versions.jsonl").read_text().splitlines()]
+    run_dir, versions, episodes = run_smoke_up(tmp_path, ["--actors", "1", "--envs", "3"])
     assert max(v["version"] for v in versions) >= 3, versions  # three iterations of 500 frames
-    episodes = [json.loads(line) for line in (run_dir / "episodes.jsonl").read_text().splitlines()]
     drones = {e["actor"] for e in episodes}
     assert drones <= {"actor0-0", "actor0-1", "actor0-2"} and len(drones) >= 2, drones
     ids = [e["episode"] for e in episodes]

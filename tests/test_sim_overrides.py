@@ -9,7 +9,7 @@ import json
 
 import numpy as np
 import pytest
-from cluster_util import Proc, free_port
+from cluster_util import run_smoke_up
 
 from iarl import algorithms
 from iarl.config import SimConfig, sim_config
@@ -81,22 +81,9 @@ def test_every_algorithm_trains_through_a_collision_in_a_harsher_world(algo, sce
 @pytest.mark.slow
 def test_ppo_with_a_harsher_collision_penalty_trains_past_version_2_and_records_its_world(tmp_path) -> None:
     """`iarl up --algo ppo --sim collision_penalty=50` (and fast drones, so collisions are certain)."""
-    port = free_port()
-    run = f"sim-{port}"
-    argv = ["up", "--preset", "smoke", "--algo", "ppo", "--actors", "1", "--envs", "3"]
-    argv += [arg for o in OVERRIDES for arg in ("--sim", o)]
-    argv += ["--total-frames", "1500", "--iteration-frames", "500", "--eval-scenes", "1", "--port", str(port)]
-    argv += ["--runs-dir", str(tmp_path), "--run", run, "--quiet"]
-    up = Proc("up", argv, tmp_path)
-    try:
-        rc = up.proc.wait(timeout=420)
-    finally:
-        up.stop()
-    assert rc == 0, up.text()[-3000:]
-    run_dir = tmp_path / run
-    versions = [json.loads(line) for line in (run_dir / "versions.jsonl").read_text().splitlines()]
+    flags = ["--algo", "ppo", "--actors", "1", "--envs", "3", *[a for o in OVERRIDES for a in ("--sim", o)]]
+    run_dir, versions, episodes = run_smoke_up(tmp_path, flags)
     assert max(v["version"] for v in versions) >= 3, versions
-    episodes = [json.loads(line) for line in (run_dir / "episodes.jsonl").read_text().splitlines()]
     assert any(e["collision"] for e in episodes), (
         episodes
     )  # the reward the default bounds refused was trained
