@@ -268,6 +268,7 @@ SERVICES = {
         "services.console.main",
         "the pilot console: a web page to watch an actor and take over its drone (extra `console`)",
     ),
+    "dataset": ("services.dataset", "the archived flights of <run-dir>/dataset: ls, export, merge"),
 }
 
 

@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from iarl import algorithms
+from iarl.dataset import Archive, DatasetError
 from services.common import (
     ServiceError,
     add_sim_flag,
@@ -148,6 +149,13 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         help="checkpoints go to <run-dir>/checkpoints (default: runs/default)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the initial weights and minibatch order")
+    p.add_argument(
+        "--archive",
+        choices=("real", "sim", "all", "none"),
+        default="real",
+        help="which accepted chunks go to <run-dir>/dataset/ as Parquet before they are acked: a real drone's "
+        "(scenario 1000 or negative), the simulation's, all or none (default: real; iarl/dataset.py)",
+    )
     add_standard_args(p)
     add_sim_flag(p)
     return p
@@ -270,7 +278,9 @@ class Learner:
         encode: Callable[[int], bytes],
         version: int = 0,
         frames_total: int = 0,
+        archive: Archive | None = None,
     ) -> None:
+        self.archive = archive  # the dataset (iarl/dataset.py): written before each checkpoint
         self.algo, self.algo_cfg = algo, algo_cfg
         self.name, self.run = name, run
         self.intervention_penalty = intervention_penalty
@@ -306,6 +316,7 @@ class Learner:
             m.rejected_batches.inc()
         saved = self.ingest.checkpoint_seqs()
         try:
+            self._archive(chunks)  # before the checkpoint: an acked chunk's rows are on disk
             save_checkpoint(
                 self.ckpt_path,
                 self.algo,
@@ -317,6 +328,10 @@ class Learner:
                     "consumed": seqs_to_ranges(saved),
                 },
             )
+        except DatasetError as e:
+            # the rows are kept pending: the next checkpoint holds these seqs too, so its part must hold them
+            m.checkpoint_failures.inc()
+            log.error("%s; the checkpoint waits for the dataset: retrying at the next iteration", e)
         except CheckpointError as e:
             # e.g. a full disk: the previous checkpoint is intact; keep training and try again next time.
             # Nothing of this iteration is acked: a crash now would lose it, so the actors keep it.
@@ -359,6 +374,12 @@ class Learner:
             ", ".join(f"{k} {float(v):.4g}" for k, v in stats.items() if isinstance(v, int | float)),
         )
         return stats
+
+    def _archive(self, chunks: list[Chunk]) -> None:
+        """The dataset's part of this iteration (`--archive`), fsynced; raises DatasetError."""
+        if self.archive is not None:
+            self.archive.add(chunks)
+            self.archive.flush(self.version)
 
 
 def _resume(ckpt_path: Path, algo: Any) -> tuple[int, int, dict[str, set[int]]]:
@@ -457,6 +478,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         encode=encode,
         version=version,
         frames_total=frames_total,
+        archive=Archive(Path(args.run_dir) / "dataset", args.archive),
     )
     latest_q = serve_bytes(session, keys.weights_latest(args.run), lambda: learner.weights)
     weights_pub = declare_publisher(session, keys.weights(args.run))
