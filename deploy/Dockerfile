@@ -1,11 +1,14 @@
 # The iarl image: every iarl service (learner, actor + expert, evaluator, iarl router) and tool, one `iarl` verb
 # per container. Build from the repository root with BuildKit (the compose file does this for you):
 #
-#   DOCKER_BUILDKIT=1 docker build -f deploy/Dockerfile -t iarl:0.1.0 .
+#   DOCKER_BUILDKIT=1 docker build -f deploy/Dockerfile \
+#     --build-arg TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu -t iarl:0.1.0 .
 #
-# Base image (BASE_IMAGE): any Debian 12 image with Python 3.11 and `python3 -m venv`. The default,
-# iarl-base:bookworm, is built locally from Debian's packages by scripts/build_base_images.sh (no image registry
-# needed); python:3.11-slim-bookworm works as well. Pin it by digest in production, e.g.
+# Base image (BASE_IMAGE): any Debian 12 image with Python 3.11 and `python3 -m venv`. The default is the public
+# python:3.11-slim-bookworm, so a first build needs nothing but a registry to pull it from. Without one,
+# scripts/build_base_images.sh builds iarl-base:bookworm from Debian's packages (`--build-arg
+# BASE_IMAGE=iarl-base:bookworm`, or IARL_BASE_IMAGE for compose; CI does this, scripts/ci_compose.sh). Pin it by
+# digest in production, e.g.
 #   --build-arg BASE_IMAGE=python:3.11-slim-bookworm@sha256:<digest>   (`docker image inspect --format
 #   '{{index .RepoDigests 0}}' python:3.11-slim-bookworm` after a pull; a local import has its image ID instead:
 #   scripts/build_base_images.sh prints it). deploy/README.md lists the tags and digests in use.
@@ -13,8 +16,10 @@
 # Python packages: pip's own configuration (index, proxy) by default. WHEELS_URL points pip at a wheelhouse
 # instead (`pip wheel -c constraints.txt -w DIR '.[drone]' 'setuptools>=68'`, served over HTTP and built with
 # `--network host`: CI does this, scripts/ci_compose.sh). TORCH_INDEX_URL adds an index for torch: constraints.txt
-# pins torch==2.13.0, and where the default index serves a CUDA build of it, set TORCH_INDEX_URL to PyTorch's CPU
-# wheel index for a CPU image, or to one of its CUDA indexes for the GPU image (docker-compose.gpu.yml).
+# pins torch==2.13.0, and PyPI's Linux wheel of it is a multi-GB CUDA build, so a CPU image takes PyTorch's CPU
+# wheel index (https://download.pytorch.org/whl/cpu: 2.13.0+cpu, which the pin admits; the compose file's
+# default), and the GPU image (docker-compose.gpu.yml, the learner's alone) PyPI's or one of PyTorch's CUDA
+# indexes.
 #
 # Layers: the dependencies (from pyproject.toml, pinned by constraints.txt: torch, numpy, ..., and the `drone`
 # extra, mavsdk + pymavlink, so `--backend mavsdk` works in this image) come first and are rebuilt only when
@@ -25,7 +30,7 @@
 # source of every module that shapes them and by GATE_FRAMES: a code change elsewhere reuses it, a change to
 # the simulator, the expert or the configs refits G.
 
-ARG BASE_IMAGE=iarl-base:bookworm
+ARG BASE_IMAGE=python:3.11-slim-bookworm
 
 # --- deps: a virtual environment with iarl's pinned dependencies, no iarl code ---------------------------------
 FROM ${BASE_IMAGE} AS deps

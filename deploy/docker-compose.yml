@@ -19,8 +19,13 @@ x-iarl: &iarl
     context: ..
     dockerfile: deploy/Dockerfile
     args:
-      BASE_IMAGE: ${IARL_BASE_IMAGE:-iarl-base:bookworm}
-      TORCH_INDEX_URL: ${IARL_TORCH_INDEX_URL:-}
+      # a public Debian 12 + Python 3.11 image: `up --build` works on any machine that can pull it. CI builds with
+      # the same image made from Debian's packages instead (IARL_BASE_IMAGE=iarl-base:bookworm,
+      # scripts/build_base_images.sh, scripts/ci_compose.sh)
+      BASE_IMAGE: ${IARL_BASE_IMAGE:-python:3.11-slim-bookworm}
+      # PyTorch's CPU wheels (torch 2.13.0+cpu): PyPI's Linux torch is a multi-GB CUDA build. The GPU override
+      # gives the learner alone its CUDA torch (docker-compose.gpu.yml)
+      TORCH_INDEX_URL: ${IARL_TORCH_INDEX_URL:-https://download.pytorch.org/whl/cpu}
       WHEELS_URL: ${IARL_WHEELS_URL:-}
       GATE_FRAMES: ${IARL_GATE_FRAMES:-50000}
   restart: on-failure
@@ -52,14 +57,15 @@ services:
     # cluster's credentials on the `secrets` volume (0700 folder, 0600 files; a later `up` keeps the passwords and
     # the learner's key, `down -v` deletes them) and copies to one volume per kind of service only what it needs:
     # router (logins, access rules), learner (its login, the signing key), evaluator and actors (their logins, the
-    # learner's public key). IARL_ACTOR_SLOTS logins actor<k>/expert<k> are made ahead for the actor replicas.
+    # learner's public key). IARL_ACTOR_SLOTS logins actor<k>/expert<k> are made ahead: the last IARL_DRONE_SLOTS
+    # of them for real drones (deploy/README.md, "Attach a real drone"), the others for the actor replicas.
     image: ${IARL_IMAGE:-iarl:0.1.0}
     command:
       - secrets
       - --run
       - ${IARL_RUN:-iarl}
       - --actors
-      - ${IARL_ACTOR_SLOTS:-8}
+      - ${IARL_ACTOR_SLOTS:-9}
       - --out
       - /secrets/all
       - --split
@@ -169,7 +175,8 @@ services:
       start_period: 60s
 
   actor:
-    # one simulated drone + its own expert per replica: `docker compose up --scale actor=N` (N <= IARL_ACTOR_SLOTS).
+    # one simulated drone + its own expert per replica: `docker compose up --scale actor=N`
+    # (N <= IARL_ACTOR_SLOTS - IARL_DRONE_SLOTS: 8 by default).
     # Each replica claims a free login slot k and runs as actor<k> / expert<k> (deploy/iarl-actor-pair.sh)
     <<: *iarl
     entrypoint: ["iarl-actor-pair"]
@@ -210,8 +217,11 @@ services:
       IARL_ACTOR_NAME: ${IARL_ACTOR_NAME:-}
       # host networking only (docker-compose.ci.yml): slot k serves its metrics ports + k * this stride
       IARL_ACTOR_SLOT_STRIDE: ${IARL_ACTOR_SLOT_STRIDE:-0}
+      # the last slots, kept for real drones: no replica claims them (iarl-actor-pair.sh)
+      IARL_DRONE_SLOTS: ${IARL_DRONE_SLOTS:-1}
     volumes:
-      # a MAVSDK actor's spool of unacknowledged chunks (runs/<run>/spool/<actor> under /data)
+      # a MAVSDK actor's spool of unacknowledged chunks (runs/<run>/spool/<actor> under /data); a drone's
+      # container mounts the same volume (deploy/README.md, "Attach a real drone")
       - spool:/data/runs
       # every slot's actor and expert logins, the slot locks and the learner's public key
       - secrets-actors:/secrets/actors:ro

@@ -15,7 +15,7 @@ services:
       - --run
       - ${IARL_RUN:-iarl}
       - --actors
-      - ${IARL_ACTOR_SLOTS:-8}
+      - ${IARL_ACTOR_SLOTS:-9}
       - --out
       - /secrets/all
       - --split

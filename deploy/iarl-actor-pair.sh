@@ -13,6 +13,8 @@
 # child until the pair exits; every replica mounts the same folder, so two replicas never hold one slot, on any
 # network), is named actor<k>, and logs in as actor<k> and expert<k> (--user/--password-file, never a password on
 # a command line) with the learner's public key (--learner-key). No free slot: exit code 3.
+# IARL_DRONE_SLOTS=D (the compose file: 1) keeps the last D slots for real drones (deploy/README.md, "Attach a
+# real drone"): replicas claim only slots 0..N-D-1 of the N made, so no `--scale actor=...` takes a drone's login.
 # With IARL_ACTOR_SLOT_STRIDE=S (host networking, deploy/docker-compose.ci.yml, where replicas share the host's
 # ports) the pair also serves its --metrics-port values plus S*k (S=10: slot 1 of 9102/9103 is 9112/9113).
 #
@@ -27,6 +29,14 @@ case "${IARL_INSECURE:-0}" in
   1) secure=0 ;;
   *)
     echo "iarl-actor-pair: IARL_INSECURE must be 0 (the default: secure) or 1, not '${IARL_INSECURE}'" >&2
+    exit 2
+    ;;
+esac
+drone_slots="${IARL_DRONE_SLOTS:-0}"
+case "$drone_slots" in
+  "" | *[!0-9]*)
+    echo "iarl-actor-pair: IARL_DRONE_SLOTS must be a number of slots kept for drones (0 or more), not" \
+      "'${IARL_DRONE_SLOTS}'" >&2
     exit 2
     ;;
 esac
@@ -57,31 +67,39 @@ if [ -n "${IARL_ACTOR_NAME:-}" ]; then
   fi
   name="$(sanitise "$IARL_ACTOR_NAME")"
 elif [ -e "$slots_dir/slot0.lock" ]; then
-  # the holder takes the first free lock, prints its slot and keeps the lock until it is stopped or the pair dies
+  # the holder takes the first free lock below the drones' slots, prints its slot and keeps the lock until it is
+  # stopped or the pair dies
   exec 3< <(exec python3 -c '
 import fcntl, os, sys, time
-d = sys.argv[1]
-k = 0
-while os.path.exists(os.path.join(d, f"slot{k}.lock")):
+d, reserved = sys.argv[1], int(sys.argv[2])
+n = 0
+while os.path.exists(os.path.join(d, f"slot{n}.lock")):
+    n += 1
+limit = max(0, n - reserved)
+for k in range(limit):
     fd = os.open(os.path.join(d, f"slot{k}.lock"), os.O_RDONLY)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
         os.close(fd)
-        k += 1
         continue
     print(k, flush=True)
     while True:
         time.sleep(3600)
-print(f"none {k}", flush=True)
-' "$slots_dir")
+print(f"none {limit} {n}", flush=True)
+' "$slots_dir" "$drone_slots")
   holder_pid=$!
   read -r answer <&3 || answer=""
   case "$answer" in
     "" | *[!0-9]*)
       wait "$holder_pid" 2>/dev/null
-      echo "iarl-actor-pair: all ${answer#none } actor slots in $slots_dir are taken: raise IARL_ACTOR_SLOTS" \
-        "(the secrets service makes that many logins) and run docker compose up again" >&2
+      read -r _ limit made <<<"$answer"
+      kept=""
+      if [ "${made:-0}" -gt "${limit:-0}" ] 2>/dev/null; then
+        kept=" (slots $limit..$((made - 1)) of the $made are kept for drones: IARL_DRONE_SLOTS=$drone_slots)"
+      fi
+      echo "iarl-actor-pair: all ${limit:-?} actor replica slots in $slots_dir are taken$kept: raise" \
+        "IARL_ACTOR_SLOTS (the secrets service makes that many logins) and run docker compose up again" >&2
       exit 3
       ;;
   esac

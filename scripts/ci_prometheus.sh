@@ -1,5 +1,7 @@
 #!/usr/bin/env bash
-# Install Debian's prometheus (the server and promtool) for tests/test_deploy_*.py, only if it is absent.
+# Install Debian's prometheus (the server and promtool) for tests/test_deploy_*.py, only if it is absent: promtool
+# checks the configs and runs the alert rules' unit tests (deploy/prometheus/tests/, tests/test_deploy_monitoring.py),
+# the server scrapes the live test's cluster (tests/test_deploy_live.py).
 # Idempotent and quiet; never starts the packaged service (the tests start their own on 127.0.0.1).
 # A failure to install is reported and ignored: the Prometheus tests then skip with a reason.
 set -uo pipefail

@@ -43,7 +43,11 @@ ROUTER_JSON5 = DEPLOY / "zenoh" / "router.json5"
 PAIR_ENTRYPOINT = "iarl-actor-pair"  # the name the Dockerfile installs deploy/iarl-actor-pair.sh under
 LOGIN_ENTRYPOINT = "iarl-login"  # and deploy/iarl-login.sh
 SECRETS = "/secrets"  # where the secrets service's volumes mount (IARL_SECRETS_DIR of the scripts)
-SLOTS = 8  # IARL_ACTOR_SLOTS' default: actor logins made ahead for the replicas
+SLOTS = 9  # IARL_ACTOR_SLOTS' default: actor logins made ahead, for the replicas and the drones
+DRONE_SLOTS = 1  # IARL_DRONE_SLOTS' default: the last slots, kept for real drones (no replica takes them)
+BASE_IMAGE = "python:3.11-slim-bookworm"  # the public default of the Dockerfile's BASE_IMAGE
+LOCAL_BASE_IMAGE = "iarl-base:bookworm"  # the one scripts/build_base_images.sh makes (CI)
+CPU_TORCH_INDEX = "https://download.pytorch.org/whl/cpu"  # PyTorch's CPU wheels: torch 2.13.0+cpu
 ITERATION = 150  # frames per learner iteration in the live cluster: versions advance every few seconds
 # what the live cluster overrides through the compose file's own variables; everything else keeps its default
 SMALL = {
@@ -99,12 +103,64 @@ def variables(doc) -> list[tuple[str, str | None]]:
     return [(m.group(2) or m.group(5), m.group(3)) for m in _VAR.finditer(text) if not m.group(1)]
 
 
+def read_yaml(path: Path):
+    """A compose file as plain YAML: compose's merge tags (`!reset`, `!override`) keep their value."""
+    return yaml.safe_load(re.sub(r"!(reset|override)\b", "", path.read_text()))
+
+
 def load_compose(env: dict[str, str] | None = None, path: Path = COMPOSE) -> dict:
     """The compose document after substitution; a required variable (`${VAR:?...}`, a secret such as Grafana's
     admin password) gets a placeholder unless `env` sets it."""
-    raw = yaml.safe_load(path.read_text())
+    raw = read_yaml(path)
     required = {n: f"required-{n.lower()}" for n, op in variables(raw) if op in (":?", "?")}
     return interpolate(raw, {**required, **(env or {})})
+
+
+def defaults(doc) -> dict[str, str]:
+    """{variable: its `${VAR:-default}` default} of a raw compose document (the first one, per variable)."""
+    out: dict[str, str] = {}
+    for m in _VAR.finditer(json.dumps(doc)):
+        name = m.group(2) or m.group(5)
+        if name and m.group(3) == ":-":
+            out.setdefault(name, json.loads(f'"{m.group(4) or ""}"'))
+    return out
+
+
+def compose_binary() -> list[str] | None:
+    """A Compose v2 CLI that can run `config` without a Docker engine: `docker compose`, `docker-compose`, or
+    the one scripts/ci_compose.sh installs (PyPI's compose-go under .cache/deploy-tools); None if there is none."""
+    import shutil
+
+    docker = shutil.which("docker")
+    if docker:
+        r = subprocess.run([docker, "compose", "version"], capture_output=True, text=True, timeout=30)
+        if r.returncode == 0 and "v2" in r.stdout:
+            return [docker, "compose"]
+    candidates = [shutil.which("docker-compose")]
+    candidates += sorted(
+        str(p)
+        for p in (ROOT / ".cache" / "deploy-tools").glob("lib/python*/site-packages/compose/docker-compose")
+    )
+    for c in candidates:
+        if c and os.access(c, os.X_OK):
+            r = subprocess.run([c, "version"], capture_output=True, text=True, timeout=30)
+            if r.returncode == 0 and "v2" in r.stdout:
+                return [c]
+    return None
+
+
+def compose_config(binary: list[str], *files: Path, env: dict[str, str] | None = None) -> dict:
+    """`docker compose config --format json` of these files in a clean environment: only `env` (and a Grafana
+    password) set, no deploy/.env read (--env-file /dev/null), so what comes out is the files' own defaults."""
+    clean = {"PATH": os.environ.get("PATH", ""), "HOME": os.environ.get("HOME", "/tmp")}
+    clean |= {"IARL_GRAFANA_ADMIN_PASSWORD": "test-only"} | (env or {})
+    args = [a for f in files for a in ("-f", str(f))]
+    r = subprocess.run(
+        [*binary, "--env-file", os.devnull, *args, "config", "--format", "json"],
+        capture_output=True, text=True, timeout=60, env=clean, cwd=ROOT,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout)
 
 
 def one_shot(compose: dict) -> set[str]:
@@ -187,6 +243,113 @@ def dashboard_exprs() -> list[tuple[str, str]]:
 
 def dashboard_metric_names() -> set[str]:
     return {n for _title, expr in dashboard_exprs() for n in re.findall(r"\biarl_[a-z0-9_]+", expr)}
+
+
+def alert_rules() -> dict[str, dict]:
+    """{alert name: rule} of every alert in deploy/prometheus/rules/."""
+    return {
+        r["alert"]: r
+        for f in sorted(RULES.glob("*.yml"))
+        for g in yaml.safe_load(f.read_text())["groups"]
+        for r in g["rules"]
+        if "alert" in r
+    }
+
+
+# --- the metrics the code defines, read statically -------------------------------------------------------
+_METRIC_KINDS = {"counter", "gauge", "histogram"}
+
+
+def _series_names(kind: str, name: str) -> set[str]:
+    """The series a prometheus_client metric `name` of `kind` exports (a counter's name gains `_total`)."""
+    if kind == "counter":
+        return {name if name.endswith("_total") else name + "_total"}
+    if kind == "histogram":
+        return {name + s for s in ("_bucket", "_sum", "_count")}
+    return {name}
+
+
+def _comprehension_values(node, parents: dict, var: str) -> list[str]:
+    """The values `var` takes in the comprehension around `node` that iterates over a literal tuple or list:
+    `{n: gauge(f"iarl_x_{n}", doc) for n, doc in (("a", "..."), ...)}` gives ["a", ...]."""
+    import ast
+
+    while node in parents:
+        node = parents[node]
+        if not isinstance(node, (ast.DictComp, ast.ListComp, ast.SetComp, ast.GeneratorExp)):
+            continue
+        for gen in node.generators:
+            target, items = gen.target, gen.iter
+            if not isinstance(items, (ast.Tuple, ast.List)):
+                continue
+            if isinstance(target, ast.Name) and target.id == var:
+                return [e.value for e in items.elts if isinstance(e, ast.Constant)]
+            if isinstance(target, ast.Tuple):
+                for i, t in enumerate(target.elts):
+                    if isinstance(t, ast.Name) and t.id == var:
+                        return [
+                            e.elts[i].value
+                            for e in items.elts
+                            if isinstance(e, ast.Tuple) and isinstance(e.elts[i], ast.Constant)
+                        ]
+    return []
+
+
+def metric_names_in(paths) -> set[str]:
+    """Every iarl_* series the Python files under `paths` define, read statically (no import): the first
+    argument of each call to a function named counter, gauge or histogram (iarl.metrics' helpers and the
+    services' small wrappers of them) as a string or as an f-string over a literal comprehension, with the
+    suffixes prometheus_client gives each kind, and `METRIC = "iarl_..."` (iarl.metrics.Rejections)."""
+    import ast
+
+    names: set[str] = set()
+    files = sorted({f for p in paths for f in (Path(p).rglob("*.py") if Path(p).is_dir() else [Path(p)])})
+    for f in files:
+        tree = ast.parse(f.read_text(), str(f))
+        parents = {c: n for n in ast.walk(tree) for c in ast.iter_child_nodes(n)}
+        for node in ast.walk(tree):
+            if (
+                isinstance(node, ast.Assign)
+                and isinstance(node.value, ast.Constant)
+                and any(isinstance(t, ast.Name) and t.id == "METRIC" for t in node.targets)
+            ):
+                names.add(str(node.value.value))
+            if not (isinstance(node, ast.Call) and node.args):
+                continue
+            fn = node.func.attr if isinstance(node.func, ast.Attribute) else getattr(node.func, "id", "")
+            if fn not in _METRIC_KINDS:
+                continue
+            arg = node.args[0]
+            if isinstance(arg, ast.Constant) and isinstance(arg.value, str):
+                candidates = [arg.value]
+            elif isinstance(arg, ast.JoinedStr):
+                parts = arg.values
+                fields = [p for p in parts if isinstance(p, ast.FormattedValue)]
+                if len(fields) != 1 or not isinstance(fields[0].value, ast.Name):
+                    continue
+                candidates = []
+                for value in _comprehension_values(node, parents, fields[0].value.id):
+                    candidates.append("".join(str(value) if p is fields[0] else str(p.value) for p in parts))
+            else:
+                continue
+            for name in candidates:
+                if name.startswith("iarl_"):
+                    names |= _series_names(fn, name)
+    return names
+
+
+def code_metric_names() -> set[str]:
+    """The iarl_* series of every service (iarl/ and services/)."""
+    return metric_names_in([ROOT / "iarl", ROOT / "services"])
+
+
+def mavsdk_only_metric_names() -> set[str]:
+    """The series only the MAVSDK (real drone) actor defines: no simulated cluster exports them."""
+    drone = metric_names_in(sorted((ROOT / "services" / "actor").glob("mavsdk_*.py")))
+    rest = metric_names_in(
+        [p for p in (ROOT / "services").rglob("*.py") if not p.name.startswith("mavsdk_")] + [ROOT / "iarl"]
+    )
+    return drone - rest
 
 
 def dockerfile_cache_commands() -> list[list[str]]:

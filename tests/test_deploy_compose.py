@@ -13,13 +13,21 @@ from importlib import metadata
 
 import pytest
 from deploy_util import (
+    BASE_IMAGE,
     COMPOSE,
+    CPU_TORCH_INDEX,
     DEPLOY,
     DOCKERFILE,
+    DRONE_SLOTS,
+    LOCAL_BASE_IMAGE,
     LOGIN_ENTRYPOINT,
     OVERRIDES,
     PAIR_ENTRYPOINT,
     ROOT,
+    SLOTS,
+    compose_binary,
+    compose_config,
+    defaults,
     dockerfile_cache_commands,
     flag,
     iarl_commands,
@@ -27,6 +35,7 @@ from deploy_util import (
     load_compose,
     named_mounts,
     one_shot,
+    read_yaml,
     variables,
     yaml,
 )
@@ -118,10 +127,88 @@ def test_compose_images_are_pinned_and_every_iarl_command_parses():
 
 
 def test_every_compose_variable_is_documented_in_the_readme():
+    """Every variable of the compose file and of the overrides a user runs (GPU, official router) is in
+    deploy/README.md and deploy/.env.example, and a variable has one default across the files."""
     readme = (DEPLOY / "README.md").read_text()
-    names = {n for n, _op in variables(yaml.safe_load(COMPOSE.read_text()))}
+    example = (DEPLOY / ".env.example").read_text()
+    docs = [read_yaml(COMPOSE), read_yaml(OVERRIDES["gpu"]), read_yaml(OVERRIDES["zenohd"])]
+    names = {n for doc in docs for n, _op in variables(doc)}
     missing = sorted(n for n in names if n not in readme)
     assert not missing, f"deploy/README.md does not mention {missing}"
+    missing = sorted(n for n in names if not re.search(rf"^{n}=", example, re.M))
+    assert not missing, f"deploy/.env.example does not set {missing}"
+    base = defaults(docs[0])
+    for doc in docs[1:]:
+        for n, d in defaults(doc).items():
+            assert base.get(n, d) == d, (
+                f"{n}: default {d!r} in an override, {base[n]!r} in docker-compose.yml"
+            )
+
+
+def test_defaults_build_on_any_machine_and_ci_keeps_its_local_base():
+    """A newcomer's `up --build` pulls a public base image and installs PyTorch's CPU torch; CI builds on the
+    image it makes from Debian's packages, through the variable and the build argument, not the defaults."""
+    compose = load_compose()
+    for name, svc in iarl_services(compose).items():
+        if "build" not in svc:
+            continue
+        args = svc["build"]["args"]
+        assert args["BASE_IMAGE"] == BASE_IMAGE, f"{name}: default base image {args['BASE_IMAGE']}"
+        assert args["TORCH_INDEX_URL"] == CPU_TORCH_INDEX, f"{name}: torch index {args['TORCH_INDEX_URL']}"
+    assert re.search(rf"^ARG BASE_IMAGE={re.escape(BASE_IMAGE)}$", DOCKERFILE.read_text(), re.M)
+    overridden = load_compose({"IARL_BASE_IMAGE": LOCAL_BASE_IMAGE})["services"]["learner"]["build"]["args"]
+    assert overridden["BASE_IMAGE"] == LOCAL_BASE_IMAGE
+    ci = (ROOT / "scripts" / "ci_compose.sh").read_text()
+    assert f"export IARL_BASE_IMAGE={LOCAL_BASE_IMAGE}" in ci
+    assert '--build-arg "BASE_IMAGE=$IARL_BASE_IMAGE"' in ci, "CI's docker build must name its local base"
+    assert LOCAL_BASE_IMAGE in (ROOT / "scripts" / "build_base_images.sh").read_text()
+    # deploy/.env.example, copied to deploy/.env, keeps these defaults (an empty index there would be PyPI's CUDA torch)
+    example = dict(
+        ln.split("=", 1)
+        for ln in (DEPLOY / ".env.example").read_text().splitlines()
+        if re.match(r"IARL_\w+=", ln)
+    )
+    for n, d in defaults(read_yaml(COMPOSE)).items():
+        if n in example:
+            assert example[n] == d, f".env.example sets {n}={example[n]}, the compose default is {d!r}"
+
+
+def test_compose_config_of_the_defaults_and_the_gpu_override():
+    """`docker compose config` itself (no engine needed), in a clean environment: the defaults above, and the GPU
+    override changing the learner alone."""
+    binary = compose_binary()
+    if binary is None:
+        pytest.skip(
+            "no Compose v2 CLI (docker compose, docker-compose, or scripts/ci_compose.sh's compose-go)"
+        )
+    base = compose_config(binary, COMPOSE)
+    for name in ("router", "learner", "actor", "evaluator"):
+        svc = base["services"][name]
+        assert svc["image"] == f"iarl:{metadata.version('iarl')}"
+    assert base["services"]["learner"]["build"]["args"]["BASE_IMAGE"] == BASE_IMAGE
+    assert base["services"]["actor"]["build"]["args"]["TORCH_INDEX_URL"] == CPU_TORCH_INDEX
+    secrets = base["services"]["secrets"]["command"]
+    assert secrets[secrets.index("--actors") + 1] == str(SLOTS)
+    assert base["services"]["actor"]["environment"]["IARL_DRONE_SLOTS"] == str(DRONE_SLOTS)
+    ci = compose_config(binary, COMPOSE, env={"IARL_BASE_IMAGE": LOCAL_BASE_IMAGE})
+    assert ci["services"]["learner"]["build"]["args"]["BASE_IMAGE"] == LOCAL_BASE_IMAGE
+    gpu = compose_config(binary, COMPOSE, OVERRIDES["gpu"])
+    changed = sorted(n for n in base["services"] if base["services"][n] != gpu["services"][n])
+    assert changed == ["learner"], f"the GPU override changes {changed}"
+    assert {k: v for k, v in base.items() if k != "services"} == {
+        k: v for k, v in gpu.items() if k != "services"
+    }
+    b, g = base["services"]["learner"], gpu["services"]["learner"]
+    assert g["image"] != b["image"] and "cuda" in g["image"], "the CUDA learner has an image of its own"
+    assert g["build"]["args"]["TORCH_INDEX_URL"] != CPU_TORCH_INDEX
+    assert {k: v for k, v in g["build"]["args"].items() if k != "TORCH_INDEX_URL"} == {
+        k: v for k, v in b["build"]["args"].items() if k != "TORCH_INDEX_URL"
+    }
+    assert flag(g["command"], "--device") == "cuda" and flag(b["command"], "--device") == "cpu"
+    at = b["command"].index("--device") + 1
+    assert g["command"][:at] + g["command"][at + 1 :] == b["command"][:at] + b["command"][at + 1 :]
+    (dev,) = g["deploy"]["resources"]["reservations"]["devices"]
+    assert dev["driver"] == "nvidia" and dev["capabilities"] == ["gpu"]
 
 
 def test_dockerfile_layers_builds_the_caches_and_runs_iarl_unprivileged():
@@ -130,9 +217,8 @@ def test_dockerfile_layers_builds_the_caches_and_runs_iarl_unprivileged():
     text = DOCKERFILE.read_text()
     lines = re.sub(r"\\\n", " ", text).splitlines()
     instr = [ln.strip() for ln in lines if ln.strip() and not ln.strip().startswith("#")]
-    # the base: a Debian 12 image with Python 3.11, by default the one built from Debian's packages
-    assert re.search(r"^ARG BASE_IMAGE=iarl-base:bookworm$", text, re.M)
-    assert "iarl-base:bookworm" in (ROOT / "scripts" / "build_base_images.sh").read_text()
+    # the base: a Debian 12 image with Python 3.11, by default the public one (CI: its own, from Debian's packages)
+    assert re.search(rf"^ARG BASE_IMAGE={re.escape(BASE_IMAGE)}$", text, re.M)
     # no package host is named: pip's own configuration, or a wheelhouse / extra index passed as build arguments
     assert not re.search(r"https?://(?!127\.0\.0\.1)", "\n".join(instr)), "the Dockerfile names a host"
     assert re.search(r'^ARG TORCH_INDEX_URL=""$', text, re.M) and re.search(
@@ -165,7 +251,7 @@ def test_dockerfile_layers_builds_the_caches_and_runs_iarl_unprivileged():
     verbs = [c[0] if c[0] != "gate" else "gate fit" for c in cache_cmds]
     assert verbs == ["scenarios", "gate fit"], verbs
     for argv in cache_cmds:
-        build_parser().parse_args([a.replace('"$frames"', "1000") for a in argv])
+        build_parser().parse_args([a.replace('"$frames"', "5000") for a in argv])
     ignore = (DEPLOY / "Dockerfile.dockerignore").read_text().split()
     for needed in (
         "pyproject.toml",
@@ -196,9 +282,17 @@ def test_overrides_and_env_example():
     assert ci["services"]["grafana"]["profiles"], "Grafana (no local build) is left out of the CI run"
     assert "stand-in" in OVERRIDES["ci"].read_text().lower()
     assert any("prometheus.ci.yml" in str(v) for v in ci["services"]["prometheus"]["volumes"])
-    gpu = yaml.safe_load(OVERRIDES["gpu"].read_text())["services"]["learner"]
+    # the GPU override names the learner alone: its own image, its own torch index, the same command on cuda
+    gpu_file = load_compose(path=OVERRIDES["gpu"])
+    assert set(gpu_file["services"]) == {"learner"}, "the GPU override changes the learner alone"
+    gpu = gpu_file["services"]["learner"]
     (dev,) = gpu["deploy"]["resources"]["reservations"]["devices"]
     assert dev["driver"] == "nvidia" and dev["capabilities"] == ["gpu"]
+    assert gpu["image"] != base["learner"]["image"] and set(gpu["build"]) == {"args"}
+    assert set(gpu["build"]["args"]) == {"TORCH_INDEX_URL"}
+    want = list(base["learner"]["command"])
+    want[want.index("--device") + 1] = "cuda"
+    assert gpu["command"] == want, "the GPU learner's command is the base one with --device cuda"
     example = (DEPLOY / ".env.example").read_text()
     names = {n for n, _op in variables(yaml.safe_load(COMPOSE.read_text()))}
     for n in names:

@@ -202,3 +202,68 @@ def test_login_scripts_add_each_services_own_credentials_and_insecure_says_so(tm
                 f"actor{k}",
             ]
             assert " ".join(want) in calls, (want, calls)
+
+
+def test_actor_pairs_leave_the_drones_login_slot_free(tmp_path):
+    """With IARL_DRONE_SLOTS=1 (the compose file's default) the last login slot is a drone's: replicas claim the
+    others and, those taken, exit 3 saying the last one is kept; the slot's lock is never taken, so a drone flies
+    on its login whatever `--scale actor=N` says. A bad IARL_DRONE_SLOTS is one line and exit 2."""
+    from deploy_util import COMPOSE, DRONE_SLOTS, SLOTS, load_compose
+
+    compose = load_compose()
+    assert compose["services"]["actor"]["environment"]["IARL_DRONE_SLOTS"] == str(DRONE_SLOTS) == "1"
+    secrets = [str(a) for a in compose["services"]["secrets"]["command"]]
+    assert int(secrets[secrets.index("--actors") + 1]) == SLOTS == 9, "8 replicas and a drone by default"
+    assert "IARL_DRONE_SLOTS" in COMPOSE.read_text()
+
+    root = tmp_path / "secrets"
+    make_secrets(root, slots=3)
+    log = tmp_path / "pairs.log"
+    write_fake_iarl(tmp_path / "bin", log)
+    base = {k: v for k, v in os.environ.items() if not k.startswith("IARL_")}
+    env = dict(
+        base,
+        PATH=f"{tmp_path / 'bin'}{os.pathsep}{base['PATH']}",
+        IARL_SECRETS_DIR=str(root),
+        IARL_DRONE_SLOTS="1",
+    )
+    argv = ["bash", str(PAIR_SCRIPT), "expert", "serve", "--", "actor"]
+    pairs = []
+    try:
+        for n in (1, 2):
+            pairs.append(
+                subprocess.Popen(
+                    argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True
+                )
+            )
+            wait_for(lambda n=n: log.is_file() and log.read_text().count("|pid") == 2 * n, 10, f"pair {n}")
+        third = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=20)
+        assert third.returncode == 3, third.stderr
+        assert (
+            "all 2 actor replica slots" in third.stderr
+            and "slots 2..2 of the 3 are kept for drones" in third.stderr
+        )
+        # nobody holds the drone's slot: its lock is free
+        import fcntl
+
+        fd = os.open(root / "actors" / "slot2.lock", os.O_RDONLY)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        finally:
+            os.close(fd)
+        bad = subprocess.run(
+            argv, env=dict(env, IARL_DRONE_SLOTS="one"), capture_output=True, text=True, timeout=20
+        )
+        assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+    finally:
+        for p in pairs:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(p.pid, signal.SIGTERM)
+        for p in pairs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait(timeout=5)
+    names = sorted({c.split("--actor ")[1].split()[0] for c in log.read_text().splitlines() if "|pid" in c})
+    assert names == ["actor0", "actor1"], names

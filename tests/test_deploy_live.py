@@ -42,6 +42,7 @@ from deploy_util import (
     iarl_services,
     load_compose,
     localise,
+    mavsdk_only_metric_names,
     metrics_ports,
     named_mounts,
     stop_all,
@@ -306,7 +307,11 @@ def test_every_dashboard_metric_is_exported_by_a_service(deployed):
                 lambda p=port: try_scrape(p), 60, f"{key} metrics on {port}", list(deployed["procs"].values())
             )
             exported |= exported_names(port)
-    missing = sorted(dashboard_metric_names() - exported)
+    # the "Real drones" row's metrics come from MAVSDK actors only, which this simulated cluster does not run
+    # (tests/test_deploy_monitoring.py checks statically that the code defines them)
+    drone_only = mavsdk_only_metric_names()
+    assert drone_only and not drone_only & exported
+    missing = sorted(dashboard_metric_names() - exported - drone_only)
     assert not missing, f"the dashboard queries metrics no service exports: {missing}"
 
 

@@ -8,7 +8,8 @@ global:
   scrape_timeout: 4s
   evaluation_interval: 15s
 
-# alert rules (learner stalled, actor down, IR rising, rejections rising): deploy/prometheus/rules/, mounted here
+# alert rules (deploy/README.md, "Alerts"; unit tests in deploy/prometheus/tests/): deploy/prometheus/rules/,
+# mounted here
 rule_files:
   - /etc/prometheus/rules/*.yml
 
