@@ -58,6 +58,8 @@ class Pair:
     frames_at: dict[int, int] = field(default_factory=dict)  # version -> frames trained
     done: dict | None = None
     final: dict | None = None  # final_eval.json: the final weights' test of several episodes per scene
+    # final_eval_sampled.json: the same sampling pi_theta, where the tests fly its mean (the figure beside)
+    final_sampled: dict | None = None
     training: dict | None = None  # training_record(episodes.jsonl); None for a run that did not record one
 
     def frames(self, version: int) -> int | None:
@@ -131,14 +133,30 @@ def load_pair(path: Path) -> Pair | None:
         done = json.loads(done_path.read_text()) if done_path.is_file() else None
     except ValueError:
         done = {}  # unreadable: finished, as the study counts it, its figures unknown
-    final_path = path / "final_eval.json"
-    try:
-        final = json.loads(final_path.read_text()) if final_path.is_file() else None
-    except ValueError:
-        final = None  # unreadable: as if not flown (the study writes it whole, so only a hand edit does this)
+    final, final_sampled = (
+        _read_json(path / name) for name in ("final_eval.json", "final_eval_sampled.json")
+    )
     evals = [by_version[v] for v in sorted(by_version)]
     training = training_record(read_jsonl(path / "episodes.jsonl"))
-    return Pair(parsed[0], parsed[1], path, evals, frames_at, done, final, training)
+    return Pair(
+        parsed[0],
+        parsed[1],
+        path,
+        evals,
+        frames_at,
+        done,
+        final,
+        final_sampled=final_sampled,
+        training=training,
+    )
+
+
+def _read_json(path: Path) -> dict | None:
+    """A file the study writes whole; None where it is absent or unreadable (only a hand edit does that)."""
+    try:
+        return json.loads(path.read_text()) if path.is_file() else None
+    except ValueError:
+        return None
 
 
 def load_study(root: Path) -> list[Pair]:
@@ -172,6 +190,8 @@ def summarize(pairs: Sequence[Pair]) -> dict:
         entry["final_version_ir"] = _stats([p.evals[-1]["ir"] for p in mine])
         if mine and all(p.final for p in mine):
             entry["final_test"] = final_test_summary(mine)
+        if mine and all(p.final_sampled for p in mine):
+            entry["final_test_sampled"] = final_test_summary(mine, sampled=True)
         recorded = [p for p in mine if p.training]
         if recorded:  # runs from before the learner kept episodes.jsonl have none
             entry["training"] = {
@@ -187,19 +207,21 @@ def summarize(pairs: Sequence[Pair]) -> dict:
     return out
 
 
-def final_test_summary(pairs: Sequence[Pair]) -> dict:
-    """The final weights' tests of one method's seeds (final_eval.json), per seed and pooled over them."""
+def final_test_summary(pairs: Sequence[Pair], sampled: bool = False) -> dict:
+    """The final weights' tests of one method's seeds (final_eval.json, or final_eval_sampled.json), per seed
+    and pooled over them."""
     from iarl.evaluation import EvalReport, distinct_normal_tests, pooled_summary
 
-    deterministic = any(p.final.get("policy_mode") == "mean" for p in pairs)
+    finals = [p.final_sampled if sampled else p.final for p in pairs]
+    deterministic = any(f.get("policy_mode") == "mean" for f in finals)
     reports = []
-    for p in pairs:  # each seed's own evaluations: a mean-flying policy's Normal Test counts once per seed
-        mine = [EvalReport(**r) for r in p.final["reports"]]
+    for f in finals:  # each seed's own evaluations: a mean-flying policy's Normal Test counts once per seed
+        mine = [EvalReport(**r) for r in f["reports"]]
         reports += distinct_normal_tests(mine) if deterministic else mine
     pooled = pooled_summary(reports)
     return {
-        "per_seed": {str(p.seed): p.final["summary"] for p in pairs},
-        "episodes_per_scene": [len(p.final["eval_seeds"]) for p in pairs],
+        "per_seed": {str(p.seed): f["summary"] for p, f in zip(pairs, finals, strict=True)},
+        "episodes_per_scene": [len(f["eval_seeds"]) for f in finals],
         "policy_mode": "mean" if deterministic else "sample",
         # one binomial sample over every seed's episodes: the interval is the episodes' noise on these
         # scenes; the spread between seeds is in per_seed and in the last-five rows
@@ -242,6 +264,18 @@ def table_markdown(summary: dict) -> str:
         "| IR, final weights, 95% interval | "
         + " | ".join(_fmt_final(summary[a].get("final_test"), "ir") for a in algos)
         + " |",
+        *(
+            [
+                "| Collision (NT), final weights sampling pi_theta | "
+                + " | ".join(_fmt_final(summary[a].get("final_test_sampled"), "nt_collision") for a in algos)
+                + " |",
+                "| IR, final weights sampling pi_theta | "
+                + " | ".join(_fmt_final(summary[a].get("final_test_sampled"), "ir") for a in algos)
+                + " |",
+            ]
+            if any("final_test_sampled" in summary[a] for a in algos)
+            else []
+        ),
         "| Episodes crashed while training | "
         + " | ".join(_fmt_training(summary[a].get("training")) for a in algos)
         + " |",
@@ -447,6 +481,41 @@ def figure_training_safety(pairs: Sequence[Pair], out: Path) -> Path | None:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def how_tested(pairs: Sequence[Pair]) -> str:
+    """How the table's columns were flown, from the pairs' config.json: the policy mode of each method's tests,
+    the world (--sim), and on which split the study's choices were made. A table whose columns were flown in
+    different modes says so, since it then compares unlike with unlike."""
+    modes: dict[str, set[str]] = {}
+    worlds: set[tuple[str, ...]] = set()
+    trained_on: set[str] = set()
+    for p in pairs:
+        flags = pair_flags(p)
+        modes.setdefault(PAPER_LABELS.get(p.algo, p.algo), set()).add(
+            policy_mode(flags.get("eval_policy", "auto"), p.algo)
+        )
+        worlds.add(tuple(flags.get("sim") or ()))
+        scen_cfg = _read_json(p.path / "config.json") or {}
+        n_val = scen_cfg.get("config", {}).get("scenarios", {}).get("n_validation")
+        trained_on.add(
+            "scenes 0..79 (80..89 held out for validation)" if n_val else "scenes 0..89 (no validation split)"
+        )
+    every = {m for ms in modes.values() for m in ms}
+    mode_text = (
+        "every column's tests " + ("fly pi_theta's mean" if every == {"mean"} else "sample pi_theta")
+        if len(every) == 1
+        else "the columns' tests are flown in different modes ("
+        + ", ".join(f"{a}: {'/'.join(sorted(m))}" for a, m in modes.items())
+        + "), so the table does not compare like with like"
+    )
+    world = ", ".join("--sim " + " ".join(w) if w else "the paper's world" for w in sorted(worlds))
+    return (
+        f"How it was tested: {mode_text}; world: {world}; actors trained on {', '.join(sorted(trained_on))}. "
+        "Choices (the preset, a deviation, G's design, the checkpoint: the final weights) were made on training "
+        "statistics or validation scenes where the study has a validation split; the test scenes are flown for "
+        "this report."
+    )
 
 
 def pair_flags(pair: Pair) -> dict:
@@ -690,6 +759,8 @@ def write_report(
         "record); runs from before that record existed have none, so the row names the seeds it covers.",
         "",
         table_markdown(summary["methods"]),
+        "",
+        how_tested(pairs),
         "",
         f"Untrained policy (version 0, evaluation seeds 0-4, {flown_words(summary['untrained_ir'])}): IR "
         f"{100 * u['mean']:.1f}% [{100 * u['min']:.1f}%, {100 * u['max']:.1f}%]. pi_ref flown through G: IR "

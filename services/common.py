@@ -14,6 +14,8 @@ import sys
 import threading
 from collections.abc import Callable
 
+from iarl.wire.keys import drone_count  # noqa: F401  (the --envs type of iarl actor and iarl up)
+
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
@@ -306,16 +308,3 @@ def add_eval_policy_flag(p, who: str = "the tests") -> None:
         "the algorithm's actors fly it (the mean for SL and DAgger, whose pi_theta is the regressor; samples "
         "otherwise)",
     )
-
-
-def drone_count(text: str) -> int:
-    """`--envs K`: 1..MAX_DRONES simulated drones per actor, as an argparse type (a bad value is one line, exit 2)."""
-    from iarl.wire.msg_expert_batch import MAX_DRONES
-
-    try:
-        k = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if not 1 <= k <= MAX_DRONES:
-        raise argparse.ArgumentTypeError(f"{k} drones: choose 1..{MAX_DRONES}")
-    return k

@@ -26,6 +26,8 @@ from iarl.report import PAPER_ORDER
 from services.common import ServiceError, add_eval_policy_flag, add_sim_flag, recorded_args, run_service
 
 FINAL_TEST = "final_eval.json"  # a finished pair's final weights, both tests, several episodes per scene
+# the same flown sampling pi_theta, where the pair's tests fly its mean: the sampled figure beside the table's
+FINAL_TEST_SAMPLED = "final_eval_sampled.json"
 # the paper's columns by default; methods that are not the paper's (iarl-replay) run when named
 ALGOS = tuple(sorted(NAMES, key=lambda n: PAPER_ORDER.index(n) if n in PAPER_ORDER else len(PAPER_ORDER)))
 
@@ -180,7 +182,7 @@ def reopen_to_extend(pair_dir: Path, total: int) -> int:
     beside the longer run's. Returns the frames it had finished at. Check `extension_refusal` first."""
     frames = finished_frames(pair_dir)
     assert frames is not None and frames < total
-    for name in (FINAL_TEST, "final_weights.npz", "done.json"):
+    for name in (FINAL_TEST, FINAL_TEST_SAMPLED, "final_weights.npz", "done.json"):
         path = pair_dir / name
         if path.is_file():
             stem, _, ext = name.partition(".")
@@ -211,10 +213,12 @@ def final_test(
     stop: threading.Event,
     n_scenes: int = 10,
     quiet: bool = False,
+    sampled: bool = False,
 ) -> bool:
     """Fly the pair's final weights in both tests on the first `n_scenes` test scenes (those of its live tests)
     with evaluation seeds 0..episodes-1 and write FINAL_TEST (`iarl.evaluation.pooled_summary` and every
-    evaluation); False if interrupted."""
+    evaluation); with `sampled`, sampling pi_theta whatever the pair's tests do, into FINAL_TEST_SAMPLED. False
+    if interrupted."""
 
     from iarl.algorithms import policy_mode
     from iarl.config import ModelConfig, sim_config
@@ -227,13 +231,14 @@ def final_test(
     config = json.loads(config_path.read_text()) if config_path.is_file() else {}
     version = last_version(pair_dir / "versions.jsonl")
     flags = config.get("args", {})  # the pair's own `iarl up` flags
-    mode = policy_mode(flags.get("eval_policy", "auto"), algo)
+    mode = "sample" if sampled else policy_mode(flags.get("eval_policy", "auto"), algo)
+    name = FINAL_TEST_SAMPLED if sampled else FINAL_TEST
     seq_mode = flags.get("seq_mode", "chunk")
     runner = PolicyRunner(ModelConfig(), seq_mode, weights=load_weights_npz(pair_dir / "final_weights.npz"))
     gate = str(ensure_default_gate(log=lambda m: print(m, file=sys.stderr)))
     t0 = time.monotonic()
     # the seeds already flown for this version survive an interruption: each is written as it ends
-    partial_path = pair_dir / (FINAL_TEST + ".partial")
+    partial_path = pair_dir / (name + ".partial")
     key = {"version": version, "policy_mode": mode, "n_scenes": n_scenes}
     flown = _read_partial(partial_path, key)[:episodes]
     if flown and not quiet:
@@ -276,7 +281,7 @@ def final_test(
         "reports": [r.to_dict() for r in reports],
     }
     # written whole or not at all: a cut-off file would count as flown and never be flown again
-    _write_whole(pair_dir / FINAL_TEST, result)
+    _write_whole(pair_dir / name, result)
     partial_path.unlink(missing_ok=True)
     return True
 
@@ -301,23 +306,34 @@ def _read_partial(path: Path, key: dict) -> list:
         return []
 
 
-def final_test_is_current(pair_dir: Path) -> bool:
-    """The pair's final test exists and flew its last weights version (not an earlier budget's)."""
+def final_test_is_current(pair_dir: Path, name: str = FINAL_TEST) -> bool:
+    """The pair's final test (`name`) exists and flew its last weights version (not an earlier budget's)."""
     from iarl.report import last_version
 
     try:
-        flown = json.loads((pair_dir / FINAL_TEST).read_text())["version"]
+        flown = json.loads((pair_dir / name).read_text())["version"]
     except (OSError, ValueError, KeyError, TypeError):
         return False
     return flown == last_version(pair_dir / "versions.jsonl")
 
 
 def _final_tested(pair_dir: Path, algo: str, args: argparse.Namespace, stop: threading.Event) -> bool:
-    """The pair's final test exists or has just been flown (True), or was interrupted (False)."""
-    if args.final_episodes <= 0 or final_test_is_current(pair_dir):
+    """The pair's final test exists or has just been flown (True), or was interrupted (False). Where its tests
+    fly pi_theta's mean, the final weights are also flown sampling it: every column is tested in one mode, and
+    the other mode's figure stands beside it."""
+    from iarl.algorithms import policy_mode
+
+    if args.final_episodes <= 0:
+        return True
+    both = [False] + ([True] if policy_mode(args.eval_policy, algo) == "mean" else [])
+    todo = [s for s in both if not final_test_is_current(pair_dir, FINAL_TEST_SAMPLED if s else FINAL_TEST)]
+    if not todo:
         return True
     try:
-        if final_test(pair_dir, algo, args.final_episodes, stop, args.eval_scenes, args.quiet):
+        if all(
+            final_test(pair_dir, algo, args.final_episodes, stop, args.eval_scenes, args.quiet, sampled=s)
+            for s in todo
+        ):
             return True
     except (OSError, ValueError, KeyError) as e:  # e.g. final_weights.npz missing or unreadable
         # one pair's final test must not hold the study's training back; the next run tries it again

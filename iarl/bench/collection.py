@@ -51,13 +51,12 @@ def _flight(env, steps: int, seed: int = 0) -> list:
 
 def _zenoh_round_trip(envs: int, privs: list, steps: int, log_dir: Path) -> float:
     """Seconds per expert query of `envs` drones over a real router and `iarl expert serve`."""
-    import argparse
     import threading
 
     from iarl.bench.cluster import free_port
     from iarl.process import spawn_iarl, stop_children, wait_listening
-    from services.actor.remote_expert import RemoteExpert
-    from services.common import open_zenoh
+    from iarl.wire.expert_client import RemoteExpert
+    from iarl.wire.session import open_session
 
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -67,11 +66,7 @@ def _zenoh_round_trip(envs: int, privs: list, steps: int, log_dir: Path) -> floa
             raise RuntimeError(f"the router did not start on {endpoint}")
         common = ["--run", "bench", "--connect", endpoint]
         procs.append(spawn_iarl(["expert", "serve", "--actor", "a0", *common], log_dir / "expert.log"))
-        ns = argparse.Namespace(
-            connect=[endpoint], mode="client", connect_timeout=10.0, user=None, password=None,
-            password_file=None, tls_ca=None, tls_cert=None, tls_key=None,
-        )  # fmt: skip
-        session = open_zenoh(ns)
+        session = open_session("client", [endpoint], connect_timeout_s=10.0)
         try:
 
             class _Quiet(dict):

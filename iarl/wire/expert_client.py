@@ -1,4 +1,4 @@
-"""The simulated actor's expert over Zenoh: one query a step for every drone of the actor that flies it.
+"""The simulated actor's expert client over Zenoh: one query a step for every drone of the actor that flies it.
 
 A single drone (and any step where only slot 0 flies) asks with the `expert_query` schema, which every expert
 service answers, the pilot console included; K drones ask with `expert_batch_query` (iarl.wire.msg_expert_batch),
@@ -18,13 +18,12 @@ import numpy as np
 
 from iarl.expert.expert import Decision
 from iarl.sim.env import Privileged
-from services.common import ServiceError
 
 log = logging.getLogger("actor")
 
 
-class ExpertAbsent(ServiceError):
-    pass
+class ExpertAbsent(RuntimeError):
+    """The expert has not answered for the actor's whole wait: the actor stops rather than fly unsupervised."""
 
 
 class RemoteExpert:

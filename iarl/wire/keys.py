@@ -163,6 +163,22 @@ def parse_alive_key(run: str, key: str) -> tuple[str, str]:
     return check_role(parts[0]), check_name(parts[1], "name in key")
 
 
+MAX_DRONES = 64  # drones of one actor (`iarl actor --envs`): what one expert batch query may hold
+
+
+def drone_count(text: str) -> int:
+    """`--envs K`: 1..MAX_DRONES simulated drones per actor, as an argparse type (a bad value is one line, exit 2)."""
+    import argparse
+
+    try:
+        k = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if not 1 <= k <= MAX_DRONES:
+        raise argparse.ArgumentTypeError(f"{k} drones: choose 1..{MAX_DRONES}")
+    return k
+
+
 def drone_names(actor: str, envs: int) -> list[str]:
     """The drones of actor `actor` (`iarl actor --envs K`): itself when it flies one (a single-drone actor's keys
     are unchanged), else `<actor>-0` .. `<actor>-<K-1>`; each keys that drone's chunks, grants, acks, episodes and

@@ -15,9 +15,7 @@ from typing import Any
 import numpy as np
 
 from iarl.wire.fields import WireError, check_actor, encode_array, get_array, get_int, get_name, pack, unpack
-from iarl.wire.keys import NAME_RE
-
-MAX_DRONES = 64  # drones of one actor (`iarl actor --envs`): what one query may hold
+from iarl.wire.keys import MAX_DRONES, NAME_RE
 
 
 @dataclass

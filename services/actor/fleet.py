@@ -23,8 +23,8 @@ from iarl.config import ACTION_DIM
 from iarl.policy.model import BatchPolicyRunner
 from iarl.rollout import ChunkRecorder, EpisodeStats, Flight
 from iarl.trajectory import Chunk
+from iarl.wire.expert_client import RemoteExpert
 from services.actor.credit import POLL_S, CreditClient
-from services.actor.remote_expert import RemoteExpert
 
 log = logging.getLogger("actor")
 

@@ -23,14 +23,14 @@ import time
 import zlib
 
 from iarl import algorithms
-from iarl.wire.msg_expert_batch import MAX_DRONES
+from iarl.wire.keys import MAX_DRONES, drone_count
 from services.actor.credit import CreditClient
 from services.actor.shared import actor_metrics
 from services.common import (
+    ServiceError,
     add_sim_flag,
     add_standard_args,
     check_name,
-    drone_count,
     fetch_weights,
     limit_threads,
     open_zenoh,
@@ -145,10 +145,10 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     from iarl.sim.env import NavigationEnv
     from iarl.trajectory import ChunkLimits
     from iarl.wire import codec, keys
+    from iarl.wire.expert_client import ExpertAbsent, RemoteExpert
     from iarl.wire.keys import drone_names
     from iarl.wire.session import declare_alive, declare_publisher
     from services.actor.fleet import Drone, Fleet
-    from services.actor.remote_expert import RemoteExpert
 
     check_name(args.actor, "actor")
     check_name(args.run, "run")
@@ -327,7 +327,10 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             m=m,
             max_episodes=args.max_episodes,
         )
-        fleet.run()
+        try:
+            fleet.run()
+        except ExpertAbsent as e:
+            raise ServiceError(str(e)) from None
     finally:
         for pub in (*traj_pubs.values(), *episode_pubs.values()):
             pub.undeclare()
