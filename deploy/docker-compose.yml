@@ -66,6 +66,9 @@ services:
       - ${IARL_RUN:-iarl}
       - --actors
       - ${IARL_ACTOR_SLOTS:-9}
+      # each replica's login may key the drones it flies (IARL_ENVS, below)
+      - --envs
+      - ${IARL_ENVS:-1}
       - --out
       - /secrets/all
       - --split
@@ -211,6 +214,11 @@ services:
       - "300"
       - --metrics-port
       - "9102"
+      # simulated drones per replica, flown with one batched policy forward and one expert query a step
+      # (`iarl actor --envs`; with the paper's 10,000-frame iterations up to 16 drones in all keep every IARL
+      # episode within the learner's policy lag: e.g. --scale actor=2 with IARL_ENVS=8)
+      - --envs
+      - ${IARL_ENVS:-1}
     environment:
       <<: *iarl-env
       # force the actor's and its expert's name (IARL_INSECURE=1 only: a secure replica has its slot's name)

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from iarl.wire import acl
+from iarl.wire.keys import drone_count, drone_names
 from iarl.wire.signing import write_private
 
 # the parts of a split (`--split`), one per kind of compose service
@@ -216,6 +217,14 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     p.add_argument("--run", required=True, help="run name the access rules are written for")
     p.add_argument("--actors", type=int, default=2, help="actors actor0..actor<N-1> (default: 2)")
     p.add_argument("--depth", action="store_true", help="also a depth-<actor> login per actor (MAVSDK)")
+    p.add_argument(
+        "--envs",
+        type=drone_count,
+        default=1,
+        metavar="K",
+        help="drones per actor (`iarl actor --envs K`): each actor login may also key chunks, grants and "
+        "telemetry by <actor>-0..<actor>-<K-1>, besides its own name (a real drone's slot flies one; default: 1)",
+    )
     p.add_argument("--out", required=True, help="the secrets folder to create or complete")
     p.add_argument(
         "--split",
@@ -237,9 +246,10 @@ def main(args: argparse.Namespace) -> int:
         print("iarl secrets: --zenohd-config needs --split", file=sys.stderr)
         return 2
     try:
-        s = ensure_cluster_secrets(
-            args.out, args.run, [f"actor{i}" for i in range(args.actors)], depth=args.depth
-        )
+        actors = [f"actor{i}" for i in range(args.actors)]
+        # a slot may be a replica flying K drones or a real drone flying one: both names are its own
+        drones = {a: [a, *drone_names(a, args.envs)] for a in actors} if args.envs > 1 else None
+        s = ensure_cluster_secrets(args.out, args.run, actors, depth=args.depth, drones=drones)
         parts = split_for_services(s, args.split, zenohd_config=args.zenohd_config) if args.split else {}
     except OSError as e:
         # typically a compose volume whose root this user does not own (the image makes its mount points)

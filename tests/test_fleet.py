@@ -3,6 +3,8 @@ the per-drone access rules, and a live cluster whose one actor flies three drone
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from cluster_util import run_smoke_up
@@ -139,3 +141,23 @@ def test_one_actor_flying_three_drones_trains_the_learner_through_the_access_rul
     assert "rejected" not in learner_log and "denied" not in learner_log.lower(), learner_log[-2000:]
     actor_log = (run_dir / "logs" / "actor0.log").read_text()
     assert "flying 3 drone(s)" in actor_log
+
+
+def test_iarl_secrets_envs_lets_each_slot_fly_k_drones_or_one(tmp_path) -> None:
+    """The compose cluster's logins (`iarl secrets --envs K`): a replica's slot keys its K drones, and the same
+    slot taken by a real drone keys its own name."""
+    from services import secrets
+
+    args = secrets.build_parser().parse_args(
+        ["--run", "r", "--actors", "2", "--envs", "3", "--out", str(tmp_path)]
+    )
+    assert secrets.main(args) == 0
+    rules = json.loads((tmp_path / "acl.json5").read_text())  # written as plain JSON
+    puts = {
+        tuple(r["key_exprs"])
+        for r in rules["rules"]
+        if r["id"].startswith("actor1-") and "put" in r["messages"] and r["flows"] == ["ingress"]
+    }
+    keys_ = {k for ks in puts for k in ks}
+    assert {"iarl/r/traj/actor1", "iarl/r/traj/actor1-0", "iarl/r/traj/actor1-2"} <= keys_
+    assert not any(k.startswith("iarl/r/traj/actor0") for k in keys_)
