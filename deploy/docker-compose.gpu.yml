@@ -46,6 +46,8 @@ services:
       - "60"
       - --metrics-port
       - "9100"
+      - --linger
+      - "30"
     environment:
       NVIDIA_VISIBLE_DEVICES: ${IARL_GPU_DEVICES:-all}
     deploy:

@@ -164,6 +164,10 @@ services:
       - "60"
       - --metrics-port
       - "9100"
+      # serve the final weights and iarl_learner_done = 1 for 30 s after the end: Prometheus scrapes it every
+      # 5 s, so the IarlLearnerDown alert knows a finished run from a dead learner
+      - --linger
+      - "30"
     volumes:
       - runs:/data
       - secrets-learner:/secrets/learner:ro

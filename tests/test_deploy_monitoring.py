@@ -340,6 +340,8 @@ def test_alert_rules_and_the_ci_prometheus_config_match_the_deploy_config():
             assert set(job.split("|")) <= jobs, f"{name}: job {job}"
         assert rule["labels"]["severity"] in ("warning", "critical"), name
         assert rule["annotations"]["summary"] and rule["annotations"]["description"], name
-    # a finished run's learner is down for good: no rule may alert on its target being down
+    # a finished run's learner is down for good: no rule may alert on its target being down unless it also
+    # asks whether the run was done (iarl_learner_done; promtool's finished-run case checks that it holds)
     for name, rule in alerts.items():
-        assert not re.search(r'up\{job=~?"[^"]*iarl-learner[^"]*"\}\s*==\s*0', rule["expr"]), name
+        if re.search(r'up\{job=~?"[^"]*iarl-learner[^"]*"\}\s*==\s*0', rule["expr"]):
+            assert "unless" in rule["expr"] and "iarl_learner_done" in rule["expr"], name

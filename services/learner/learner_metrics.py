@@ -62,6 +62,9 @@ class LearnerMetrics:
                 ("policy_lag", "version lag of the last accepted chunk"),
                 ("pending_frames", "frames collected toward the next iteration"),
                 ("last_update_seconds", "seconds the last update took"),
+                # 1 once --total-frames is trained: a learner that exits then is finished, not down (the alerts
+                # of deploy/prometheus/rules tell the two apart by it)
+                ("done", "1 once the run's frame budget is trained, else 0"),
             )
         }
         return cls(

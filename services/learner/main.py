@@ -619,6 +619,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             send_acks()
         record_episodes()
         publish_status("done" if done else "stopped")
+        m.g["done"].set(1 if done else 0)
         if done:
             # A put leaves asynchronously and closing the session can drop it: without this the final
             # version's broadcast was lost whenever the learner exited right after it. Send it again and

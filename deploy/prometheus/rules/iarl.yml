@@ -142,6 +142,16 @@ groups:
 
   - name: iarl-targets
     rules:
+      - alert: IarlLearnerDown
+        # the learner does not answer /metrics and had not trained its budget: a finished learner exits 0 and stays
+        # down with iarl_learner_done = 1 in its last scrapes (it lingers --linger s after the end for them); one
+        # that died before, or never served /metrics at all, has no such sample
+        expr: (up{job="iarl-learner"} == 0) unless on (job, instance) (last_over_time(iarl_learner_done[30d]) == 1)
+        for: 2m
+        labels: {severity: critical}
+        annotations:
+          summary: "the learner {{ $labels.instance }} is down before its run is done"
+          description: "docker compose ps -a learner; docker compose logs learner"
       - alert: IarlTargetDown
         # the evaluator or the router does not answer /metrics (both run for as long as the cluster does; the
         # learner is left out: it exits when the run is done)

@@ -17,6 +17,7 @@ tests:
       - {series: 'process_start_time_seconds{job="iarl-learner", instance="learner:9100"}', values: '0x59 _x59'}
       - {series: 'iarl_learner_frames{job="iarl-learner", instance="learner:9100"}', values: '0+200x59 _x59'}
       - {series: 'iarl_learner_version{job="iarl-learner", instance="learner:9100"}', values: '0+1x59 _x59'}
+      - {series: 'iarl_learner_done{job="iarl-learner", instance="learner:9100"}', values: '0x58 1 _x59'}
       - {series: 'iarl_learner_checkpoint_failures_total{job="iarl-learner", instance="learner:9100"}', values: '0x59 _x59'}
       - {series: 'iarl_learner_frames_written_off_total{job="iarl-learner", instance="learner:9100"}', values: '0x59 _x59'}
       - {series: 'up{job="iarl-actor", instance="10.0.0.5:9102"}', values: '1x119'}
@@ -41,6 +42,7 @@ tests:
       - {eval_time: 61m, alertname: IarlInterventionRateRising, exp_alerts: []}
       - {eval_time: 61m, alertname: IarlRejectionsRising, exp_alerts: []}
       - {eval_time: 61m, alertname: IarlTargetDown, exp_alerts: []}
+      - {eval_time: 61m, alertname: IarlLearnerDown, exp_alerts: []}
       - {eval_time: 75m, alertname: IarlLearnerStalled, exp_alerts: []}
       - {eval_time: 75m, alertname: IarlLearnerRestarting, exp_alerts: []}
       - {eval_time: 75m, alertname: IarlCheckpointFailed, exp_alerts: []}
@@ -52,6 +54,7 @@ tests:
       - {eval_time: 75m, alertname: IarlInterventionRateRising, exp_alerts: []}
       - {eval_time: 75m, alertname: IarlRejectionsRising, exp_alerts: []}
       - {eval_time: 75m, alertname: IarlTargetDown, exp_alerts: []}
+      - {eval_time: 75m, alertname: IarlLearnerDown, exp_alerts: []}
       - {eval_time: 95m, alertname: IarlLearnerStalled, exp_alerts: []}
       - {eval_time: 95m, alertname: IarlLearnerRestarting, exp_alerts: []}
       - {eval_time: 95m, alertname: IarlCheckpointFailed, exp_alerts: []}
@@ -63,6 +66,7 @@ tests:
       - {eval_time: 95m, alertname: IarlInterventionRateRising, exp_alerts: []}
       - {eval_time: 95m, alertname: IarlRejectionsRising, exp_alerts: []}
       - {eval_time: 95m, alertname: IarlTargetDown, exp_alerts: []}
+      - {eval_time: 95m, alertname: IarlLearnerDown, exp_alerts: []}
       - {eval_time: 119m, alertname: IarlLearnerStalled, exp_alerts: []}
       - {eval_time: 119m, alertname: IarlLearnerRestarting, exp_alerts: []}
       - {eval_time: 119m, alertname: IarlCheckpointFailed, exp_alerts: []}
@@ -74,8 +78,37 @@ tests:
       - {eval_time: 119m, alertname: IarlInterventionRateRising, exp_alerts: []}
       - {eval_time: 119m, alertname: IarlRejectionsRising, exp_alerts: []}
       - {eval_time: 119m, alertname: IarlTargetDown, exp_alerts: []}
+      - {eval_time: 119m, alertname: IarlLearnerDown, exp_alerts: []}
 
   # --- the learner -------------------------------------------------------------------------------------------
+  - name: IarlLearnerDown fires when the learner stops before its budget is trained
+    interval: 1m
+    input_series:
+      - {series: 'up{job="iarl-learner", instance="learner:9100"}', values: '1x29 0x30'}
+      - {series: 'iarl_learner_done{job="iarl-learner", instance="learner:9100"}', values: '0x29 _x30'}
+    alert_rule_test:
+      - {eval_time: 29m, alertname: IarlLearnerDown, exp_alerts: []}
+      - eval_time: 35m
+        alertname: IarlLearnerDown
+        exp_alerts:
+          - exp_labels: {severity: critical, job: iarl-learner, instance: "learner:9100"}
+            exp_annotations:
+              summary: "the learner learner:9100 is down before its run is done"
+              description: "docker compose ps -a learner; docker compose logs learner"
+
+  - name: IarlLearnerDown fires for a learner that never served its metrics
+    interval: 1m
+    input_series:
+      - {series: 'up{job="iarl-learner", instance="learner:9100"}', values: '0x30'}
+    alert_rule_test:
+      - eval_time: 10m
+        alertname: IarlLearnerDown
+        exp_alerts:
+          - exp_labels: {severity: critical, job: iarl-learner, instance: "learner:9100"}
+            exp_annotations:
+              summary: "the learner learner:9100 is down before its run is done"
+              description: "docker compose ps -a learner; docker compose logs learner"
+
   - name: IarlLearnerStalled fires when no frames are trained for 20 minutes
     interval: 1m
     input_series:
