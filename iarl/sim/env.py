@@ -126,8 +126,8 @@ class NavigationEnv(gym.Env):
         self.steps = 0
         obs = self._observe()
         self._delayed.clear()
-        for _ in range(self._delayed.maxlen):
-            self._delayed.append(obs)
+        for _ in range(self._delayed.maxlen):  # copies: the caller keeps `obs`, and may change it
+            self._delayed.append({k: v.copy() for k, v in obs.items()})
         return obs, {"scenario": scene.index}
 
     def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict]:
