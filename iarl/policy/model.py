@@ -35,6 +35,7 @@ from iarl.config import ACTION_DIM, DEPTH_H, DEPTH_W, N_FEATURES, SEQ_LEN, Model
 from iarl.trajectory import MAX_RAW_ACTION
 
 SEQ_MODES = ("chunk", "window")
+CONV_BLOCK = 64  # frames per pass of the conv stack on a CPU (FrameEncoder.forward)
 LOG_2PI = math.log(2.0 * math.pi)
 
 
@@ -130,7 +131,14 @@ class FrameEncoder(nn.Module):
     def forward(self, depth: Tensor, features: Tensor) -> Tensor:
         """depth (N, H, W), features (N, F) -> (N, frame_embed)."""
         x = depth.float().unsqueeze(1).contiguous(memory_format=torch.channels_last)
-        x = self.conv(x).flatten(1)  # logical (C, H, W) order whatever the memory format
+        if x.shape[0] > CONV_BLOCK and x.device.type == "cpu":
+            # frame by frame the same convolutions, in blocks: a block's first-layer activations (16 x 30 x 45
+            # floats a frame) stay in the CPU's cache from the conv to the pool and back through both in the
+            # backward pass, where a whole minibatch's (69 MB at 800 frames) go to memory and back several times
+            # (`iarl bench learner`: docs/benchmarks.md, "Learner against the machine")
+            x = torch.cat([self.conv(block).flatten(1) for block in x.split(CONV_BLOCK)])
+        else:
+            x = self.conv(x).flatten(1)  # logical (C, H, W) order whatever the memory format
         return torch.relu(self.proj(torch.cat([x, features.float()], dim=1)))
 
 
