@@ -252,6 +252,10 @@ SERVICES = {
     ),
     "up": ("services.up", "the whole cluster on this machine as local processes over loopback"),
     "eval": ("services.evaluator.offline", "evaluate a checkpoint offline on the test scenes"),
+    "export": (
+        "services.export",
+        "the policy net of a checkpoint or final_weights.npz as ONNX, its observation layout in the metadata",
+    ),
     "secrets": (
         "services.secrets",
         "make a cluster's logins, access rules and weights signing key (what iarl up does per run)",

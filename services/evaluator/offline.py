@@ -23,7 +23,11 @@ from services.common import (
 
 def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     p = p or argparse.ArgumentParser(prog="iarl eval", description=__doc__)
-    p.add_argument("checkpoint", help="a learner checkpoint (<run-dir>/checkpoints/latest.pt)")
+    p.add_argument(
+        "checkpoint",
+        help="a learner checkpoint (<run-dir>/checkpoints/latest.pt), a study pair's final_weights.npz or an "
+        "`iarl export` .onnx (flown by ONNX Runtime; extra `export`)",
+    )
     p.add_argument("--gate", help="G's XGBoost JSON model (default: the cached default)")
     p.add_argument(
         "--seq-mode",
@@ -55,35 +59,23 @@ def main(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace, stop: threading.Event) -> int:
     # batch-1 inference: a second thread only waits at every op's barrier (and thrashes next to other work)
     limit_threads(1)
-    from iarl.algos import CheckpointError, load_checkpoint
-    from iarl.config import ModelConfig
+    if args.episodes_per_scene < 1:
+        raise ServiceError(f"--episodes-per-scene must be at least 1, not {args.episodes_per_scene}")
+    # the checkpoint first: an unusable one is its one line, before PyBullet's banner (the imports below)
+    runner, version, algo = _load_runner(args)
     from iarl.evaluation import evaluate
     from iarl.expert.expert import Expert
     from iarl.expert.gate import GateModel
     from iarl.expert.gate_fit import ensure_default_gate
-    from iarl.policy.model import PolicyRunner
     from iarl.sim import scenarios as scen
     from iarl.sim.env import NavigationEnv
 
-    if args.episodes_per_scene < 1:
-        raise ServiceError(f"--episodes-per-scene must be at least 1, not {args.episodes_per_scene}")
-    path = Path(args.checkpoint)
-    if not os.path.lexists(path):  # a folder or a dangling symlink is there: load_checkpoint says which
-        raise ServiceError(f"checkpoint {path} not found: the learner writes <run-dir>/checkpoints/latest.pt")
-    runner = PolicyRunner(ModelConfig(), args.seq_mode)
-    try:
-        # checked against the model, so weights of another shape are the same one line as the learner's
-        ckpt = load_checkpoint(path, model=runner.model)
-    except CheckpointError as e:
-        raise ServiceError(str(e)) from None
-    runner.model.load_state_dict(ckpt["state"]["model"])
     gate = (
         GateModel(args.gate)
         if args.gate
         else GateModel(ensure_default_gate(log=lambda m: print(m, file=sys.stderr)))
     )
-    version = ckpt["extra"].get("version", 0)  # checked by load_checkpoint where present
-    deterministic = algorithms.policy_mode(args.eval_policy, ckpt.get("algo")) == "mean"
+    deterministic = algorithms.policy_mode(args.eval_policy, algo) == "mean"
     if args.episodes_per_scene > 1:  # evaluate_seeds builds its own env and experts
         return _pooled(args, runner, version, str(gate.path), deterministic, stop)
     expert = Expert(gate=gate, mode="gated", seed=args.seed)
@@ -111,6 +103,52 @@ def _eval(args: argparse.Namespace, stop: threading.Event) -> int:
             f"Normal-Test collisions {report.collision_rate_nt:.0%}, success {report.success_rate_nt:.0%} over {report.n_scenes} scenes"
         )
     return 0
+
+
+def _load_runner(args: argparse.Namespace):
+    """(runner, version, algorithm) of CHECKPOINT: a learner checkpoint (.pt), a study pair's final_weights.npz
+    (float16) or an `iarl export` .onnx (flown by ONNX Runtime). Every unusable file is one ServiceError line."""
+    from iarl.algos import CheckpointError, load_checkpoint
+    from iarl.config import ModelConfig
+    from iarl.policy.model import PolicyRunner
+
+    path = Path(args.checkpoint)
+    if not os.path.lexists(path):  # a folder or a dangling symlink is there: load_checkpoint says which
+        raise ServiceError(
+            f"checkpoint {path} not found: the learner writes <run-dir>/checkpoints/latest.pt, a study pair "
+            "final_weights.npz, `iarl export` an .onnx"
+        )
+    suffix = path.suffix.lower()
+    if suffix in (".onnx", ".npz"):
+        from iarl.export import ExportError, OnnxPolicyRunner, load_policy
+
+        try:
+            if suffix == ".onnx":
+                onnx_runner = OnnxPolicyRunner(path)
+                _same_seq_mode(args.seq_mode, onnx_runner.mode, f"{path} was exported")
+                return onnx_runner, onnx_runner.version, onnx_runner.algo
+            source = load_policy(path)
+        except ExportError as e:
+            raise ServiceError(str(e)) from None
+        if source.seq_mode is not None:  # the pair's config.json says how it was trained
+            _same_seq_mode(args.seq_mode, source.seq_mode, f"{path}'s run trained")
+        runner = PolicyRunner(ModelConfig(), args.seq_mode, weights=source.weights)
+        return runner, source.version or 0, source.algo
+    runner = PolicyRunner(ModelConfig(), args.seq_mode)
+    try:
+        # checked against the model, so weights of another shape are the same one line as the learner's
+        ckpt = load_checkpoint(path, model=runner.model)
+    except CheckpointError as e:
+        raise ServiceError(str(e)) from None
+    runner.model.load_state_dict(ckpt["state"]["model"])
+    # the version is checked by load_checkpoint where present
+    return runner, ckpt["extra"].get("version", 0), ckpt.get("algo")
+
+
+def _same_seq_mode(flag: str, recorded: str, what: str) -> None:
+    # a policy flown in another sequence mode than it was trained in is another policy: say so, do not guess
+    if flag != recorded:
+        raise ServiceError(f"{what} in {recorded} mode: pass --seq-mode {recorded}")
 
 
 def _pooled(
