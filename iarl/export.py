@@ -112,10 +112,8 @@ def load_policy(path: str | os.PathLike) -> PolicySource:
         raise ExportError(
             f"{path} is already ONNX: pass the checkpoint (.pt) or final_weights.npz it came from"
         )
-    if not path.is_file():
-        raise ExportError(
-            f"{path} not found (or not a file): pass <run-dir>/checkpoints/latest.pt or a final_weights.npz"
-        )
+    if not os.path.lexists(path):  # a folder or a dangling symlink: load_checkpoint / _read_npz say which
+        raise ExportError(f"{path} not found: pass <run-dir>/checkpoints/latest.pt or a final_weights.npz")
     model = ActorCritic(ModelConfig())
     if path.suffix.lower() == ".npz":
         weights = _read_npz(path)
@@ -139,14 +137,16 @@ def load_policy(path: str | os.PathLike) -> PolicySource:
         version = int(ckpt["extra"].get("version", 0))
         algo = ckpt.get("algo") or run.get("algo")
         kind = "checkpoint"
+    seq_mode, sim = run.get("seq_mode"), run.get("sim")
     return PolicySource(
         path=path,
         kind=kind,
         weights=weights,
         version=version,
-        algo=algo,
-        seq_mode=run.get("seq_mode"),
-        sim=run.get("sim"),
+        algo=algo if isinstance(algo, str) else None,
+        # a hand-edited config.json is no reason to fail: what is not a mode or a list of overrides is unknown
+        seq_mode=seq_mode if seq_mode in ("chunk", "window") else None,
+        sim=sim if isinstance(sim, list) and all(isinstance(x, str) for x in sim) else None,
         sha256=hashlib.sha256(path.read_bytes()).hexdigest(),
     )
 
@@ -156,6 +156,8 @@ def _read_npz(path: Path) -> dict[str, np.ndarray]:
 
     # np.load reads a file that is not a zip as a pickle, and its refusal advises loading it unsafely: say what
     # the file is instead
+    if not path.is_file():
+        raise ExportError(f"{path} cannot be read (not a regular file)")
     if not zipfile.is_zipfile(path):
         raise ExportError(f"{path} is not an .npz of weights (not a zip archive)")
     try:
@@ -176,9 +178,11 @@ def _run_config(folder: Path) -> dict[str, Any]:
 
 
 def _last_version(versions: Path) -> int | None:
+    """The pair's last weights version (versions.jsonl); None where it records none."""
     from iarl.report import last_version
 
-    return last_version(versions, default=-1) if versions.is_file() else None
+    version = last_version(versions, default=-1) if versions.is_file() else -1
+    return version if version >= 0 else None
 
 
 def _pair_algo(folder: Path) -> str | None:
