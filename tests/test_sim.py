@@ -600,14 +600,14 @@ def test_scenarios_are_deterministic(scenes):
     assert scen.content_hash(other) != scen.content_hash(scenes[:3])
 
 
-def test_hundred_scenes_split_ninety_ten(scenes):
+def test_hundred_scenes_split_eighty_ten_ten(scenes):
     assert len(scenes) == 100
     assert [s.index for s in scenes] == list(range(100))
     seeds = [s.seed for s in scenes]
     assert seeds == sorted(set(seeds))  # distinct generator attempts, in order
-    train, test = scen.split(scenes)
-    assert len(train) == 90 and len(test) == 10
-    assert [s.index for s in train] == list(range(90)) and [s.index for s in test] == list(range(90, 100))
+    train, test = scen.split(scenes)  # the paper's 90 training scenes less the 10 held out for validation
+    assert len(train) == 80 and len(test) == 10
+    assert [s.index for s in train] == list(range(80)) and [s.index for s in test] == list(range(90, 100))
 
 
 def test_every_scene_has_a_path(scenes):
