@@ -5,7 +5,8 @@ environments per worker).
 Each drone is what one actor was before: its own scene, episode, LSTM state, generator, simulated pilot (a slot
 of the expert service), grant of frames (`grant/<drone>`), sequence numbers and chunks (`traj/<drone>`), so the
 learner, flow control and the evaluator see K drones as K actors. A drone whose grant is spent parks (its chunk
-cut) and asks again at most every `POLL_S` while the others fly on; when none may fly the loop waits. Weights
+cut) while the others fly on, and the parked ones ask again at most every `POLL_S`; when none may fly the
+loop waits. Weights
 change for every drone at once (one runner): each drone's chunk is cut first, so a chunk has one version.
 """
 
@@ -47,7 +48,6 @@ class Drone:
     recorder: ChunkRecorder | None = None
     scenario: int = -1
     held: list[Chunk] = field(default_factory=list)  # an IARL episode's chunks, published at its end
-    next_ask: float = 0.0  # a parked drone asks for a grant again from then on
 
 
 class Fleet:
@@ -75,6 +75,7 @@ class Fleet:
         self.episode_ended, self.hold_episodes, self.flies_mean = episode_ended, hold_episodes, flies_mean
         self.stop, self.m, self.max_episodes = stop, m, max_episodes
         self.episodes = 0
+        self._next_ask = 0.0  # the parked drones ask for grants again from then on
         self._rate = (time.monotonic(), 0)  # (since, frames flown since): the frames/s gauge, every RATE_S
 
     # --- episodes ---------------------------------------------------------------------------------------
@@ -106,17 +107,26 @@ class Fleet:
     # --- grants and weights -----------------------------------------------------------------------------
 
     def _flying(self) -> list[Drone]:
-        """The drones with frames granted, after asking for the parked ones whose turn it is."""
+        """The drones with frames granted, after asking for the parked ones when it is their turn.
+
+        A drone that has just spent its grant asks at once (a wait here would idle it every slice). The parked
+        drones ask one after the other and stop at the first the learner refuses: it would refuse the rest alike
+        (the epoch's frames are all granted, or it is updating), and after a refusal they ask again in POLL_S.
+        So while the learner updates the actor asks once every POLL_S whatever K is, as a single drone does;
+        each ask runs Python in the learner's process, and K x 20 asks a second slowed its update by a third
+        (`iarl bench cluster`)."""
         now = time.monotonic()
         newest = self.version
-        for d in self.drones:
-            if d.credit.remaining > 0:
-                continue
+        parked = [d for d in self.drones if d.credit.remaining <= 0]
+        for d in parked:
             d.recorder.cut(d.flight.obs)  # what was flown under the spent grant goes out before we ask
-            if now >= d.next_ask:
-                d.next_ask = now + POLL_S
-                if d.credit.ask():
-                    newest = max(newest, d.credit.version)
+        if parked and now >= self._next_ask:
+            for d in parked:
+                if not d.credit.ask():
+                    # refused: ask again in POLL_S (a drone that spends its grant later asks at once then too)
+                    self._next_ask = now + POLL_S
+                    break
+                newest = max(newest, d.credit.version)
         if newest > self.version:
             # one runner flies every drone: cut every chunk, so each is flown by one version, then swap
             for d in self.drones:
