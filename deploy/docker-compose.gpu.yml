@@ -13,6 +13,8 @@
 services:
   learner:
     image: ${IARL_CUDA_IMAGE:-iarl:0.1.0-cuda}
+    # built here from the Dockerfile, never pulled: no registry holds this tag
+    pull_policy: build
     build:
       args:
         TORCH_INDEX_URL: ${IARL_CUDA_TORCH_INDEX_URL:-}
