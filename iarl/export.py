@@ -41,7 +41,6 @@ from typing import Any
 import numpy as np
 
 from iarl.config import (
-    ACTION_DIM,
     DEPTH_H,
     DEPTH_W,
     FEATURE_NAMES,
@@ -461,9 +460,8 @@ class OnnxPolicyRunner:
         deterministic: bool = False,
     ) -> tuple[np.ndarray, float, np.ndarray]:
         """One decision. Returns (raw action float32[2], its log-prob, mean float32[2]), as PolicyRunner.step."""
-        import torch
 
-        from iarl.policy.model import sample_gaussian
+        from iarl.policy.model import draw_eps, sample_gaussian
 
         d = np.ascontiguousarray(depth, np.float32).reshape(1, DEPTH_H, DEPTH_W)
         f = np.ascontiguousarray(features, np.float32).reshape(1, N_FEATURES)
@@ -475,12 +473,7 @@ class OnnxPolicyRunner:
                 mu, h, c = self._run(dd[None], ff[None], h, c)
             self._ctx_depth.append(d[0].copy())
             self._ctx_feat.append(f[0].copy())
-        eps = None
-        if not deterministic:
-            if isinstance(rng, torch.Generator):
-                eps = torch.randn(ACTION_DIM, generator=rng, dtype=torch.float64).numpy()
-            else:
-                eps = (rng if rng is not None else np.random.default_rng()).standard_normal(ACTION_DIM)
+        eps = None if deterministic else draw_eps(rng)
         action, logp, mu32 = sample_gaussian(np.asarray(mu[0], np.float64), self._log_std, eps)
         return action, float(logp), mu32
 

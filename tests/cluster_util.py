@@ -135,3 +135,26 @@ def run_smoke_up(
         return [json.loads(line) for line in (run_dir / name).read_text().splitlines()]
 
     return run_dir, lines("versions.jsonl"), lines("episodes.jsonl")
+
+
+def read_line(stream, timeout_s: float) -> str | None:
+    """One line from a child's pipe, or None after `timeout_s` (a thread does the blocking read)."""
+    import queue
+    import threading
+
+    out: queue.Queue = queue.Queue()
+    threading.Thread(target=lambda: out.put(stream.readline()), daemon=True).start()
+    try:
+        return out.get(timeout=timeout_s)
+    except queue.Empty:
+        return None
+
+
+def kill_piped(proc) -> None:
+    """SIGKILL a child started with pipes (a subprocess.Popen), wait for it and close its pipes."""
+    if proc.poll() is None:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    for stream in (proc.stdout, proc.stderr):
+        if stream is not None:
+            stream.close()

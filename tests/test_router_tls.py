@@ -7,14 +7,13 @@ its PID."""
 from __future__ import annotations
 
 import os
-import queue
 import signal
 import subprocess
 import sys
-import threading
 from pathlib import Path
 
 import pytest
+from cluster_util import kill_piped, read_line
 from test_security_live import issue, make_ca
 
 from iarl.wire import session as wire
@@ -55,25 +54,6 @@ def _spawn(args: list[str], env: dict[str, str] | None = None) -> subprocess.Pop
         stderr=subprocess.PIPE,
         text=True,
     )
-
-
-def _read_line(stream, timeout_s: float) -> str | None:
-    """One line from a pipe, or None after `timeout_s` (a thread does the blocking read)."""
-    out: queue.Queue = queue.Queue()
-    threading.Thread(target=lambda: out.put(stream.readline()), daemon=True).start()
-    try:
-        return out.get(timeout=timeout_s)
-    except queue.Empty:
-        return None
-
-
-def _kill(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=10)
-    for stream in (proc.stdout, proc.stderr):
-        if stream is not None:
-            stream.close()
 
 
 def _port() -> int:
@@ -158,7 +138,7 @@ def test_tls_settings_a_listener_would_not_honour_exit_2_with_one_line(pki, flag
     try:
         out, err = p.communicate(timeout=EXIT_S)
     finally:
-        _kill(p)
+        kill_piped(p)
     lines = [ln for ln in err.splitlines() if ln.strip() and not ln.startswith(LIBRARY_BANNERS)]
     assert p.returncode == 2, (flags, out, err)
     assert len(lines) == 1 and needle.format(**values) in lines[0], (flags, err)
@@ -209,7 +189,7 @@ def test_working_tls_combinations_are_served_as_the_banner_says(pki, flags, env,
     p = _spawn(_argv(flags, values), _env(env, values))
     sessions = []
     try:
-        line = _read_line(p.stdout, EXIT_S)
+        line = read_line(p.stdout, EXIT_S)
         assert line is not None and line.startswith(f"iarl router listening on {_argv(flags, values)[1]} "), (
             line,
             p.poll(),
@@ -247,4 +227,4 @@ def test_working_tls_combinations_are_served_as_the_banner_says(pki, flags, env,
     finally:
         for s in sessions:
             s.close()
-        _kill(p)
+        kill_piped(p)

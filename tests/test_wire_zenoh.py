@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cluster_util import kill_piped, read_line
 
 from iarl import metrics
 from iarl.bench.transport import make_chunk
@@ -388,22 +389,6 @@ def _spawn_router(*args: str) -> subprocess.Popen:
     )
 
 
-def _read_line(stream, timeout_s: float) -> str | None:
-    """One line from a pipe, or None after `timeout_s` (a thread does the blocking read)."""
-    out: queue.Queue = queue.Queue()
-    threading.Thread(target=lambda: out.put(stream.readline()), daemon=True).start()
-    try:
-        return out.get(timeout=timeout_s)
-    except queue.Empty:
-        return None
-
-
-def _kill(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=5)
-
-
 def test_router_service_relays_and_stops_cleanly() -> None:
     ep = endpoint()
     procs: list[subprocess.Popen] = []
@@ -411,7 +396,7 @@ def test_router_service_relays_and_stops_cleanly() -> None:
     try:
         router = _spawn_router("--listen", ep)
         procs.append(router)
-        line = _read_line(router.stdout, 20.0)
+        line = read_line(router.stdout, 20.0)
         assert line is not None and line.startswith("iarl router listening on " + ep), line
 
         a = wire.open_session("client", [ep], connect_timeout_s=3.0)
@@ -442,7 +427,7 @@ def test_router_service_relays_and_stops_cleanly() -> None:
         for s in sessions:
             s.close()
         for p in procs:
-            _kill(p)
+            kill_piped(p)
             for stream in (p.stdout, p.stderr):
                 if stream is not None:
                     stream.close()
@@ -463,4 +448,4 @@ def test_router_service_bad_flags() -> None:
             assert p.returncode == 2 and needle in err and len(err.strip().splitlines()) == 1, (args, err)
     finally:
         for p in procs:
-            _kill(p)
+            kill_piped(p)

@@ -371,12 +371,7 @@ class PolicyRunner:
             self._ctx_feat.append(features.copy())
         mu = pol.mean(h)[0].double().cpu().numpy()
         log_std = pol.log_std.double().cpu().numpy()
-        eps = None
-        if not deterministic:
-            if isinstance(rng, torch.Generator):
-                eps = torch.randn(ACTION_DIM, generator=rng, dtype=torch.float64).numpy()
-            else:
-                eps = (rng if rng is not None else np.random.default_rng()).standard_normal(ACTION_DIM)
+        eps = None if deterministic else draw_eps(rng)
         action, logp, mu32 = sample_gaussian(mu, log_std, eps)
         return action, float(logp), mu32
 
@@ -467,6 +462,14 @@ class _Slot:
 
     def context(self) -> tuple[np.ndarray, np.ndarray]:
         return np.zeros((0, DEPTH_H, DEPTH_W), np.float32), np.zeros((0, N_FEATURES), np.float32)
+
+
+def draw_eps(rng: np.random.Generator | torch.Generator | None) -> np.ndarray:
+    """One step's standard-normal draw for pi_theta's sample, from the flight's generator (a fresh one if None):
+    the one way every runner draws, so a flight is the same whichever runner flies it."""
+    if isinstance(rng, torch.Generator):
+        return torch.randn(ACTION_DIM, generator=rng, dtype=torch.float64).numpy()
+    return (rng if rng is not None else np.random.default_rng()).standard_normal(ACTION_DIM)
 
 
 def sample_gaussian(
