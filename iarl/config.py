@@ -235,6 +235,9 @@ def preset(name: str) -> RunConfig:
 
 
 PRESETS = ("smoke", "quick", "paper")
+# the learner's LSTM input (docs/architecture.md, "Wire"): the stored state at a chunk's start, or the paper's
+# 25-frame window
+SEQ_MODES = ("chunk", "window")
 
 
 def dagger_period(algo_cfg: AlgoConfig, total_frames: int) -> int:

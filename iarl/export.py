@@ -47,6 +47,7 @@ from iarl.config import (
     N_BINS,
     N_FEATURES,
     SEQ_LEN,
+    SEQ_MODES,
     ModelConfig,
     SimConfig,
 )
@@ -144,7 +145,7 @@ def load_policy(path: str | os.PathLike) -> PolicySource:
         version=version,
         algo=algo if isinstance(algo, str) else None,
         # a hand-edited config.json is no reason to fail: what is not a mode or a list of overrides is unknown
-        seq_mode=seq_mode if seq_mode in ("chunk", "window") else None,
+        seq_mode=seq_mode if seq_mode in SEQ_MODES else None,
         sim=sim if isinstance(sim, list) and all(isinstance(x, str) for x in sim) else None,
         sha256=hashlib.sha256(path.read_bytes()).hexdigest(),
     )
@@ -387,7 +388,7 @@ def _checked_metadata(session, path: Path) -> dict[str, str]:
         raise ExportError(
             f"{path} has inputs {names_in} and outputs {names_out}, want {list(INPUTS)} -> {list(OUTPUTS)}"
         )
-    if meta.get("seq_mode") not in ("chunk", "window"):
+    if meta.get("seq_mode") not in SEQ_MODES:
         raise ExportError(f"{path}: unknown seq_mode {meta.get('seq_mode')!r} in its metadata")
     return meta
 

@@ -9,6 +9,7 @@ import json
 import threading
 from pathlib import Path
 
+from iarl.config import SEQ_MODES
 from services.common import ServiceError, add_sim_flag, run_service, sim_from_flags
 
 
@@ -23,7 +24,7 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     )
     p.add_argument(
         "--seq-mode",
-        choices=("chunk", "window"),
+        choices=SEQ_MODES,
         default=None,
         help="the policy's sequence mode, written to the metadata (default: the run's config.json, else chunk)",
     )

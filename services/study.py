@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 from iarl.algorithms import NAMES
+from iarl.config import PRESETS, SEQ_MODES
 from iarl.report import PAPER_ORDER
 from services.common import ServiceError, add_eval_policy_flag, add_sim_flag, recorded_args, run_service
 
@@ -45,7 +46,7 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         help=f"comma-separated, of {','.join(ALGOS)} (default: the paper's {','.join(PAPER_ORDER)})",
     )
     p.add_argument("--seeds", default="0,1,2", help="comma-separated seeds (default: 0,1,2)")
-    p.add_argument("--preset", choices=("smoke", "quick", "paper"), default="quick", help="default: quick")
+    p.add_argument("--preset", choices=PRESETS, default="quick", help="default: quick")
     p.add_argument("--total-frames", type=int, help="frames per pair (default: the preset's)")
     p.add_argument("--iteration-frames", type=int, help="frames per iteration (default: the preset's)")
     p.add_argument("--actors", type=int, default=2, help="actors per pair (default: 2)")
@@ -55,7 +56,7 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         metavar="K|auto",
         help="drones per actor, as `iarl up --envs` (default: auto, the same count for every pair)",
     )
-    p.add_argument("--seq-mode", choices=("chunk", "window"), default="chunk", help="default: chunk")
+    p.add_argument("--seq-mode", choices=SEQ_MODES, default="chunk", help="default: chunk")
     p.add_argument("--results-dir", default="results", help="parent of the study folder (default: results)")
     p.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1 (default: 7447)")
     p.add_argument("--eval-scenes", type=int, default=10, help="test scenes per evaluation (default: 10)")

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from iarl import algorithms
+from iarl.config import PRESETS, SEQ_MODES
 from iarl.process import learner_threads, spawn_iarl, stop_children, wait_listening
 from iarl.wire import acl
 from iarl.wire.keys import drone_names
@@ -56,7 +57,7 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     p = p or argparse.ArgumentParser(prog="iarl up", description=__doc__)
     p.add_argument(
         "--preset",
-        choices=("smoke", "quick", "paper"),
+        choices=PRESETS,
         default="quick",
         help="smoke: ~2 min; quick: the README's job (default); paper: 1M frames",
     )
@@ -80,7 +81,7 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         help="algorithm (default: iarl)",
     )
     p.add_argument(
-        "--seq-mode", choices=("chunk", "window"), default="chunk", help="LSTM sequence mode (default: chunk)"
+        "--seq-mode", choices=SEQ_MODES, default="chunk", help="LSTM sequence mode (default: chunk)"
     )
     p.add_argument("--total-frames", type=int, help="override the preset's frame budget")
     p.add_argument("--iteration-frames", type=int, help="override the preset's frames per iteration")

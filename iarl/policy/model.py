@@ -31,10 +31,9 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from iarl.config import ACTION_DIM, DEPTH_H, DEPTH_W, N_FEATURES, SEQ_LEN, ModelConfig
+from iarl.config import ACTION_DIM, DEPTH_H, DEPTH_W, N_FEATURES, SEQ_LEN, SEQ_MODES, ModelConfig
 from iarl.trajectory import MAX_RAW_ACTION
 
-SEQ_MODES = ("chunk", "window")
 CONV_BLOCK = 64  # frames per pass of the conv stack on a CPU (FrameEncoder.forward)
 LOG_2PI = math.log(2.0 * math.pi)
 

@@ -23,6 +23,7 @@ import time
 import zlib
 
 from iarl import algorithms
+from iarl.config import SEQ_MODES
 from iarl.wire.keys import MAX_DRONES, drone_count
 from services.actor.credit import CreditClient
 from services.actor.shared import actor_metrics
@@ -55,7 +56,7 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     )
     p.add_argument(
         "--seq-mode",
-        choices=("chunk", "window"),
+        choices=SEQ_MODES,
         default="chunk",
         help="must match the learner's (default: chunk)",
     )

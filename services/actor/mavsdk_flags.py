@@ -53,6 +53,7 @@ from __future__ import annotations
 
 import argparse
 
+from iarl.config import SEQ_MODES
 from services.common import add_standard_args
 
 
@@ -90,7 +91,7 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         p.add_argument("--actor", required=True, help="this actor's name (its traj, ack and depth keys)")
         p.add_argument(
             "--seq-mode",
-            choices=("chunk", "window"),
+            choices=SEQ_MODES,
             default="chunk",
             help="must match the learner's (default: chunk)",
         )

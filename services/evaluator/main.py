@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 from iarl import algorithms
+from iarl.config import SEQ_MODES
 from iarl.flow import UpdateYield
 from iarl.process import lower_priority
 from iarl.report import read_jsonl
@@ -72,7 +73,7 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     )
     p.add_argument(
         "--seq-mode",
-        choices=("chunk", "window"),
+        choices=SEQ_MODES,
         default="chunk",
         help="must match the learner's (default: chunk)",
     )

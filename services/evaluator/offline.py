@@ -10,6 +10,7 @@ import threading
 from pathlib import Path
 
 from iarl import algorithms
+from iarl.config import SEQ_MODES
 from services.common import (
     ServiceError,
     add_eval_policy_flag,
@@ -31,7 +32,7 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     p.add_argument("--gate", help="G's XGBoost JSON model (default: the cached default)")
     p.add_argument(
         "--seq-mode",
-        choices=("chunk", "window"),
+        choices=SEQ_MODES,
         default="chunk",
         help="the checkpoint's sequence mode (default: chunk)",
     )

@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from iarl import algorithms
+from iarl.config import PRESETS, SEQ_MODES
 from iarl.dataset import Archive, DatasetError
 from services.common import (
     ServiceError,
@@ -92,7 +93,7 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     )
     p.add_argument(
         "--preset",
-        choices=("smoke", "quick", "paper"),
+        choices=PRESETS,
         default="paper",
         help="defaults for the sizes below (default: paper)",
     )
@@ -103,7 +104,7 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     )
     p.add_argument(
         "--seq-mode",
-        choices=("chunk", "window"),
+        choices=SEQ_MODES,
         default="chunk",
         help="LSTM sequence mode; actors must match (default: chunk)",
     )
