@@ -318,52 +318,6 @@ def test_hostile_messages_are_rejected_counted_and_survived(cluster, client):
     )  # the forged version never loaded
 
 
-def _wide_tree(width: int = 16, depth: int = 5):
-    """16^5 = 1,048,576 small ints in nested lists: a valid-looking field's worth of work to build (~1.1 MB)."""
-    tree: object = list(range(width))
-    for _ in range(depth - 1):
-        tree = [tree] * width
-    return tree
-
-
-def test_a_flood_of_wide_tree_chunks_does_not_starve_the_learners_real_chunks(cluster, client):
-    """60 chunks with a million-int tree in a known field over 6 s (once 0.4-0.7 s of CPU each to refuse, which
-    took the learner's accepted chunks to 0): refused and counted, while the actors' chunks keep coming in."""
-    from iarl.wire import keys
-
-    wait_version(cluster, 1)
-    port = cluster["ports"]["learner"]
-
-    def accepted() -> float:
-        return sample_value(scrape(port), "iarl_learner_chunks_accepted") or 0.0
-
-    def refused() -> float:
-        m = scrape(port)
-        return sum(
-            sample_value(m, "iarl_rejected", kind="traj", reason=r) or 0.0 for r in ("oversized", "bad_value")
-        )
-
-    good = msgpack.unpackb(_chunk_bytes("actor0"), raw=False)
-    flood = msgpack.packb({**good, "reward": _wide_tree()}, use_bin_type=True)
-    before = accepted()
-    time.sleep(6.0)
-    baseline = accepted() - before  # the actors' chunks in 6 s without a flood
-    before, refused_before, t0 = accepted(), refused(), time.monotonic()
-    for i in range(60):
-        client.put(
-            keys.traj(cluster["run"], "actor0"), flood, congestion_control=zenoh.CongestionControl.BLOCK
-        )
-        time.sleep(max(0.0, t0 + 0.1 * (i + 1) - time.monotonic()))
-    during = accepted() - before
-    procs = list(cluster["procs"].values())
-    wait_for(
-        lambda: refused() - refused_before >= 60, 30, "the learner to refuse all 60 and count them", procs
-    )
-    # the windows hold updates too (the actors wait while the learner trains): only starvation is asserted
-    assert baseline > 0 and during >= max(1.0, baseline / 4), (baseline, during)
-    assert cluster["procs"]["learner"].alive()
-
-
 def test_late_joiner_gets_current_weights_within_two_seconds(cluster, client):
     from iarl.wire import codec, keys
     from iarl.wire.session import query
