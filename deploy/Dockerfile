@@ -58,7 +58,8 @@ ENV PATH=/opt/venv/bin:$PATH \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     OMP_NUM_THREADS=1 \
-    IARL_CACHE=/opt/iarl/cache
+    IARL_CACHE=/opt/iarl/cache \
+    NUMBA_CACHE_DIR=/opt/iarl/numba
 COPY --chmod=0755 deploy/iarl-actor-pair.sh /usr/local/bin/iarl-actor-pair
 COPY --chmod=0755 deploy/iarl-login.sh /usr/local/bin/iarl-login
 COPY --chmod=0755 deploy/iarl-healthcheck.py /usr/local/bin/iarl-healthcheck
@@ -79,6 +80,7 @@ RUN --mount=type=bind,source=deploy/build-caches.sh,target=/usr/local/bin/iarl-b
 RUN groupadd --system --gid 10001 iarl \
     && useradd --system --uid 10001 --gid 10001 --home-dir /home/iarl --create-home --shell /usr/sbin/nologin iarl \
     && mkdir -p /data/runs /data/spool \
+    && chown -R 10001:10001 /opt/iarl/numba \
     && chown -R 10001:10001 /data \
     && mkdir -p /secrets/all /secrets/router /secrets/learner /secrets/evaluator /secrets/actors \
     && chown -R 10001:10001 /secrets \

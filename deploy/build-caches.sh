@@ -37,4 +37,7 @@ else
   cp -a "$IARL_CACHE/." "$dir/"
   touch "$dir/complete"
 fi
+# the simulator's and the MPC's compiled kernels (numba, NUMBA_CACHE_DIR): every process of a container loads them
+# instead of compiling them for 10 s of CPU; they depend on the installed sources, so they are never copied
+python3 -c "from iarl.expert.mpc import compile_kernels; compile_kernels()"
 chmod -R a+rX "$IARL_CACHE"

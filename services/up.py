@@ -505,10 +505,13 @@ def _up(args: argparse.Namespace, stop: threading.Event) -> int:
         )
     )
 
-    # Fit and cache the gate and the scenes once here, so the children do not race to build them.
+    # Fit and cache the gate, the scenes and the compiled kernels once here, so the children do not race to
+    # build them.
     from iarl.expert.gate_fit import ensure_default_gate
+    from iarl.expert.mpc import compile_kernels
     from iarl.sim import scenarios
 
+    compile_kernels()
     scenarios.generate()
     # every algorithm needs G: the evaluator's Intervention Aided Test runs the gated expert
     ensure_default_gate(log=lambda m: print(m, file=sys.stderr))

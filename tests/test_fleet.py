@@ -161,3 +161,65 @@ def test_iarl_secrets_envs_lets_each_slot_fly_k_drones_or_one(tmp_path) -> None:
     keys_ = {k for ks in puts for k in ks}
     assert {"iarl/r/traj/actor1", "iarl/r/traj/actor1-0", "iarl/r/traj/actor1-2"} <= keys_
     assert not any(k.startswith("iarl/r/traj/actor0") for k in keys_)
+
+
+def test_every_drone_that_spends_its_grant_reports_it_so_the_epoch_closes_without_a_lease(
+    monkeypatch,
+) -> None:
+    """With 8 drones sharing an epoch, the learner's epoch completes as soon as the drones have flown it: each
+    drone reports its spent grant at once, while the drones with nothing new to say ask one at a time."""
+    import threading
+    from types import SimpleNamespace
+
+    from iarl.flow import GrantLedger
+    from iarl.wire import session as wire_session
+    from services.actor.credit import CreditClient
+    from services.actor.fleet import Drone, Fleet
+
+    clock = [0.0]
+    ledger = GrantLedger(slice_frames=100, lease_s=10.0, clock=lambda: clock[0])
+    asks: list[str] = []
+
+    def query(_session, key, timeout_s, payload):  # the learner's queryable, without Zenoh
+        req = codec.decode_grant_request(payload)
+        asks.append(req.actor)
+        return codec.encode_grant(ledger.request(req))
+
+    monkeypatch.setattr(wire_session, "query", query)
+    counters = {name: SimpleNamespace(inc=lambda *_a: None) for name in ("granted", "grant_timeouts")}
+    stop = threading.Event()
+    drones = [
+        Drone(
+            slot=i,
+            name=f"a-{i}",
+            env=None,
+            rng=np.random.default_rng(i),
+            credit=CreditClient(None, "r", f"a-{i}", stop, counters),
+            recorder=SimpleNamespace(cut=lambda _obs: None, version=0),
+            flight=SimpleNamespace(obs=None),
+        )
+        for i in range(8)
+    ]
+    fleet = Fleet(
+        drones, None, None, [], version=0, use_weights=lambda v: v, publish=lambda *_a: None,
+        episode_ended=lambda *_a: None, hold_episodes=True, flies_mean=False, stop=stop, m={},
+    )  # fmt: skip
+    ledger.open(version=0, frames=1000)  # ten slices for eight drones
+    flown = 0
+    for _ in range(1000):  # a step of every flying drone each time
+        flying = fleet._flying()
+        if not flying:
+            break
+        for d in flying:
+            d.credit.spend()
+            flown += 1
+    assert flown == 1000
+    # no lease has run out (the clock never moved), yet the ledger knows every grant is spent
+    assert ledger.complete()
+    assert ledger.outstanding() == 0
+    # the updating learner is asked by one waiting drone per POLL_S, not by all eight
+    ledger.close()
+    before = len(asks)
+    for _ in range(5):
+        assert fleet._flying() == []
+    assert len(asks) - before <= 1

@@ -696,3 +696,40 @@ def test_route_goal_feature_points_along_the_planned_route_not_at_the_goal(scene
         env.close()
     with pytest.raises(ValueError, match="goal_feature"):
         NavigationEnv(cfg=SimConfig(goal_feature="compass"), scenes=[scene], render=False)
+
+
+def test_the_compiled_inner_loops_and_mpc_compute_what_their_python_source_does() -> None:
+    """numba compiles `dynamics.integrate` and the MPC's solve (iarl/sim/dynamics.py): run against their own
+    Python source (`py_func`) on random states and commands, they agree to rounding."""
+    from iarl.expert import mpc as mpc_module
+    from iarl.sim import dynamics
+    from iarl.sim.drone import pack_state
+
+    rng = np.random.default_rng(3)
+    drone = Drone()
+    for _ in range(20):
+        start = rng.normal(0.0, 0.5, dynamics.STATE_SIZE)
+        pitch, roll = rng.uniform(-0.5, 0.5, 2)
+        compiled, source = start.copy(), start.copy()
+        dynamics.integrate(compiled, pitch, roll, drone.substeps, drone.h, drone.params)
+        dynamics.integrate.py_func(source, pitch, roll, drone.substeps, drone.h, drone.params)
+        np.testing.assert_allclose(compiled, source, rtol=1e-12, atol=1e-12)
+        assert not np.allclose(compiled, start)  # it did move
+        state = DroneState(*rng.normal(0.0, 0.5, 12))
+        targets = np.array([state.x, state.y]) + rng.normal(0.0, 0.3, (3, 2)).cumsum(axis=0)
+        args = (pack_state(state), targets, 3, 0.5, drone.cfg.max_tilt, ExpertConfig().mpc_input_weight)
+        args += (drone.substeps, drone.h, drone.params)
+        np.testing.assert_allclose(
+            mpc_module._commands(*args), mpc_module._commands.py_func(*args), atol=1e-9
+        )
+
+
+def test_a_new_set_point_reaches_the_compiled_loops() -> None:
+    """The SITL vehicle changes its height and heading set points by assigning `drone.cfg`: the compiled
+    loops then hold the new height."""
+    drone = Drone()
+    drone.reset(0.0, 0.0)
+    drone.cfg = dataclasses.replace(drone.cfg, height=drone.cfg.height + 1.0)
+    for _ in range(80):
+        drone.step(0.0, 0.0)
+    assert drone.s.z == pytest.approx(drone.cfg.height, abs=0.05)

@@ -4,8 +4,8 @@ The policy commands pitch and roll; an attitude loop, an altitude-hold loop and 
 `physics_hz` (>= 240 Hz) between the 10 Hz decisions, as on the real drone. The rigid-body integration is
 done here rather than by PyBullet's solver (as gym-pybullet-drones' explicit-dynamics mode does): the
 drone's only contacts end the episode, so the world is used for contact queries and rendering only, and
-one 0.1 s step costs a few hundred microseconds instead of 24 solver steps. Pure Python floats on purpose:
-numpy's per-call overhead is larger than the arithmetic at these sizes.
+one 0.1 s step costs a few microseconds instead of 24 solver steps: the ticks themselves are compiled
+(`iarl/sim/dynamics.py`); this class keeps the state in a `DroneState` for everyone who reads it.
 """
 
 from __future__ import annotations
@@ -13,9 +13,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from iarl.config import SimConfig
+import numpy as np
 
-GRAVITY = 9.81
+from iarl.config import SimConfig
+from iarl.sim import dynamics
+
+GRAVITY = dynamics.GRAVITY
 
 
 @dataclass
@@ -34,6 +37,15 @@ class DroneState:
     roll_rate: float = 0.0
     pitch_rate: float = 0.0
     yaw_rate: float = 0.0
+
+
+def pack_state(s: DroneState, integral: float = 0.0, out: np.ndarray | None = None) -> np.ndarray:
+    """The state as `dynamics`' array (its twelve fields in order, then the altitude loop's integral)."""
+    out = np.empty(dynamics.STATE_SIZE) if out is None else out
+    out[:] = (
+        s.x, s.y, s.z, s.vx, s.vy, s.vz, s.roll, s.pitch, s.yaw, s.roll_rate, s.pitch_rate, s.yaw_rate, integral,
+    )  # fmt: skip
+    return out
 
 
 class Drone:
@@ -55,6 +67,17 @@ class Drone:
         self.h = self.cfg.dt / self.substeps
         self.s = DroneState()
         self._alt_integral = 0.0
+        self._buf = np.empty(dynamics.STATE_SIZE)
+
+    @property
+    def cfg(self) -> SimConfig:
+        return self._cfg
+
+    @cfg.setter
+    def cfg(self, cfg: SimConfig) -> None:
+        # a new height or heading set point (the SITL vehicle's, at each arming) changes the compiled loops' params
+        self._cfg = cfg
+        self.params = self.gains(cfg)
 
     def reset(self, x: float, y: float, z: float | None = None, yaw: float | None = None) -> None:
         cfg = self.cfg
@@ -65,54 +88,26 @@ class Drone:
 
     def step(self, pitch_cmd: float, roll_cmd: float, substeps: int | None = None) -> None:
         """Advance `substeps` inner-loop ticks (default: one decision period) holding the commands."""
-        cfg = self.cfg
-        s = self.s
-        h = self.h
-        n = self.substeps if substeps is None else substeps
-        limit = cfg.max_tilt
-        pitch_cmd = min(max(pitch_cmd, -limit), limit)
-        roll_cmd = min(max(roll_cmd, -limit), limit)
-        c1, c2 = cfg.drag_linear, cfg.drag_quadratic
-        z_ref, yaw_ref = cfg.height, cfg.heading
-        x, y, z, vx, vy, vz = s.x, s.y, s.z, s.vx, s.vy, s.vz
-        roll, pitch, yaw = s.roll, s.pitch, s.yaw
-        p, q, r = s.roll_rate, s.pitch_rate, s.yaw_rate
-        integral = self._alt_integral
-        akp, akd, ykp, ykd = self.ATT_KP, self.ATT_KD, self.YAW_KP, self.YAW_KD
-        for _ in range(n):
-            # inner attitude and yaw loops: angular acceleration commanded by PD on the angle error
-            p += (akp * (roll_cmd - roll) - akd * p) * h
-            q += (akp * (pitch_cmd - pitch) - akd * q) * h
-            r += (ykp * (yaw_ref - yaw) - ykd * r) * h
-            roll += p * h
-            pitch += q * h
-            yaw += r * h
-            # altitude hold: collective thrust (as acceleration) from a PID on height, tilt-compensated
-            cr, sr, cp, sp = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
-            z_err = z_ref - z
-            integral += z_err * h
-            thrust = (GRAVITY + self.ALT_KP * z_err - self.ALT_KD * vz + self.ALT_KI * integral) / max(
-                cr * cp, 0.5
-            )
-            thrust = min(max(thrust, 0.0), 2.0 * GRAVITY)
-            # thrust along the body's up axis, written in the heading frame (forward f, right r, up z)
-            a_fwd, a_right, a_up = thrust * sp * cr, thrust * sr, thrust * cp * cr
-            cy, sy = math.cos(yaw), math.sin(yaw)
-            speed = math.sqrt(vx * vx + vy * vy + vz * vz)
-            drag = c1 + c2 * speed
-            ax = a_fwd * cy + a_right * sy - drag * vx
-            ay = a_fwd * sy - a_right * cy - drag * vy
-            az = a_up - GRAVITY - drag * vz
-            vx += ax * h
-            vy += ay * h
-            vz += az * h
-            x += vx * h
-            y += vy * h
-            z += vz * h
-        s.x, s.y, s.z, s.vx, s.vy, s.vz = x, y, z, vx, vy, vz
-        s.roll, s.pitch, s.yaw = roll, pitch, yaw
-        s.roll_rate, s.pitch_rate, s.yaw_rate = p, q, r
-        self._alt_integral = integral
+        s, buf = self.s, self._buf
+        pack_state(s, self._alt_integral, buf)
+        dynamics.integrate(
+            buf, pitch_cmd, roll_cmd, self.substeps if substeps is None else substeps, self.h, self.params
+        )
+        (
+            s.x, s.y, s.z, s.vx, s.vy, s.vz, s.roll, s.pitch, s.yaw, s.roll_rate, s.pitch_rate, s.yaw_rate,
+            self._alt_integral,
+        ) = buf.tolist()  # fmt: skip
+
+    @classmethod
+    def gains(cls, cfg: SimConfig) -> np.ndarray:
+        """The inner loops' gains, limits and set points in `dynamics`' order (its `params`)."""
+        return np.array(
+            [
+                cls.ATT_KP, cls.ATT_KD, cls.YAW_KP, cls.YAW_KD, cls.ALT_KP, cls.ALT_KD, cls.ALT_KI,
+                cfg.max_tilt, cfg.drag_linear, cfg.drag_quadratic, cfg.height, cfg.heading,
+            ],
+            dtype=np.float64,
+        )  # fmt: skip
 
     def body_velocity(self) -> tuple[float, float]:
         """(forward, right) velocity in the body's heading frame."""

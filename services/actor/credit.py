@@ -26,7 +26,13 @@ class CreditClient:
         self.key = keys.grant(run, actor)  # its own key: the router lets this login ask no other
         self.ask_timeout_s = ask_timeout_s
         self.epoch, self.flown, self.limit, self.version = 0, 0, 0, -1
+        self.reported = 0  # the flown count the learner last heard (this epoch)
         self.answered = True  # whether the last ask had an answer
+
+    @property
+    def unreported(self) -> bool:
+        """Frames flown that the learner has not heard of: it cannot close its epoch until it has."""
+        return self.flown > self.reported
 
     @property
     def remaining(self) -> int:
@@ -55,6 +61,7 @@ class CreditClient:
             self.m["grant_rejects"].reject(e.reason, e.detail)
             return False
         before = self.limit
+        self.reported = req.flown if g.epoch == self.epoch else 0
         if g.epoch != self.epoch:  # a new epoch: its count starts at zero
             self.epoch, self.flown, before = g.epoch, 0, 0
         self.limit, self.version = g.limit, g.version

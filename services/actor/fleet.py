@@ -109,24 +109,28 @@ class Fleet:
     def _flying(self) -> list[Drone]:
         """The drones with frames granted, after asking for the parked ones when it is their turn.
 
-        A drone that has just spent its grant asks at once (a wait here would idle it every slice). The parked
-        drones ask one after the other and stop at the first the learner refuses: it would refuse the rest alike
-        (the epoch's frames are all granted, or it is updating), and after a refusal they ask again in POLL_S.
-        So while the learner updates the actor asks once every POLL_S whatever K is, as a single drone does;
-        each ask runs Python in the learner's process, and K x 20 asks a second slowed its update by a third
-        (`iarl bench cluster`)."""
+        A drone that has just spent its grant asks at once, each one: a wait here would idle it every slice, and
+        the learner closes its epoch only when every grant is reported spent (otherwise it waits out the
+        drone's lease, 10 s). The parked drones that have already reported ask one after the other and stop at
+        the first the learner refuses: it would refuse the rest alike (the epoch's frames are all granted, or
+        it is updating), and after a refusal they ask again in POLL_S. So while the learner updates the actor
+        asks once every POLL_S whatever K is, as a single drone does; each ask runs Python in the learner's
+        process, and K x 20 asks a second slowed its update by a third (`iarl bench cluster`)."""
         now = time.monotonic()
         newest = self.version
         parked = [d for d in self.drones if d.credit.remaining <= 0]
         for d in parked:
             d.recorder.cut(d.flight.obs)  # what was flown under the spent grant goes out before we ask
-        if parked and now >= self._next_ask:
-            for d in parked:
-                if not d.credit.ask():
-                    # refused: ask again in POLL_S (a drone that spends its grant later asks at once then too)
-                    self._next_ask = now + POLL_S
-                    break
+        turn = now >= self._next_ask
+        for d in parked:
+            reports = d.credit.unreported and d.credit.answered
+            if not (reports or turn):
+                continue
+            if d.credit.ask():
                 newest = max(newest, d.credit.version)
+            else:
+                # refused: the others that have nothing new to report ask again in POLL_S
+                self._next_ask, turn = now + POLL_S, False
         if newest > self.version:
             # one runner flies every drone: cut every chunk, so each is flown by one version, then swap
             for d in self.drones:
