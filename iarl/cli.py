@@ -717,8 +717,30 @@ def _missing(module: str) -> int:
     raise UserError(f"{module} is not part of this build")
 
 
+CONFIG_VERBS = ("up", "study")  # the verbs that take `--config FILE` (iarl/config_file.py)
+
+
+def _expand_config(parser: argparse.ArgumentParser, argv: list[str]) -> list[str]:
+    """argv with a `--config FILE` of `iarl up` or `iarl study` replaced by the flags the file holds."""
+    from iarl import config_file
+
+    verbs = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    verb = next((a for a in argv if a in verbs.choices), None)
+    if verb not in CONFIG_VERBS or not any(a == "--config" or a.startswith("--config=") for a in argv):
+        return argv
+    try:
+        return config_file.expand(argv, verb, verbs.choices[verb])
+    except config_file.ConfigFileError as e:
+        raise UserError(str(e)) from None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
+    try:
+        argv = _expand_config(parser, list(sys.argv[1:] if argv is None else argv))
+    except UserError as e:
+        print(f"iarl: error: {e}", file=sys.stderr)
+        return 2
     args = parser.parse_args(argv)
     check = POST_PARSE_CHECKS.get(args.verb)
     problem = check(args) if check is not None else None

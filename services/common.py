@@ -100,8 +100,9 @@ def add_standard_args(p: argparse.ArgumentParser, metrics_default: int = 0) -> N
 
 def recorded_args(args: argparse.Namespace) -> dict:
     """The flags of a run as written into its config.json or study.json: values only, not the callables a
-    caller hands along (a study's status prefix) nor private entries."""
-    return {k: v for k, v in vars(args).items() if not callable(v) and not k.startswith("_")}
+    caller hands along (a study's status prefix), private entries, nor the verb (`iarl up --config` takes the
+    record back as flags)."""
+    return {k: v for k, v in vars(args).items() if not callable(v) and not k.startswith("_") and k != "verb"}
 
 
 def check_name(name: str, what: str) -> str:
@@ -283,6 +284,16 @@ def add_sim_flag(p) -> None:
         default=[],
         metavar="FIELD=VALUE",
         help="SimConfig override shared by the run's actors and evaluator (e.g. goal_feature=route)",
+    )
+
+
+def add_config_flag(p) -> None:
+    """`--config FILE`: flags from a TOML, YAML or JSON file (a run's config.json too), typed ones win
+    (iarl/config_file.py; `iarl` expands it before parsing)."""
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="flags from a TOML, YAML or JSON file, e.g. a run's config.json (flags typed here win)",
     )
 
 

@@ -24,7 +24,14 @@ from pathlib import Path
 from iarl.algorithms import NAMES
 from iarl.config import PRESETS, SEQ_MODES
 from iarl.report import PAPER_ORDER
-from services.common import ServiceError, add_eval_policy_flag, add_sim_flag, recorded_args, run_service
+from services.common import (
+    ServiceError,
+    add_config_flag,
+    add_eval_policy_flag,
+    add_sim_flag,
+    recorded_args,
+    run_service,
+)
 
 FINAL_TEST = "final_eval.json"  # a finished pair's final weights, both tests, several episodes per scene
 # the same flown sampling pi_theta, where the pair's tests fly its mean: the sampled figure beside the table's
@@ -80,6 +87,7 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     )
     add_eval_policy_flag(p, "every pair's tests")
     add_sim_flag(p)
+    add_config_flag(p)
     p.add_argument("--max-pairs", type=int, default=0, help="stop after this many pairs (0 = all)")
     p.add_argument("--quiet", action="store_true", help="no live status line")
     return p

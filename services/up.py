@@ -39,6 +39,7 @@ from iarl.wire import acl
 from iarl.wire.keys import drone_names
 from services.common import (
     ServiceError,
+    add_config_flag,
     add_eval_policy_flag,
     add_sim_flag,
     drone_count,
@@ -140,6 +141,7 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     )
     add_eval_policy_flag(p, "the evaluator's tests")
     add_sim_flag(p)
+    add_config_flag(p)
     return p
 
 
@@ -459,13 +461,34 @@ class Status:
         self._last_print = 0.0  # redraw the live line at once
 
 
+def run_record(args: argparse.Namespace, sim_cfg=None) -> tuple:
+    """The run's resolved configuration and its config.json: the flags as given (`args`, which `iarl up
+    --config config.json` takes back) and what they resolve to (`config`): the preset with the method's own
+    settings, the --iteration-frames, --epochs and --total-frames overrides, the drones per actor, and the world
+    with its --sim overrides, as the children run them."""
+    from iarl.config import preset, to_dict
+
+    cfg = preset(args.preset)
+    algo = dataclasses.replace(cfg.algo, algo=args.algo, **algorithms.spec(args.algo).config)
+    if args.iteration_frames:
+        algo = dataclasses.replace(algo, iteration_frames=args.iteration_frames)
+    if args.epochs:
+        algo = dataclasses.replace(algo, epochs=args.epochs)
+    cfg = dataclasses.replace(
+        cfg,
+        algo=algo,
+        sim=sim_cfg if sim_cfg is not None else sim_from_flags(args.sim),
+        total_frames=args.total_frames or cfg.total_frames,
+    )
+    resolved = to_dict(cfg) | {"drones_per_actor": auto_envs(args) if args.envs == "auto" else int(args.envs)}
+    return cfg, {"argv": sys.argv[1:], "args": recorded_args(args), "config": resolved}
+
+
 def main(args: argparse.Namespace) -> int:
     return run_service("up", lambda stop: _up(args, stop))
 
 
 def _up(args: argparse.Namespace, stop: threading.Event) -> int:
-    from iarl.config import preset, to_dict
-
     if args.actors < 1:
         raise ServiceError("--actors must be at least 1")
     if not 1 <= args.eval_scenes <= 10:
@@ -485,25 +508,13 @@ def _up(args: argparse.Namespace, stop: threading.Event) -> int:
             raise ServiceError(
                 f"port {args.console_port} on 127.0.0.1 is in use (another console?): pass --console-port N"
             )
-    cfg = preset(args.preset)
-    # what the learner trains with: the preset plus the method's own settings (iarl-replay's replay)
-    # and the world it flies in: config.json records the --sim overrides the children run with
-    cfg = dataclasses.replace(
-        cfg,
-        algo=dataclasses.replace(cfg.algo, algo=args.algo, **algorithms.spec(args.algo).config),
-        sim=sim_cfg,
-    )
-    total = args.total_frames or cfg.total_frames
     run = args.run or f"{args.algo}-{args.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
+    args.run = run
+    cfg, record = run_record(args, sim_cfg)
+    total = cfg.total_frames
     run_dir = Path(args.runs_dir) / run
     (run_dir / "logs").mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.json").write_text(
-        json.dumps(
-            {"argv": sys.argv[1:], "args": recorded_args(args) | {"run": run}, "config": to_dict(cfg)},
-            indent=2,
-            default=str,
-        )
-    )
+    (run_dir / "config.json").write_text(json.dumps(record, indent=2, default=str))
 
     # Fit and cache the gate, the scenes and the compiled kernels once here, so the children do not race to
     # build them.

@@ -153,6 +153,7 @@ def test_iarl_up_trains_evaluates_checkpoints_and_leaves_no_process(tmp_path) ->
     episodes = [json.loads(line) for line in (run_dir / "episodes.jsonl").read_text().splitlines()]
     # (an actor still in its first episode when the budget is reached has none to report)
     assert episodes and {e["actor"] for e in episodes} <= {"actor0", "actor1"}, episodes[:4]
+    _assert_tensorboard_curves(run_dir, evals)
     # every child (router, learner, actors, experts, evaluator) is gone once `iarl up` returns
     deadline = time.monotonic() + 10
     while _processes_mentioning(run) and time.monotonic() < deadline:
@@ -177,6 +178,27 @@ def test_iarl_up_trains_evaluates_checkpoints_and_leaves_no_process(tmp_path) ->
         assert long_eval.proc.wait(timeout=20) == 130
     finally:
         long_eval.stop()
+
+
+def _assert_tensorboard_curves(run_dir: Path, evals: list[dict]) -> None:
+    """`tensorboard --logdir` on the run's folder: the learner's training curves at each version's frames, and
+    the evaluator's tests at the frames of the versions it tested (read back with tensorboard's own reader)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    board = EventAccumulator(str(run_dir))
+    board.Reload()
+    tags = set(board.Tags()["scalars"])
+    train = {"train/policy_loss", "train/kl", "train/beta", "train/sigma", "train/explained_variance"}
+    train |= {"train/intervened_frac", "train/frames_per_s", "train/value_loss"}
+    tests = {"eval/r_nt", "eval/r_iat", "eval/ir", "eval/collision_rate_nt", "eval/success_rate_nt"}
+    assert train | tests <= tags, sorted(tags)
+    versions = [json.loads(line) for line in (run_dir / "versions.jsonl").read_text().splitlines()]
+    assert [e.step for e in board.Scalars("train/sigma")] == [v["frames"] for v in versions]
+    frames_of = {v["version"]: v["frames"] for v in versions} | {0: 0}
+    tested = sorted({frames_of[e["version"]] for e in evals})
+    assert sorted(e.step for e in board.Scalars("eval/ir")) == tested
+    by_step = {e.step: e.value for e in board.Scalars("eval/ir")}
+    assert all(by_step[frames_of[e["version"]]] == pytest.approx(e["ir"], abs=1e-6) for e in evals)
 
 
 def _cmds(argv: list[str], tmp_path: Path, secrets=None) -> dict[str, list[str]]:

@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 from iarl import algorithms
+from iarl.board import frames_at, open_board
 from iarl.config import SEQ_MODES
 from iarl.flow import UpdateYield
 from iarl.process import lower_priority
@@ -164,6 +165,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     env = NavigationEnv(cfg=sim_from_flags(args.sim), scenes=test_scenes)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    board = open_board(out.parent, "evaluator")
 
     session = open_zenoh(args)
     token = declare_alive(session, args.run, "evaluator", "evaluator")
@@ -261,6 +263,8 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
                 f.write(json.dumps(row) + "\n")
                 f.flush()
                 os.fsync(f.fileno())
+            if board is not None:
+                _to_board(board, report, out.parent / "versions.jsonl")
             for name in ("r_nt", "r_iat", "ir", "version"):
                 gauges[name].set(getattr(report, name))
             gauges["collision_rate"].set(report.collision_rate_nt)
@@ -284,8 +288,28 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         token.undeclare()
         session.close()
         env.close()
+        if board is not None:
+            board.close()
     log.info("stopped after %d evaluations", n_evals)
     return 0
+
+
+def _to_board(board, report, versions_path: Path) -> None:
+    """A test's figures as TensorBoard curves keyed by frames trained (by version where the learner's
+    versions.jsonl is not beside eval.jsonl: an evaluator run alone)."""
+    figures = {
+        "r_nt": report.r_nt,
+        "r_iat": report.r_iat,
+        "ir": report.ir,
+        "collision_rate_nt": report.collision_rate_nt,
+        "success_rate_nt": report.success_rate_nt,
+    }
+    frames = frames_at(versions_path, report.version)
+    if frames is None:
+        board.scalars("eval_by_version", figures, report.version)
+    else:
+        board.scalars("eval", figures, frames)
+    board.flush()
 
 
 def _eval_fields(report) -> dict:

@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from iarl import algorithms
+from iarl.board import Board, open_board
 from iarl.config import PRESETS, SEQ_MODES
 from iarl.dataset import Archive, DatasetError
 from services.common import (
@@ -280,8 +281,11 @@ class Learner:
         version: int = 0,
         frames_total: int = 0,
         archive: Archive | None = None,
+        board: Board | None = None,
     ) -> None:
         self.archive = archive  # the dataset (iarl/dataset.py): written before each checkpoint
+        self.board = board  # TensorBoard curves (iarl/board.py), keyed by frames trained
+        self._last_version_at = time.monotonic()
         self.algo, self.algo_cfg = algo, algo_cfg
         self.name, self.run = name, run
         self.intervention_penalty = intervention_penalty
@@ -350,6 +354,14 @@ class Learner:
             row |= {k: float(stats[k]) for k in VERSION_STATS if k in stats}
             with self.versions_path.open("a") as f:
                 f.write(json.dumps(row) + "\n")
+            if self.board is not None:
+                now = time.monotonic()
+                rates = {
+                    "frames_per_s": frames / max(now - self._last_version_at, 1e-9),
+                    "version": self.version,
+                }
+                self._last_version_at = now
+                self.board.scalars("train", {**stats, **rates}, self.frames_total)
         g["iteration"].set(self.algo.iterations)
         g["version"].set(self.version)
         g["frames"].set(self.frames_total)
@@ -480,6 +492,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         version=version,
         frames_total=frames_total,
         archive=Archive(Path(args.run_dir) / "dataset", args.archive),
+        board=open_board(args.run_dir, "learner"),
     )
     latest_q = serve_bytes(session, keys.weights_latest(args.run), lambda: learner.weights)
     weights_pub = declare_publisher(session, keys.weights(args.run))
@@ -639,6 +652,8 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         weights_pub.undeclare()
         token.undeclare()
         session.close()
+        if learner.board is not None:
+            learner.board.close()
     log.info(
         "finished at version %d, %d frames" if done else "stopped at version %d, %d frames",
         learner.version,
