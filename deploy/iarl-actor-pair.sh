@@ -149,10 +149,15 @@ else
     "weights; anyone who reaches the router may answer as this actor's expert or fly it" >&2
 fi
 
+# a fresh key for this pair alone (iarl/wire/pair_key.py): the expert answers only queries tagged with it, so a
+# session of another replica holding this slot's password (every replica mounts the same logins) cannot starve it
+pair_key="$(mktemp "${TMPDIR:-/tmp}/iarl-pair.XXXXXX")"
+python3 -c 'import sys; from iarl.wire.pair_key import new_pair_key; new_pair_key(sys.argv[1])' "$pair_key" || exit 2
+
 echo "iarl-actor-pair: actor and expert named $name" >&2
-iarl "${expert[@]}" --actor "$name" &
+iarl "${expert[@]}" --actor "$name" --pair-key "$pair_key" &
 expert_pid=$!
-iarl "${actor[@]}" --actor "$name" &
+iarl "${actor[@]}" --actor "$name" --pair-key "$pair_key" &
 actor_pid=$!
 
 signalled=0
@@ -182,6 +187,7 @@ watchdog=$!
 reap "$expert_pid"
 reap "$actor_pid"
 actor_rc=$reaped
+rm -f "$pair_key"
 kill -TERM "$watchdog" 2>/dev/null
 wait "$watchdog" 2>/dev/null
 if [ -n "$holder_pid" ]; then

@@ -287,6 +287,34 @@ def add_sim_flag(p) -> None:
     )
 
 
+def add_pair_key_flag(p, side: str) -> None:
+    """`--pair-key FILE`: the key an actor shares with its expert service (iarl.wire.pair_key)."""
+    p.add_argument(
+        "--pair-key",
+        metavar="FILE",
+        help=f"the key this {side} shares with its "
+        + (
+            "expert service: every query is tagged with it"
+            if side == "actor"
+            else "actor: untagged queries are refused"
+        )
+        + " (`iarl up` and the image's actor pair make one per actor; default: none, any session of the actor's "
+        "login is answered)",
+    )
+
+
+def pair_key_from_flag(args: argparse.Namespace) -> bytes | None:
+    """The --pair-key file's key, None without one; a bad file is the user's error, said in one line."""
+    from iarl.wire.pair_key import PairKeyError, load_pair_key
+
+    if not getattr(args, "pair_key", None):
+        return None
+    try:
+        return load_pair_key(args.pair_key)
+    except PairKeyError as e:
+        raise ServiceError(str(e)) from None
+
+
 def add_config_flag(p) -> None:
     """`--config FILE`: flags from a TOML, YAML or JSON file (a run's config.json too), typed ones win
     (iarl/config_file.py; `iarl` expands it before parsing)."""

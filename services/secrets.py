@@ -62,6 +62,13 @@ class ClusterSecrets:
     def password_file(self, user: str) -> Path:
         return self.dir / f"{user}.pw"
 
+    def pair_key(self, actor: str) -> Path:
+        """The key `actor` shares with its expert service (iarl.wire.pair_key), made on first use."""
+        from iarl.wire.pair_key import new_pair_key
+
+        path = self.dir / f"{actor}.pair"
+        return path if path.is_file() else new_pair_key(path)
+
     def login(self, user: str) -> list[str]:
         """The flags that log a service in as `user`."""
         if user not in {i.user for i in self.identities}:

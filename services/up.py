@@ -277,6 +277,13 @@ def service_commands(
     console = console_actor(args)
     for i in range(args.actors):
         actor = f"actor{i}"
+        # the actor and its expert service share a key: no other session of the actor's login is answered
+        # (the console, as an actor's expert, answers its login as before)
+        pair = (
+            ["--pair-key", str(secrets.pair_key(actor))]
+            if secrets and expert_mode and actor != console
+            else []
+        )
         if actor == console:
             # the console is this actor's expert service (the person, else the algorithm's simulated expert),
             # so no `expert serve` runs beside it; without an expert mode the actor asks nobody: watch only
@@ -301,6 +308,7 @@ def service_commands(
                     ]
                     + common
                     + login(f"expert{i}")
+                    + pair
                     + metrics(20 + i),
                     True,
                 )
@@ -325,6 +333,7 @@ def service_commands(
                 + common
                 + login(actor)
                 + key
+                + pair
                 + metrics(10 + i),
                 True,
             )

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import shlex
 import signal
 import subprocess
@@ -88,11 +89,16 @@ def test_actor_pair_names_actor_and_expert_alike_and_stops_both(tmp_path):
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
             p.wait(timeout=5)
-    calls = log.read_text().splitlines()
+    raw = log.read_text().splitlines()
+    # both get the same fresh pair key (iarl/wire/pair_key.py), a file of this container alone
+    keys = {m.group(1) for c in raw for m in [re.search(r" --pair-key (\S+)", c)] if m}
+    assert len(keys) == 1 and sum(" --pair-key " in c for c in raw) == 2, raw
+    calls = [re.sub(r" --pair-key \S+", "", c) for c in raw]
     assert any(
         c.startswith("expert serve --metrics-port 9103 --actor deploy-actor_3_x |pid") for c in calls
     ), calls
     assert any(c.startswith("actor --metrics-port 9102 --actor deploy-actor_3_x |pid") for c in calls), calls
+    assert not Path(keys.pop()).exists()  # removed once the pair stopped
     assert sorted(c for c in calls if c.startswith("term")) == ["term actor", "term expert"]
 
     # the actor exiting on its own takes the expert down and gives the container the actor's exit code
@@ -188,7 +194,12 @@ def test_login_scripts_add_each_services_own_credentials_and_insecure_says_so(tm
             except subprocess.TimeoutExpired:
                 os.killpg(p.pid, signal.SIGKILL)
                 p.wait(timeout=5)
-    calls = [c.split(" |pid")[0] for c in pair_log.read_text().splitlines() if "|pid" in c]
+    # (each pair's own key, iarl/wire/pair_key.py, follows its name)
+    calls = [
+        re.sub(r" --pair-key \S+", "", c.split(" |pid")[0])
+        for c in pair_log.read_text().splitlines()
+        if "|pid" in c
+    ]
     for k in (0, 1):
         ports = {"expert": str(9103 + 10 * k), "actor": str(9102 + 10 * k)}
         for role in ("expert", "actor"):

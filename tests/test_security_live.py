@@ -433,6 +433,102 @@ def test_expert_answers_its_actor_within_the_deadline_during_a_flood_from_anothe
         assert len(lat) <= answered <= len(lat) + warmup[0], (answered, len(lat), warmup[0])
 
 
+def test_a_second_session_on_the_actors_own_login_cannot_starve_its_paired_expert(
+    tmp_path, default_gate
+) -> None:
+    """Issue "hard to break, round three": a session holding the actor's own password floods its expert with
+    valid queries. With the pair key `iarl up` gives the actor and its expert, every one of the flood's queries is
+    refused in the expert's callback (counted), and the actor's own queries are all answered in their deadline."""
+    from iarl.wire.pair_key import load_pair_key, tag
+
+    mport = free_port()
+    with processes() as procs, sessions() as opened:
+        secrets, ep = secure_router(tmp_path, procs, ["actor0"])
+        pair = secrets.pair_key("actor0")
+        key = load_pair_key(pair)
+        procs.append(
+            Proc(
+                "expert0",
+                ["expert", "serve", "--actor", "actor0", "--metrics-port", str(mport), "--run", RUN,
+                 "--connect", ep, *secrets.login("expert0"), "--pair-key", str(pair)],
+                tmp_path,
+            )
+        )  # fmt: skip
+        actor = login(ep, secrets, "actor0")
+        thief = login(ep, secrets, "actor0")  # the same login: the router cannot tell the two apart
+        opened += [actor, thief]
+
+        def ask(qid: int, signed: bool = True) -> bytes | None:
+            req = codec.ExpertQuery(
+                "actor0", qid, 0, qid, np.array([1.0, 0.0, 1.5]), np.zeros(3), np.zeros(3)
+            )
+            payload = codec.encode_expert_query(req)
+            return wire.query(
+                actor, keys.expert(RUN, "actor0"), timeout_s=1.0, payload=payload,
+                attachment=tag(key, payload) if signed else None,
+            )  # fmt: skip
+
+        warmup = [0]
+
+        def first() -> bytes | None:
+            warmup[0] += 1
+            return ask(0)
+
+        wait_for(first, 120, "the expert's first answer", procs)
+        assert ask(1, signed=False) is None  # the actor's own session, untagged: refused as well
+        stop = threading.Event()
+        sent = [0]
+
+        def flood() -> None:
+            i = 0
+            while not stop.is_set():
+                i += 1
+                payload = codec.encode_expert_query(
+                    codec.ExpertQuery("actor0", 10**9 + i, 0, i, np.zeros(3), np.zeros(3), np.zeros(3))
+                )
+                forged = bytes(32) if i % 2 else None  # a made-up tag, or none
+                thief.get(
+                    keys.expert(RUN, "actor0"),
+                    lambda _r: None,
+                    payload=payload,
+                    attachment=forged,
+                    timeout=0.5,
+                )
+                sent[0] += 1
+                if i % 20 == 0:
+                    time.sleep(0.001)
+
+        threads = [threading.Thread(target=flood, daemon=True) for _ in range(3)]
+        for t in threads:
+            t.start()
+        latencies, unanswered = [], 0
+        try:
+            end = time.monotonic() + 8.0
+            qid = 2
+            while time.monotonic() < end:
+                t0 = time.perf_counter()
+                data = ask(qid)
+                if data is None:
+                    unanswered += 1
+                else:
+                    assert codec.decode_expert_reply(data, query_id=qid).query_id == qid
+                    latencies.append(time.perf_counter() - t0)
+                qid += 1
+        finally:
+            stop.set()
+            for t in threads:
+                t.join(timeout=5)
+        lat = np.array(latencies)
+        print(f"expert under a flood of {sent[0]} queries from a second session on its actor's login: {len(lat)} "
+              f"answers, {unanswered} unanswered, p50 {np.median(lat) * 1e3:.1f} ms, max {lat.max() * 1e3:.1f} ms")  # fmt: skip
+        assert sent[0] > 5000 and unanswered == 0 and lat.max() < 1.0
+        # the expert answered exactly the actor's tagged queries, and refused the rest by the tag
+        answered = metric(mport, "iarl_expert_queries_total", actor="actor0")
+        assert len(lat) <= answered <= len(lat) + warmup[0], (answered, len(lat), warmup[0])
+        refused = metric(mport, "iarl_rejected_total", kind="expert_query", reason="bad_pair_tag")
+        assert refused >= 1 + 0.5 * sent[0], (refused, sent[0])
+
+
 # --- exactly once across a learner crash ------------------------------------------------------------------------
 
 

@@ -18,6 +18,7 @@ import numpy as np
 
 from iarl.expert.expert import Decision
 from iarl.sim.env import Privileged
+from iarl.wire.pair_key import tag
 
 log = logging.getLogger("actor")
 
@@ -30,10 +31,21 @@ class RemoteExpert:
     """`decide(slots, privs)`: the expert service's decisions for the drones in `slots`, in order."""
 
     def __init__(
-        self, session, run: str, actor: str, timeout_s: float, wait_s: float, stop: threading.Event, m
+        self,
+        session,
+        run: str,
+        actor: str,
+        timeout_s: float,
+        wait_s: float,
+        stop: threading.Event,
+        m,
+        pair_key: bytes | None = None,
     ) -> None:
+        """`pair_key`: the key this actor shares with its expert service (iarl.wire.pair_key); every query is
+        tagged with it."""
         from iarl.wire import keys
 
+        self.pair_key = pair_key
         self.session, self.actor, self.key = session, actor, keys.expert(run, actor)
         self.timeout_s, self.wait_s, self.stop, self.m = timeout_s, wait_s, stop, m
         self.query_id = 0
@@ -50,8 +62,11 @@ class RemoteExpert:
         while not self.stop.is_set():
             self.query_id += 1
             payload = self._encode(slots, privs)
+            attachment = tag(self.pair_key, payload) if self.pair_key is not None else None
             t0 = time.perf_counter()
-            data = query(self.session, self.key, timeout_s=self.timeout_s, payload=payload)
+            data = query(
+                self.session, self.key, timeout_s=self.timeout_s, payload=payload, attachment=attachment
+            )
             if data is not None:
                 try:
                     decisions = self._decode(data, slots)

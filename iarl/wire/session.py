@@ -537,9 +537,11 @@ def query(
     timeout_s: float,
     payload: bytes | None = None,
     indirect: bool = False,
+    attachment: bytes | None = None,
 ) -> bytes | None:
     """Ask `selector` and return the payload of the first successful reply, or None when nobody answered
-    within `timeout_s`, every queryable declined, or one replied with an error.
+    within `timeout_s`, every queryable declined, or one replied with an error. `attachment` travels beside the
+    payload (the actor's pair tag, iarl.wire.pair_key).
 
     The deadline is enforced here as well as by zenoh, and the query is cancelled once answered or late.
     `indirect=True` takes zenoh-python's default handler thread instead of `direct` (`iarl bench transport`
@@ -568,6 +570,7 @@ def query(
         selector,
         zenoh.handlers.Callback(on_reply, on_done) if indirect else direct(on_reply, on_done),
         payload=payload,
+        attachment=attachment,
         timeout=timeout_s,
         consolidation=zenoh.ConsolidationMode.NONE,  # deliver each reply at once, do not wait for the last one
         cancellation_token=token,

@@ -29,12 +29,14 @@ from services.actor.credit import CreditClient
 from services.actor.shared import actor_metrics
 from services.common import (
     ServiceError,
+    add_pair_key_flag,
     add_sim_flag,
     add_standard_args,
     check_name,
     fetch_weights,
     limit_threads,
     open_zenoh,
+    pair_key_from_flag,
     run_service,
     setup_logging,
     sim_from_flags,
@@ -89,6 +91,7 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         default=30.0,
         help="seconds to hold for an absent expert before failing (default: 30)",
     )
+    add_pair_key_flag(p, "actor")
     p.add_argument(
         "--weights-wait",
         type=float,
@@ -152,6 +155,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     from services.actor.fleet import Drone, Fleet
 
     check_name(args.actor, "actor")
+    pair_key = pair_key_from_flag(args)
     check_name(args.run, "run")
     start_metrics(args.metrics_port, args.metrics_host)
     m = actor_metrics(args.actor) | {
@@ -228,7 +232,9 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             )
         )
     expert = (
-        RemoteExpert(session, args.run, args.actor, args.expert_timeout, args.expert_wait, stop, m)
+        RemoteExpert(
+            session, args.run, args.actor, args.expert_timeout, args.expert_wait, stop, m, pair_key=pair_key
+        )
         if algorithms.spec(args.algo).needs_expert
         else None
     )

@@ -21,9 +21,11 @@ import threading
 import time
 
 from services.common import (
+    add_pair_key_flag,
     add_standard_args,
     check_name,
     open_zenoh,
+    pair_key_from_flag,
     run_service,
     setup_logging,
     start_metrics,
@@ -50,6 +52,7 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         default=1.0,
         help="seconds after which a queued query is dropped unanswered: its actor's deadline (default: 1)",
     )
+    add_pair_key_flag(p, "expert")
     add_standard_args(p)
     return p
 
@@ -69,10 +72,14 @@ def _serve(args: argparse.Namespace, stop: threading.Event) -> int:
     from iarl.sim.drone import DroneState
     from iarl.sim.env import Privileged
     from iarl.wire import codec, keys
+    from iarl.wire.pair_key import verify
     from iarl.wire.session import BoundedQueue, direct
 
     check_name(args.actor, "actor")
     check_name(args.run, "run")
+    pair_key = pair_key_from_flag(args)
+    if pair_key is None:
+        log.info("no --pair-key: answering any session of %s's login", args.actor)
     gate = None
     if args.expert_mode == "gated":
         gate = GateModel(args.gate) if args.gate else GateModel(ensure_default_gate(log=log.info))
@@ -140,11 +147,21 @@ def _serve(args: argparse.Namespace, stop: threading.Event) -> int:
         ["actor"],
     ).labels(args.actor)
     q = BoundedQueue(64, "drop_newest", on_drop=dropped.inc)
-    # the callback only stamps and queues (never blocks zenoh's thread); the stamp lets the worker skip the
-    # queries whose caller has already given up
-    queryable = session.declare_queryable(
-        keys.expert(args.run, args.actor), direct(lambda query: q.offer((time.monotonic(), query)))
-    )
+
+    def on_query(query) -> None:
+        """Check the actor's tag (one HMAC), then stamp and queue: never blocks zenoh's thread. A query without
+        its actor's tag never takes a place in the queue; the stamp lets the worker skip the queries whose
+        caller has already given up."""
+        if pair_key is not None:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            attachment = query.attachment.to_bytes() if query.attachment is not None else None
+            if not verify(pair_key, payload, attachment):
+                rejects.reject("bad_pair_tag", "a query without its actor's --pair-key tag")
+                query.drop()
+                return
+        q.offer((time.monotonic(), query))
+
+    queryable = session.declare_queryable(keys.expert(args.run, args.actor), direct(on_query))
     token = session.liveliness().declare_token(keys.alive(args.run, "expert", args.actor))
     log.info("serving %s (%s)", keys.expert(args.run, args.actor), args.expert_mode)
     try:
