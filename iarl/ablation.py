@@ -112,7 +112,7 @@ def main(args: argparse.Namespace) -> int:
 
     from iarl.algorithms import spec
     from iarl.algos import Batch, make_algorithm
-    from iarl.algos.base import save_checkpoint
+    from iarl.algos.checkpoint import save_checkpoint
     from iarl.config import ModelConfig
     from iarl.expert.expert import Expert
     from iarl.expert.gate import GateModel

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from iarl.algos import make_algorithm
-from iarl.algos.base import load_checkpoint
+from iarl.algos.checkpoint import load_checkpoint
 from iarl.config import ExpertConfig, ModelConfig, SimConfig, preset, sim_config
 from iarl.expert.expert import Expert
 from iarl.expert.gate import GateModel, gate_features

@@ -20,8 +20,8 @@ import numpy as np
 import torch
 
 from iarl.algos import Batch, make_algorithm
-from iarl.algos.base import load_checkpoint
 from iarl.algos.batch import rows_in_minibatches
+from iarl.algos.checkpoint import load_checkpoint
 from iarl.config import ExpertConfig, ModelConfig, preset
 from iarl.expert.expert import Expert
 from iarl.expert.gate import GateModel

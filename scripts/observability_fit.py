@@ -39,7 +39,7 @@ import torch
 from torch import nn
 
 from iarl.algos import make_algorithm
-from iarl.algos.base import load_checkpoint
+from iarl.algos.checkpoint import load_checkpoint
 from iarl.config import DEPTH_H, DEPTH_W, N_BINS, N_FEATURES, SEQ_LEN, ExpertConfig, ModelConfig, preset
 from iarl.expert.expert import Expert
 from iarl.expert.gate import GateModel, gate_features

@@ -204,7 +204,7 @@ def export_final_weights(pair_dir: Path, algo: str, seed: int) -> Path:
     import numpy as np
 
     from iarl.algos import make_algorithm
-    from iarl.algos.base import restore_checkpoint
+    from iarl.algos.checkpoint import restore_checkpoint
     from iarl.config import AlgoConfig, ModelConfig
 
     learner = make_algorithm(algo, ModelConfig(), AlgoConfig(algo=algo), seed=seed)

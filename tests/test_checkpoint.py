@@ -18,11 +18,11 @@ from algo_util import SMALL, small_cfg, small_chunks, weights_digest
 from iarl.algos import (
     CheckpointError,
     CheckpointWriteError,
-    base,
     load_checkpoint,
     make_algorithm,
     save_checkpoint,
 )
+from iarl.algos import checkpoint as ckpt
 from iarl.algos.batch import Batch
 
 CFG = small_cfg()
@@ -38,7 +38,7 @@ def _algo(seed: int = 1, train: bool = True):
 
 def _payload(a) -> dict:
     return {
-        "format": base.CHECKPOINT_FORMAT,
+        "format": ckpt.CHECKPOINT_FORMAT,
         "algo": a.name,
         "state": a.state_dict(),
         "extra": {"version": 3},
@@ -54,7 +54,7 @@ def _torch_bytes(obj) -> bytes:
 def _envelope(payload: bytes) -> bytes:
     """A file with a correct header and digest around any payload: only what is inside can be wrong."""
     digest = hashlib.sha256(payload).digest()
-    return struct.pack("<8sI32sQ", base.MAGIC, base.CHECKPOINT_FORMAT, digest, len(payload)) + payload
+    return struct.pack("<8sI32sQ", ckpt.MAGIC, ckpt.CHECKPOINT_FORMAT, digest, len(payload)) + payload
 
 
 class _RunsCode:
@@ -86,7 +86,7 @@ def _variants(good: bytes, tmp: Path) -> dict[str, bytes]:
     flipped[len(good) // 2] ^= 0x10
     flipped_digest = bytearray(good)
     flipped_digest[20] ^= 0x01
-    runs_code = {"format": base.CHECKPOINT_FORMAT, "state": _RunsCode(tmp / MARKER)}
+    runs_code = {"format": ckpt.CHECKPOINT_FORMAT, "state": _RunsCode(tmp / MARKER)}
     return {
         "empty": b"",
         "random bytes": os.urandom(4096),
@@ -97,7 +97,7 @@ def _variants(good: bytes, tmp: Path) -> dict[str, bytes]:
         "code inside a valid digest": _envelope(_torch_bytes(runs_code)),
         "random payload inside a valid digest": _envelope(os.urandom(2048)),
         "missing keys": _envelope(_torch_bytes(no_model)),
-        "missing top-level keys": _envelope(_torch_bytes({"format": base.CHECKPOINT_FORMAT, "algo": "iarl"})),
+        "missing top-level keys": _envelope(_torch_bytes({"format": ckpt.CHECKPOINT_FORMAT, "algo": "iarl"})),
         "non-finite weights": _envelope(_torch_bytes(nan)),
         "non-finite optimizer moments": _envelope(_torch_bytes(inf_moment)),
         "bit-flipped payload": bytes(flipped),
@@ -169,7 +169,7 @@ def test_a_full_disk_keeps_the_previous_checkpoint(tmp_path, monkeypatch) -> Non
 
     for target in ("replace", "fsync"):  # the rename, or the write's flush to disk
         with monkeypatch.context() as m:
-            m.setattr(base.os, target, enospc)
+            m.setattr(ckpt.os, target, enospc)
             with pytest.raises(CheckpointWriteError) as e:
                 save_checkpoint(path, a, {"version": 2})
         assert e.value.errno == errno.ENOSPC and isinstance(e.value, CheckpointError)
@@ -185,10 +185,10 @@ def test_a_full_disk_keeps_the_previous_checkpoint(tmp_path, monkeypatch) -> Non
         f.write(b"x" * 1000)
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
-    monkeypatch.setattr(base.torch, "save", half_then_enospc)
+    monkeypatch.setattr(ckpt.torch, "save", half_then_enospc)
     with pytest.raises(CheckpointWriteError):
         save_checkpoint(path, a, {"version": 2})
-    monkeypatch.setattr(base.torch, "save", real_save)
+    monkeypatch.setattr(ckpt.torch, "save", real_save)
     assert path.read_bytes() == old and sorted(p.name for p in path.parent.iterdir()) == ["latest.pt"]
     # and the next save, with space again, goes through
     save_checkpoint(path, a, {"version": 2})
@@ -347,7 +347,7 @@ BAD_FIELDS = [
 @pytest.fixture(scope="module")
 def trained_payload() -> dict:
     a = _algo()
-    return {"format": base.CHECKPOINT_FORMAT, "algo": a.name, "state": a.state_dict(), "extra": LEARNER_EXTRA}
+    return {"format": ckpt.CHECKPOINT_FORMAT, "algo": a.name, "state": a.state_dict(), "extra": LEARNER_EXTRA}
 
 
 def _bad_file(tmp_path: Path, payload: dict, mutate) -> Path:
@@ -369,7 +369,7 @@ def test_a_bad_field_inside_a_valid_digest_is_one_line_naming_it(
     fresh = _algo(seed=5, train=False)
     before = weights_digest(fresh.export_weights())
     with pytest.raises(CheckpointError) as e:
-        base.restore_checkpoint(path, fresh, require_extra=("version", "frames_total"))
+        ckpt.restore_checkpoint(path, fresh, require_extra=("version", "frames_total"))
     msg = str(e.value)
     assert field in msg, msg
     assert "\n" not in msg and len(msg) < 400 and str(path) in msg, msg
@@ -380,7 +380,7 @@ def test_a_bad_field_inside_a_valid_digest_is_one_line_naming_it(
 def test_the_good_payload_of_that_table_restores_and_trains_on(tmp_path, trained_payload) -> None:
     path = _bad_file(tmp_path, trained_payload, lambda p: None)
     fresh = _algo(seed=5, train=False)
-    ck = base.restore_checkpoint(path, fresh, require_extra=("version", "frames_total"))
+    ck = ckpt.restore_checkpoint(path, fresh, require_extra=("version", "frames_total"))
     assert ck["extra"] == LEARNER_EXTRA and fresh.iterations == 1
     assert weights_digest(fresh.export_weights()) == weights_digest(_algo().export_weights())
     stats = fresh.update(Batch.from_chunks(small_chunks(4, CFG, seed=3), CFG))
@@ -442,7 +442,7 @@ def learner_payload() -> dict:
     a = make_algorithm("iarl", ModelConfig(), cfg, seed=0)
     chunks = synthetic_chunks(4, cfg, hidden=ModelConfig().lstm_hidden, episode_len=40, seed=0)
     assert a.update(Batch.from_chunks(chunks, cfg))["trained"] == 1.0  # so the optimizers have moments
-    return {"format": base.CHECKPOINT_FORMAT, "algo": a.name, "state": a.state_dict(), "extra": LEARNER_EXTRA}
+    return {"format": ckpt.CHECKPOINT_FORMAT, "algo": a.name, "state": a.state_dict(), "extra": LEARNER_EXTRA}
 
 
 def _run_iarl(argv: list[str], tmp_path: Path) -> tuple[int, list[str]]:

@@ -6,15 +6,9 @@ import dataclasses
 import importlib
 
 from iarl.algorithms import NAMES, spec
-from iarl.algos.base import (
-    Algorithm,
-    CheckpointError,
-    CheckpointWriteError,
-    load_checkpoint,
-    save_checkpoint,
-    tune_process,
-)
+from iarl.algos.base import Algorithm, tune_process
 from iarl.algos.batch import Batch
+from iarl.algos.checkpoint import CheckpointError, CheckpointWriteError, load_checkpoint, save_checkpoint
 from iarl.algos.iarl import IARL, adapt_beta
 from iarl.algos.imitation import SL, DAgger
 from iarl.algos.ppo import PPO

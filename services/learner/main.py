@@ -306,7 +306,7 @@ class Learner:
         """Update on `chunks` (`frames` frames), checkpoint, ack what the checkpoint holds (`send_acks`, once it
         is on disk), broadcast the new version (`broadcast`), log; returns the update's statistics."""
         from iarl.algos import Batch, save_checkpoint
-        from iarl.algos.base import CheckpointError
+        from iarl.algos.checkpoint import CheckpointError
 
         m, g = self.m, self.m.g
         t0 = time.perf_counter()
@@ -399,7 +399,7 @@ def _resume(ckpt_path: Path, algo: Any) -> tuple[int, int, dict[str, set[int]]]:
     """(version, frames trained, consumed seqs) of the checkpoint on disk, loaded into `algo`; (0, 0, {}) with
     none. Anything at `ckpt_path` that is not a usable checkpoint (a folder, a dangling symlink, a file with a bad
     field) is a ServiceError of one line: starting fresh over it would silently drop the run's training so far."""
-    from iarl.algos.base import CheckpointError, restore_checkpoint
+    from iarl.algos.checkpoint import CheckpointError, restore_checkpoint
 
     folder = ckpt_path.parent
     if os.path.lexists(folder) and not folder.is_dir():
