@@ -124,6 +124,55 @@ def _expert_check(args: argparse.Namespace) -> int:
     return 0
 
 
+def _finetune(args: argparse.Namespace) -> int:
+    from iarl.config import sim_config
+    from iarl.dataset import DatasetError
+    from iarl.finetune import FinetuneError, finetune
+
+    try:
+        sim = sim_config(args.sim)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    if args.start is not None and not Path(args.start).is_file():
+        raise UserError(
+            f"{args.start} not found: pass a checkpoint (.pt) or a study pair's final_weights.npz"
+        )
+
+    def progress(epoch: int, losses: dict) -> None:
+        if not args.json:
+            print(
+                f"epoch {epoch}/{args.epochs}: label loss {losses['label_loss']:.4f}, "
+                f"value loss {losses['value_loss']:.4f}",
+                file=sys.stderr,
+            )
+
+    try:
+        result = finetune(
+            [Path(d) for d in args.data],
+            Path(args.out),
+            Path(args.start) if args.start else None,
+            epochs=args.epochs,
+            holdout=args.holdout,
+            labels=args.labels,
+            seed=args.seed,
+            sim=sim,
+            progress=progress,
+        )
+    except (DatasetError, FinetuneError, ValueError) as e:
+        raise UserError(str(e)) from None
+
+    def text(r: dict) -> str:
+        b, a = r["held_out_before"], r["held_out_after"]
+        return (
+            f"fine-tuned on {r['fit_steps']} steps of {r['episodes']} episodes, {r['held_out_steps']} held out: "
+            f"label error {b['label_mse']:.4f} -> {a['label_mse']:.4f}, value error {b['value_mse']:.1f} -> "
+            f"{a['value_mse']:.1f}; start-up policy in {r['out']} (`iarl learner --init-from {r['out']}`)"
+        )
+
+    _print_json_or(args, result, text)
+    return 0
+
+
 def _report(args: argparse.Namespace) -> int:
     from iarl.report import write_report
 
@@ -364,6 +413,35 @@ def build_parser() -> argparse.ArgumentParser:
     module, help_text = SERVICES["expert"]
     p = expert_verbs.add_parser("serve", help=help_text)
     _mount_service(p, module)
+
+    p = verbs.add_parser(
+        "finetune", help="a start-up policy: fit a checkpoint on recorded flights (the learner's dataset)"
+    )
+    p.add_argument(
+        "start",
+        nargs="?",
+        help="checkpoint (.pt) or final_weights.npz to start from (default: an untrained policy)",
+    )
+    p.add_argument(
+        "--data", action="append", required=True, help="a dataset folder (<run-dir>/dataset); repeatable"
+    )
+    p.add_argument("--out", required=True, help="where to write the start-up checkpoint (.pt)")
+    p.add_argument(
+        "--epochs", type=int, default=20, help="epochs over the fitted episodes (default: 20, as the paper)"
+    )
+    p.add_argument("--holdout", type=float, default=0.1, help="share of the episodes held out (default: 0.1)")
+    p.add_argument(
+        "--labels",
+        choices=("intervened", "all"),
+        default="intervened",
+        help="intervened (default): the steps the pilot flew (g = 1); all: every step with an expert's label",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the held-out split and the minibatch order")
+    p.add_argument(
+        "--sim", action="append", default=[], metavar="FIELD=VALUE", help="the world it was flown in"
+    )
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.set_defaults(_handler=_finetune)
 
     p = verbs.add_parser("report", help="the paper's table and figures from a study's results")
     p.add_argument("study", help="the study folder, e.g. results/NAME")

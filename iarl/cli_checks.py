@@ -142,6 +142,19 @@ def _all_scenes(text: str) -> int:
 _scenes.__name__ = _all_scenes.__name__ = "count"
 
 POSITIVE, NON_NEGATIVE = count(1), count(0)
+
+
+def open_fraction(text: str) -> float:
+    """An argparse type: a number strictly between 0 and 1 (a held-out share)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0.0 < v < 1.0:
+        raise argparse.ArgumentTypeError(f"{text} is not between 0 and 1 (exclusive)")
+    return v
+
+
 NICE = count(0, 19, "niceness added: 0 runs level with training, 19 lowest")
 # G's held-out score needs frames: episodes hold at most 300 frames and the last 20% of episodes are held out,
 # so five episodes are the fewest that always leave one to score (fewer fitted G on nothing: log-loss nan)
@@ -204,6 +217,7 @@ FLAG_TYPES: dict[str, dict[str, Callable[[str], object]]] = {
         "--eval-nice": NICE,
     },
     "eval": {"--scenes": _scenes, "--episodes-per-scene": POSITIVE},
+    "finetune": {"--epochs": POSITIVE, "--holdout": open_fraction},
     "secrets": {"--actors": POSITIVE},
     "study": {
         "--algos": algo_list,

@@ -195,7 +195,8 @@ def _with(cfg: Any, **changes: Any) -> Any:
 
 
 def preset(name: str) -> RunConfig:
-    """`smoke`: a couple of minutes; `quick`: the README's job; `paper`: the paper's 1M frames."""
+    """`smoke`: a couple of minutes; `quick`: the README's job; `paper`: the paper's 1M frames; `real`: the
+    paper's real-drone iterations (5,000 frames, 20 epochs)."""
     base = RunConfig()
     if name == "paper":
         return base
@@ -231,10 +232,14 @@ def preset(name: str) -> RunConfig:
                 dagger_equal_budget=True,
             ),
         )
-    raise ValueError(f"unknown preset {name!r}: choose smoke, quick or paper")
+    if name == "real":
+        # the paper's real-world runs (section 5): IARL from a start-up policy with a person watching, 5,000
+        # frames and 20 epochs an iteration, the paper's other settings
+        return _with(base, algo=_with(base.algo, iteration_frames=5_000, epochs=20))
+    raise ValueError(f"unknown preset {name!r}: choose {', '.join(PRESETS)}")
 
 
-PRESETS = ("smoke", "quick", "paper")
+PRESETS = ("smoke", "quick", "paper", "real")
 # the learner's LSTM input (docs/architecture.md, "Wire"): the stored state at a chunk's start, or the paper's
 # 25-frame window
 SEQ_MODES = ("chunk", "window")

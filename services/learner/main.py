@@ -98,6 +98,12 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         default="paper",
         help="defaults for the sizes below (default: paper)",
     )
+    p.add_argument(
+        "--init-from",
+        metavar="CHECKPOINT",
+        help="start a new run from this checkpoint's (or final_weights.npz's) nets, e.g. `iarl finetune`'s "
+        "start-up policy; a run that resumes from its own checkpoint ignores it",
+    )
     p.add_argument("--iteration-frames", type=int, help="frames per iteration (paper: 10000)")
     p.add_argument("--epochs", type=int, help="epochs per iteration (paper: 20)")
     p.add_argument(
@@ -445,6 +451,22 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     ckpt_path = Path(args.run_dir) / "checkpoints" / "latest.pt"
     # seqs of the chunks whose update is in the checkpoint on disk, per actor: exactly what has been acked
     version, frames_total, consumed = _resume(ckpt_path, algo)
+    if args.init_from:
+        if version > 0 or os.path.lexists(ckpt_path):
+            log.info("--init-from %s not used: the run resumes from its own checkpoint", args.init_from)
+        else:
+            from iarl.finetune import initial_weights
+
+            try:
+                loaded = initial_weights(algo, args.init_from)
+            except (ValueError, OSError) as e:
+                raise ServiceError(f"--init-from {args.init_from}: {e}") from None
+            log.info(
+                "starting from %s's nets (%s%s): fresh optimizers and counters",
+                args.init_from,
+                loaded["kind"],
+                ", with its value normaliser" if loaded["value_norm"] else "",
+            )
 
     start_metrics(args.metrics_port, args.metrics_host)
     m = LearnerMetrics.create()
