@@ -76,6 +76,12 @@ BAD = [
     (["ablate", "--total-frames", "0"], "--total-frames"),
     (["console", "--actor", "a0", "--max-fps", "0"], "--max-fps"),
     (["console", "--actor", "a0", "--seed", "-2"], "--seed"),
+    (["finetune", "--data", "d", "--out", "o.pt", "--epochs", "0"], "--epochs"),
+    (["finetune", "--data", "d", "--out", "o.pt", "--holdout", "1"], "--holdout"),
+    (["finetune", "missing.pt", "--data", "d", "--out", "o.pt"], "not found"),
+    (["finetune", "--data", "no-such-folder", "--out", "o.pt"], "not a dataset folder"),
+    (["up", "--config", "missing.toml"], "No such file"),
+    (["study", "x", "--config", "run.ini"], "must be one of"),
 ]
 
 
@@ -89,7 +95,7 @@ BAD += [([verb, "--no-such-flag", "1"], "") for verb in _verbs()]
 # the verbs whose values the table above checks one by one (a verb added later gets the unknown-flag case only)
 CHECKED = {
     "scenarios", "gate", "expert", "report", "bench", "router", "learner", "actor", "evaluator", "sitl", "up",
-    "eval", "export", "secrets", "study", "ablate", "console",
+    "eval", "export", "secrets", "study", "ablate", "console", "finetune",
 }  # fmt: skip
 
 

@@ -136,12 +136,12 @@ def client(cluster):
 def test_cluster_trains_and_every_service_exports_its_metrics(cluster):
     wait_version(cluster, 2)
     expected = {
-        "learner": ["iarl_learner_iteration", "iarl_learner_frames", "iarl_learner_samples_per_second", "iarl_learner_policy_loss", "iarl_learner_value_loss",
+        "learner": ["iarl_learner_iteration", "iarl_learner_frames", "iarl_learner_samples_trained", "iarl_learner_policy_loss", "iarl_learner_value_loss",
                     "iarl_learner_imitation_loss", "iarl_learner_kl", "iarl_learner_beta", "iarl_learner_sigma", "iarl_learner_queue_depth",
                     "iarl_learner_policy_lag", "iarl_learner_queue_dropped"],
-        "actor0": ["iarl_actor_frames", "iarl_actor_episodes", "iarl_actor_interventions", "iarl_actor_collisions", "iarl_actor_frames_per_second", "iarl_actor_weights_version"],
+        "actor0": ["iarl_actor_frames", "iarl_actor_episodes", "iarl_actor_intervened_frames", "iarl_actor_collisions", "iarl_actor_weights_version"],
         "expert0": ["iarl_expert_queries", "iarl_expert_latency_seconds"],
-        "evaluator": ["iarl_eval_r_nt", "iarl_eval_r_iat", "iarl_eval_ir", "iarl_eval_collision_rate", "iarl_eval_version"],
+        "evaluator": ["iarl_eval_r_nt", "iarl_eval_r_iat", "iarl_eval_intervention_ratio", "iarl_eval_collision_ratio", "iarl_eval_version"],
     }  # fmt: skip
     for service, names in expected.items():
         families = scrape(cluster["ports"][service])  # parsed by prometheus_client's text parser
@@ -202,8 +202,8 @@ def test_evaluator_gauges_match_its_json_lines(cluster):
     last, m = wait_for(consistent, 30, "evaluator gauges to settle", procs)
     assert sample_value(m, "iarl_eval_r_nt") == pytest.approx(last["r_nt"])
     assert sample_value(m, "iarl_eval_r_iat") == pytest.approx(last["r_iat"])
-    assert sample_value(m, "iarl_eval_ir") == pytest.approx(last["ir"])
-    assert sample_value(m, "iarl_eval_collision_rate") == pytest.approx(last["collision_rate_nt"])
+    assert sample_value(m, "iarl_eval_intervention_ratio") == pytest.approx(last["ir"])
+    assert sample_value(m, "iarl_eval_collision_ratio") == pytest.approx(last["collision_rate_nt"])
     assert 0.0 <= last["ir"] <= 1.0 and last["n_scenes"] == 1
 
 

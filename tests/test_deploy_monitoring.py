@@ -89,7 +89,7 @@ def test_grafana_provisioning_points_at_prometheus_and_the_dashboard():
     assert f'"uid": "{sources[0]["uid"]}"' not in DASHBOARD.read_text(), "the dashboard names the uid"
     names = dashboard_metric_names()
     for wanted in (
-        "iarl_eval_r_nt", "iarl_eval_r_iat", "iarl_eval_ir", "iarl_eval_collision_rate", "iarl_actor_frames_per_second",
+        "iarl_eval_r_nt", "iarl_eval_r_iat", "iarl_eval_intervention_ratio", "iarl_eval_collision_ratio", "iarl_actor_frames_total",
         "iarl_learner_policy_loss", "iarl_learner_value_loss", "iarl_learner_imitation_loss", "iarl_learner_kl",
         "iarl_learner_beta", "iarl_learner_policy_lag", "iarl_learner_queue_depth", "iarl_rejected_total",
     ):  # fmt: skip
@@ -154,7 +154,7 @@ def series_axes(panel: dict) -> list[tuple[str, str, str, str]]:
 
 
 def test_dashboard_units_and_axes():
-    """Each axis of a panel carries one unit; shares (a rate over a rate, "share" series) are 0-1 percentunit,
+    """Each axis of a panel carries one unit; shares (a rate over a rate, "share" series; not a "/s" one) are 0-1 percentunit,
     seconds are `s`; the update throughput panel draws samples/s alone (no sigma, no 0-1 share on its axis)."""
     dash = json.loads(DASHBOARD.read_text())
     series = [p for p in dash["panels"] if p["type"] == "timeseries"]
@@ -164,7 +164,8 @@ def test_dashboard_units_and_axes():
         by_side: dict[str, set[str]] = {}
         for legend, expr, unit, side in axes:
             by_side.setdefault(side, set()).add(unit)
-            if " / " in expr or "share" in legend:
+            # a rate over a rate is a share unless it is "per second" (the update's samples over its seconds)
+            if (" / " in expr and not legend.endswith("/s")) or "share" in legend:
                 assert unit == "percentunit", f"{p['title']}: {legend!r} is a share, drawn in {unit}"
             if re.fullmatch(r"iarl_\w+_seconds(\{[^}]*\})?", expr) or "_seconds_bucket" in expr:
                 assert unit == "s", f"{p['title']}: {legend!r} is in seconds, drawn in {unit}"
@@ -176,7 +177,9 @@ def test_dashboard_units_and_axes():
                 for t in p["targets"]
             ), f"{p['title']}: override {o['matcher']} matches no series"
     (update,) = [p for p in series if p["title"] == "Update throughput"]
-    assert [e for _l, e, _u, _s in series_axes(update)] == ["iarl_learner_samples_per_second"]
+    assert [e for _l, e, _u, _s in series_axes(update)] == [
+        "rate(iarl_learner_samples_trained_total[5m]) / rate(iarl_learner_update_seconds_total[5m])"
+    ]
     assert update["fieldConfig"]["defaults"]["custom"]["axisLabel"] == "samples/s"
     sigma = [p["title"] for p in series if any("iarl_learner_sigma" in t["expr"] for t in p["targets"])]
     assert sigma == ["Policy sigma"], sigma

@@ -29,7 +29,6 @@ from services.actor.credit import POLL_S, CreditClient
 
 log = logging.getLogger("actor")
 
-RATE_S = 5.0  # the frames/s gauge's window (waits for grants included: what the actor delivers)
 
 
 @dataclass
@@ -76,7 +75,6 @@ class Fleet:
         self.stop, self.m, self.max_episodes = stop, m, max_episodes
         self.episodes = 0
         self._next_ask = 0.0  # the parked drones ask for grants again from then on
-        self._rate = (time.monotonic(), 0)  # (since, frames flown since): the frames/s gauge, every RATE_S
 
     # --- episodes ---------------------------------------------------------------------------------------
 
@@ -169,14 +167,7 @@ class Fleet:
         """One step of every drone in `flying`; False once `max_episodes` episodes have ended."""
         for d in flying:
             d.credit.spend()
-        self.m["frames"].inc(len(flying))
-        since, frames = self._rate
-        now = time.monotonic()
-        if now - since >= RATE_S:
-            self.m["fps"].set(frames / (now - since))
-            self._rate = (now, len(flying))
-        else:
-            self._rate = (since, frames + len(flying))
+        self.m["frames"].inc(len(flying))  # Prometheus's rate() of it is the actor's frames/s
         slots = [d.slot for d in flying]
         decisions = (
             self.expert.decide(slots, [d.env.privileged() for d in flying])

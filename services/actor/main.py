@@ -167,9 +167,6 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             "chunks of collided IARL episodes not published",
             ["actor"],
         ).labels(actor=args.actor),
-        "fps": metrics.gauge(
-            "iarl_actor_frames_per_second", "frames per second over the last 5 s, all drones", ["actor"]
-        ).labels(actor=args.actor),
         "expert_timeouts": metrics.counter(
             "iarl_actor_expert_timeouts_total", "expert queries unanswered by their deadline", ["actor"]
         ).labels(actor=args.actor),

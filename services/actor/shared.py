@@ -68,7 +68,7 @@ def actor_metrics(actor: str) -> dict:
     return {
         "frames": counter("iarl_actor_frames_total", "frames flown"),
         "episodes": counter("iarl_actor_episodes_total", "episodes flown"),
-        "interventions": counter("iarl_actor_interventions_total", "frames where the expert had control"),
+        "interventions": counter("iarl_actor_intervened_frames_total", "frames where the expert had control"),
         "chunks": counter("iarl_actor_chunks_published_total", "trajectory chunks published"),
         "version": metrics.gauge("iarl_actor_weights_version", "weights version in use", ["actor"]).labels(
             actor=actor

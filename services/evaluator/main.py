@@ -145,10 +145,10 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             ("version", "weights version of the latest evaluation"),
             ("r_nt", "mean Normal Test return R_NT over the test scenes"),
             ("r_iat", "mean Intervention Aided Test return R_IAT over the test scenes"),
-            ("ir", "mean intervention rate IR in the Intervention Aided Test"),
-            ("collision_rate", "fraction of test scenes ending in a collision in the Normal Test"),
-            ("success_rate", "fraction of test scenes reaching the goal in the Normal Test"),
-            ("seconds", "seconds the latest evaluation took"),
+            ("intervention_ratio", "mean intervention rate IR in the Intervention Aided Test"),
+            ("collision_ratio", "fraction of test scenes ending in a collision in the Normal Test"),
+            ("success_ratio", "fraction of test scenes reaching the goal in the Normal Test"),
+            ("duration_seconds", "seconds the latest evaluation took"),
         )
     }
     evals_total = metrics.counter("iarl_eval_evaluations_total", "evaluations completed")
@@ -265,11 +265,12 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
                 os.fsync(f.fileno())
             if board is not None:
                 _to_board(board, report, out.parent / "versions.jsonl")
-            for name in ("r_nt", "r_iat", "ir", "version"):
+            for name in ("r_nt", "r_iat", "version"):
                 gauges[name].set(getattr(report, name))
-            gauges["collision_rate"].set(report.collision_rate_nt)
-            gauges["success_rate"].set(report.success_rate_nt)
-            gauges["seconds"].set(elapsed)
+            gauges["intervention_ratio"].set(report.ir)
+            gauges["collision_ratio"].set(report.collision_rate_nt)
+            gauges["success_ratio"].set(report.success_rate_nt)
+            gauges["duration_seconds"].set(elapsed)
             evals_total.inc()
             log.info(
                 "version %d: R_NT %.1f, R_IAT %.1f, IR %.3f, collisions %.0f%%, success %.0f%% (%.0fs)",

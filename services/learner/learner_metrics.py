@@ -25,6 +25,7 @@ class LearnerMetrics:
     g: dict[str, Gauge]  # gauges by short name: iarl_learner_<name>
     chunks_in: Counter
     frames_in: Counter
+    samples: Counter
     update_time: Counter
     duplicates: Counter
     queue_drops: Counter
@@ -51,7 +52,6 @@ class LearnerMetrics:
                 ("iteration", "iterations completed"),
                 ("version", "weights version broadcast"),
                 ("frames", "frames trained on"),
-                ("samples_per_second", "update throughput, samples per second"),
                 ("policy_loss", "policy surrogate loss of the last iteration"),
                 ("value_loss", "value loss of the last iteration"),
                 ("imitation_loss", "imitation loss of the last iteration"),
@@ -71,6 +71,10 @@ class LearnerMetrics:
             g=g,
             chunks_in=metrics.counter("iarl_learner_chunks_accepted_total", "chunks accepted", ["actor"]),
             frames_in=metrics.counter("iarl_learner_frames_received_total", "frames in accepted chunks"),
+            samples=metrics.counter(
+                "iarl_learner_samples_trained_total",
+                "samples trained (frames x epochs): over iarl_learner_update_seconds_total, the update's speed",
+            ),
             update_time=metrics.counter(
                 "iarl_learner_update_seconds_total", "seconds spent in updates (the learner's share of time)"
             ),

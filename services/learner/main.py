@@ -373,8 +373,9 @@ class Learner:
         g["frames"].set(self.frames_total)
         g["last_update_seconds"].set(elapsed)
         m.update_time.inc(elapsed)
+        if "samples_per_s" in stats and "update_s" in stats:
+            m.samples.inc(float(stats["samples_per_s"]) * float(stats["update_s"]))
         for name in (
-            "samples_per_second",
             "policy_loss",
             "value_loss",
             "imitation_loss",
@@ -382,9 +383,8 @@ class Learner:
             "beta",
             "sigma",
         ):
-            key = "samples_per_s" if name == "samples_per_second" else name
-            if key in stats:
-                g[name].set(float(stats[key]))
+            if name in stats:
+                g[name].set(float(stats[name]))
         log.info(
             "version %d: %d frames, update %.1fs, %s",
             self.version,

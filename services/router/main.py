@@ -17,6 +17,7 @@ import os
 import signal
 import sys
 import threading
+import time
 
 from iarl import metrics
 from iarl.wire import session as wire
@@ -231,7 +232,7 @@ def run(args: argparse.Namespace) -> int:
             print(e, file=sys.stderr, flush=True)
             return EXIT_USAGE
         sessions = metrics.gauge("iarl_router_sessions", "Sessions connected to this router", ("whatami",))
-        metrics.gauge("iarl_router_up", "1 while the router runs").set(1)
+        metrics.gauge("iarl_router_start_time_seconds", "when the router started, Unix time").set(time.time())
 
         stop = threading.Event()
         if threading.current_thread() is threading.main_thread():

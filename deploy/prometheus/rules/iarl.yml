@@ -123,7 +123,7 @@ groups:
         # the latest evaluation's IR (Intervention Aided Test) sits more than 0.1 above the best of the last 2 hours
         # for 30 minutes while the learner trains: IR should fall as the policy learns
         expr: >-
-          (iarl_eval_ir - min_over_time(iarl_eval_ir[2h])) > 0.1
+          (iarl_eval_intervention_ratio - min_over_time(iarl_eval_intervention_ratio[2h])) > 0.1
           and on () group(up{job="iarl-learner"} == 1)
         for: 30m
         labels: {severity: warning}

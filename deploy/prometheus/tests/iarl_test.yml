@@ -28,7 +28,7 @@ tests:
       - {series: 'iarl_actor_weights_version{job="iarl-actor", instance="10.0.0.6:9102", actor="actor1"}', values: '0+1x59 59x59'}
       - {series: 'iarl_rejected_total{job="iarl-learner", instance="learner:9100", kind="traj", reason="bad_shape"}', values: '0x59 _x59'}
       - {series: 'up{job="iarl-evaluator", instance="evaluator:9101"}', values: '1x119'}
-      - {series: 'iarl_eval_ir{job="iarl-evaluator", instance="evaluator:9101"}', values: '0.5-0.005x55 0.6x63'}
+      - {series: 'iarl_eval_intervention_ratio{job="iarl-evaluator", instance="evaluator:9101"}', values: '0.5-0.005x55 0.6x63'}
       - {series: 'up{job="iarl-router", instance="router:9104"}', values: '1x119'}
     alert_rule_test:
       - {eval_time: 61m, alertname: IarlLearnerStalled, exp_alerts: []}
@@ -291,8 +291,8 @@ tests:
     interval: 1m
     input_series:
       - {series: 'up{job="iarl-learner", instance="learner:9100"}', values: '1x119'}
-      - {series: 'iarl_eval_ir{job="iarl-evaluator", instance="evaluator:9101"}', values: '0.3x59 0.5x59'}
-      - {series: 'iarl_eval_ir{job="iarl-evaluator", instance="other:9101"}', values: '0.5-0.002x119'}
+      - {series: 'iarl_eval_intervention_ratio{job="iarl-evaluator", instance="evaluator:9101"}', values: '0.3x59 0.5x59'}
+      - {series: 'iarl_eval_intervention_ratio{job="iarl-evaluator", instance="other:9101"}', values: '0.5-0.002x119'}
     alert_rule_test:
       - {eval_time: 80m, alertname: IarlInterventionRateRising, exp_alerts: []}
       - eval_time: 95m
