@@ -72,8 +72,11 @@ class EmulatedPilot:
         land_at: tuple[float, ...] = (),
         handback_at: tuple[float, ...] = (),
         t0: float = 0.0,
+        flies: bool = False,
     ) -> None:
-        """`rule`: a SafetyPilot deciding from the true state and `geometry` (instead of `windows`)."""
+        """`rule`: a SafetyPilot deciding from the true state and `geometry` (instead of `windows`). `flies`: the
+        pilot flies the whole time, in its mode from the start, its sticks set every update (a recording
+        session for `iarl actor --record`); it never hands over."""
         if handback not in ("mode", "channel"):
             raise ValueError("handback must be 'mode' or 'channel'")
         if handback == "channel" and handback_channel < 1:
@@ -84,6 +87,7 @@ class EmulatedPilot:
         self.in_control = False
         self._pulse_until: float | None = None
         self.handover_after, self.t0 = handover_after, t0
+        self.flies = flies
         self._armed_at: float | None = None
         self._next_handover: float | None = None
         self._landings = sorted(land_at)
@@ -141,6 +145,26 @@ class EmulatedPilot:
         self.on_event({"type": "handover", "t": now, "by": self.handback})
         self._hand_over(now)
 
+    def _fly(self, now: float) -> None:
+        """The pilot flying alone: in its mode, the sticks on pi_ref's a_ref while in the air."""
+        v = self.v
+        if not v.in_air:
+            v.set_sticks(None)
+            return
+        if v.mode not in PILOT_MODES:
+            v.pilot_switch(self.pilot_mode, now)
+        self.in_control = True
+        a_ref = tuple(float(x) for x in self.sticks(v.state))
+        v.set_sticks(a_ref)
+        self.on_event(
+            {
+                "type": "stick",
+                "t": now,
+                "a_ref": list(a_ref),
+                "a_ref_rc": list(v.stick.a_ref(v.rc) or (0.0, 0.0)),
+            }
+        )
+
     def update(self, now: float) -> None:
         """Call at the decision rate (10 Hz)."""
         v = self.v
@@ -148,6 +172,9 @@ class EmulatedPilot:
             v.set_channel(self.handback_channel, SWITCH_LOW)
             self._pulse_until = None
         self._scripted(now)
+        if self.flies:
+            self._fly(now)
+            return
         if v.first_offboard is None or not v.in_air:
             return
         want = self.wants_control(now)

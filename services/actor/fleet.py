@@ -30,7 +30,6 @@ from services.actor.credit import POLL_S, CreditClient
 log = logging.getLogger("actor")
 
 
-
 @dataclass
 class Drone:
     """One drone of the actor: what it flies with, and its episode under way."""

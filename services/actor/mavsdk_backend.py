@@ -79,6 +79,8 @@ def check_limits(args: argparse.Namespace) -> None:
         raise ServiceError("--handback-channel must be an RC channel 1..18 (0 = the mode switch)")
     if not args.alt_band[0] < args.alt_band[1]:
         raise ServiceError("--alt-band must be MIN,MAX metres with MIN < MAX")
+    if getattr(args, "record", False) and args.arm:
+        raise ServiceError("--record never takes the vehicle: the pilot arms and flies (drop --arm)")
 
 
 def mavsdk_metrics(actor: str) -> dict:

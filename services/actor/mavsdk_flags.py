@@ -127,6 +127,13 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
         "present; disarm on exit if it never left the ground (default: never arm; the pilot arms)",
     )
     g.add_argument(
+        "--record",
+        action="store_true",
+        help="record the pilot's flights (paper section 5: the frames of expert manipulation collected first): every "
+        "step the pilot flies, armed and in the air in a pilot mode, is recorded with g = 1 and the sticks as a_ref, "
+        "spooled and sent as always; the actor never takes the vehicle (the hand-back is ignored, no --arm)",
+    )
+    g.add_argument(
         "--handback-channel",
         type=int,
         default=0,

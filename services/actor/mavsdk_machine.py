@@ -94,7 +94,9 @@ class MavsdkActor:
         self.args, self.stop, self.m, self.sim = args, stop, m, sim
         self.vehicle, self.uplink, self.episodes = vehicle, uplink, episodes
         self.guard, self.stick, self.switch, self.hover = guard, stick, switch, hover
-        self.state = State.WAITING
+        # --record: the pilot flies every step and the actor only records (it starts as if the pilot had taken over)
+        self.recording = bool(getattr(args, "record", False))
+        self.state = State.PILOT if self.recording else State.WAITING
         self.frame: Any = None  # iarl.mavlink.frames.EntryFrame, fixed by the first entry
         self.goal: tuple[float, float] = sim.goal  # in the simulation's frame; placed by the first entry
         self.yaw_hold = 0.0  # the heading held in offboard (the entry's)
@@ -252,6 +254,10 @@ class MavsdkActor:
     def _piloting(self, now: float, s: Snapshot, rc_fresh: bool, edge: bool) -> None:
         from iarl.mavlink import px4
 
+        if self.recording and s.mode not in px4.PILOT_MODES:
+            if self.episodes.episode is not None:
+                self._end_episode(f"not recording: the vehicle is in {s.mode}")
+            return  # recording only: the actor never leaves this state, and never commands
         if (
             s.mode not in px4.PILOT_MODES
             and s.mode != "OFFBOARD"
@@ -260,7 +266,11 @@ class MavsdkActor:
             self._end_episode(f"the pilot switched to {s.mode}")
             self._wait_for_handback()
             return
-        if edge and self._try_entry(now, s, "the pilot's hand-back"):
+        if edge and self.recording:
+            self.wait_notice.say(
+                "record-handback", "recording: the hand-back is ignored, the pilot keeps the vehicle"
+            )
+        elif edge and self._try_entry(now, s, "the pilot's hand-back"):
             return
         a_ref = self.stick.a_ref(s.rc) if rc_fresh else None
         # a landed vehicle's steps (and the landing's last metre) are no demonstration: not expert data
@@ -273,13 +283,17 @@ class MavsdkActor:
             return  # the pilot flies; the actor records nothing and commands nothing
         if self.episodes.episode is None:
             if self.frame is None:
-                return
+                if not self.recording:
+                    return  # no entry yet: no frame for the goal and the geofence
+                self._fix_frame(s)  # recording: the first recorded step places the frame
             self.episodes.new(self.frame, self.goal)
         self.episodes.step(1, a_ref, s, self.uplink.depth.frame.depth)
 
     # --- the transitions ----------------------------------------------------------------------------------------
     def _try_entry(self, now: float, s: Snapshot, why: str) -> bool:
         """The one way into offboard: the gate, then a level setpoint and the OFFBOARD command. True: sent."""
+        if self.recording:
+            return False  # --record: the actor never takes the vehicle
         refusal = self._gate(now, s)
         if refusal is not None:
             log.warning("%s refused: %s", why, refusal)
@@ -404,9 +418,10 @@ class MavsdkActor:
         return None
 
     def _wait_for_handback(self) -> None:
-        """To WAITING: the take-over guard off, and a switch left on must be seen off again to count."""
+        """To WAITING: the take-over guard off, and a switch left on must be seen off again to count. A recording
+        actor (--record) goes back to recording the pilot instead: it never waits to fly."""
         self.guard.disarm()
-        self.state = State.WAITING
+        self.state = State.PILOT if self.recording else State.WAITING
         self.handback.reset()
 
     def _end_episode(self, why: str) -> None:

@@ -111,9 +111,11 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     )
     p.add_argument(
         "--pilot",
-        choices=("script", "rule", "none"),
+        choices=("script", "rule", "fly", "none"),
         default="script",
-        help="when the safety pilot takes over: at --takeover windows, by the simulated pilot rule, or never (default: script)",
+        help="when the safety pilot takes over: at --takeover windows, by the simulated pilot rule, never; or fly: "
+        "the pilot flies the whole time with --pilot-stick, never handing over (a session for `iarl actor "
+        "--record`; pass --armed) (default: script)",
     )
     p.add_argument(
         "--takeover",
@@ -420,6 +422,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             land_at=tuple(args.land_at),
             handback_at=tuple(args.handback_at),
             t0=t0,
+            flies=args.pilot == "fly",
         )
     handback_asked = threading.Event()
     if pilot is not None:
