@@ -20,7 +20,7 @@ import pytest
 from iarl.mavlink import frames, px4
 from iarl.mavlink.depth import decode_depth, encode_depth
 from iarl.wire.codec import WireError
-from services.actor.spool import Spool
+from services.actor.spool import Spool, SpoolWriter
 
 
 def test_rc_calibration_normalises_each_side_of_trim_and_inverts_for_the_emulated_pilot():
@@ -114,6 +114,42 @@ def test_spool_writes_atomically_resends_with_backoff_deletes_on_ack_and_survive
     again.put(9, 4, b"newer")
     assert again.retire(4) == [6] and sorted(again.entries) == [9]  # too old for the learner: kept aside
     assert (tmp_path / "stale" / f"{6:020d}-v3.chunk").read_bytes() == b"chunk6"
+
+
+def test_a_stuck_fsync_never_holds_the_actors_loop_and_a_chunk_is_sent_only_once_on_disk(
+    tmp_path, monkeypatch
+):
+    """The spool writer (services/actor/spool.py): with the disk's fsync stuck, `submit` still returns at once;
+    nothing is handed back for sending until the chunk is on disk; then it is, with its file there."""
+    import os
+
+    from services.actor import spool as spool_module
+
+    release = threading.Event()
+    real_fsync = os.fsync
+
+    def stuck_fsync(fd):
+        release.wait(30)  # an SD card taking its time
+        real_fsync(fd)
+
+    monkeypatch.setattr(spool_module.os, "fsync", stuck_fsync)
+    writer = SpoolWriter(Spool(tmp_path / "spool"))
+    done = threading.Event()
+
+    def loop_emits() -> None:
+        for seq in range(3):
+            writer.submit(seq, 1, b"chunk%d" % seq)
+        done.set()
+
+    threading.Thread(target=loop_emits, daemon=True).start()
+    assert done.wait(5)  # the loop's three emits returned while the first fsync is still stuck
+    assert writer.written() == []  # and nothing may go on the wire before it is on disk
+    release.set()
+    assert writer.flush(10)
+    out = writer.written()
+    assert [(seq, on_disk) for seq, _v, _d, on_disk in out] == [(0, True), (1, True), (2, True)]
+    assert sorted(p.name for p in (tmp_path / "spool").iterdir()) == [f"{s:020d}-v1.chunk" for s in range(3)]
+    writer.close()
 
 
 def _vehicle(events):

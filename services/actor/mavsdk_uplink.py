@@ -14,7 +14,7 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
-from services.actor.spool import Spool
+from services.actor.spool import Spool, SpoolWriter
 
 log = logging.getLogger("actor")
 
@@ -39,6 +39,7 @@ class Uplink:
         from iarl.wire.session import BoundedQueue, declare_alive, subscribe_to_queue, watch_alive
 
         self.args, self.session, self.spool, self.m, self.codec = args, session, spool, m, codec
+        self.writer = SpoolWriter(spool)  # fsync off the 10 Hz loop
         self.resend_limit = max(1, round(args.resend_rate * dt))  # resent chunks per tick
         self.token = declare_alive(session, args.run, "actor", args.actor)
         self.weights_q = BoundedQueue(8, "drop_oldest")
@@ -143,13 +144,19 @@ class Uplink:
 
     # --- out ------------------------------------------------------------------------------------------------
     def emit(self, chunk: Any) -> None:
-        """A chunk on disk first, then on the wire."""
-        data = self.codec.encode_chunk(chunk)
-        self.spool.put(chunk.seq, chunk.version, data)
-        self.publisher.put(data)
-        self.m["chunks"].inc()
+        """A chunk on disk first, then on the wire: the writer thread writes it, `publish_written` (every tick)
+        sends it once it is there."""
+        self.writer.submit(chunk.seq, chunk.version, self.codec.encode_chunk(chunk))
+
+    def publish_written(self) -> None:
+        for seq, version, data, on_disk in self.writer.written():
+            if on_disk:
+                self.spool.register(seq, version, len(data))
+            self.publisher.put(data)
+            self.m["chunks"].inc()
 
     def send_spooled(self) -> None:
+        self.publish_written()
         for _seq, data in self.spool.take_due(self.resend_limit):
             self.publisher.put(data)
             self.m["resent"].inc()
@@ -157,6 +164,8 @@ class Uplink:
     def drain_on_stop(self) -> None:
         """At the end: a bounded wait (--drain-timeout) for the acks of what is still spooled."""
         deadline = time.monotonic() + self.args.drain_timeout
+        self.writer.flush(max(0.0, deadline - time.monotonic()))
+        self.publish_written()
         while len(self.spool) and time.monotonic() < deadline:
             time.sleep(0.1)
             self._acks_only()
@@ -179,6 +188,8 @@ class Uplink:
         self.episode_publisher.put(self.codec.encode_episode(ep))
 
     def close(self) -> None:
+        self.writer.close(timeout_s=5.0)
+        self.publish_written()
         for sub in self.subs:
             sub.undeclare()
         self.publisher.undeclare()

@@ -20,7 +20,9 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import queue
 import re
+import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -87,7 +89,13 @@ class Spool:
         """Write one chunk atomically; the caller sends it now, so its first resend is `resend_after_s` away."""
         if seq in self.entries:
             return
-        final = self.path(seq, version)
+        self.write_file(seq, version, data)
+        self.register(seq, version, len(data))
+
+    def write_file(self, seq: int, version: int, data: bytes) -> None:
+        """The durable part of `put`: the file written, fsynced, renamed, the folder fsynced. It touches only
+        this chunk's files, so a writer thread may run it (`SpoolWriter`) while the actor's loop reads the spool."""
+        final = self.dir / f"{seq:020d}-v{version}.chunk"
         tmp = self.dir / f".{seq}.tmp"
         with open(tmp, "wb") as f:
             f.write(data)
@@ -95,9 +103,12 @@ class Spool:
             os.fsync(f.fileno())
         os.replace(tmp, final)
         self._fsync_dir()
-        self.entries[seq] = _Entry(
-            len(data), version, self.clock() + self.resend_after_s, self.resend_after_s, 1
-        )
+
+    def register(self, seq: int, version: int, size: int) -> None:
+        """The bookkeeping part of `put`, on the caller's thread: a chunk on disk, sent now."""
+        if seq in self.entries:
+            return
+        self.entries[seq] = _Entry(size, version, self.clock() + self.resend_after_s, self.resend_after_s, 1)
         self._evict()
 
     def _fsync_dir(self) -> None:
@@ -181,3 +192,79 @@ class Spool:
         ranges = tuple(ranges)
         ours = [seq for seq in self.entries if any(lo <= seq <= hi for lo, hi in ranges)]
         return self.ack(ours)
+
+
+class SpoolWriter:
+    """Writes chunks into a `Spool` on its own thread, so the actor's 10 Hz loop never waits on fsync.
+
+    On a companion computer's SD card one chunk's two fsyncs took up to 1.5 s; inside the loop that stopped the
+    setpoint stream long enough for PX4's offboard-loss failsafe. `submit` only queues; the thread writes each
+    chunk durably (`Spool.write_file`) and hands it back through `written()`, which the loop drains once a tick to
+    register and publish it: a chunk still goes on the wire only once it is on disk. `flush` waits (bounded)
+    for the queue to empty, at the end. The queue is bounded: when it is full (the disk has stopped keeping up)
+    `submit` writes on the caller's thread instead, so no chunk is dropped.
+    """
+
+    def __init__(self, spool: Spool, capacity: int = 256) -> None:
+        self.spool = spool
+        self._todo: queue.Queue = queue.Queue(maxsize=capacity)
+        self._done: queue.Queue = queue.Queue()
+        self._stop = threading.Event()
+        self.failed = 0
+        self._thread = threading.Thread(target=self._run, name="spool-writer", daemon=True)
+        self._thread.start()
+
+    def submit(self, seq: int, version: int, data: bytes) -> None:
+        try:
+            self._todo.put_nowait((seq, version, data))
+        except queue.Full:
+            log.warning(
+                "spool writer %d chunks behind: writing chunk %d on the actor's thread",
+                self._todo.qsize(),
+                seq,
+            )
+            self._write(seq, version, data)
+
+    def written(self) -> list[tuple[int, int, bytes, bool]]:
+        """(seq, version, data, on disk) of the chunks written since the last call; on disk is False where the
+        write failed (the chunk is sent once, without a copy)."""
+        out = []
+        with contextlib.suppress(queue.Empty):
+            while True:
+                out.append(self._done.get_nowait())
+        return out
+
+    def flush(self, timeout_s: float = 10.0) -> bool:
+        """Wait until every submitted chunk is written (at most `timeout_s`); True when none is left."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self._todo.unfinished_tasks == 0:
+                return True
+            time.sleep(0.01)
+        return self._todo.unfinished_tasks == 0
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        self.flush(timeout_s)
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+
+    def _write(self, seq: int, version: int, data: bytes) -> None:
+        try:
+            self.spool.write_file(seq, version, data)
+        except OSError as e:
+            self.failed += 1
+            log.error("could not spool chunk %d (%s): it is sent without a copy on disk", seq, e)
+            self._done.put((seq, version, data, False))
+            return
+        self._done.put((seq, version, data, True))
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                seq, version, data = self._todo.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            try:
+                self._write(seq, version, data)
+            finally:
+                self._todo.task_done()
