@@ -7,6 +7,7 @@ what the READMEs say a drone needs, and a bad actor name.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import subprocess
 import sys
@@ -17,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from iarl.config import N_BINS
 from iarl.mavlink import frames, px4
 from iarl.mavlink.depth import decode_depth, encode_depth
 from iarl.wire.codec import WireError
@@ -347,3 +349,61 @@ def test_bad_actor_name_is_one_line():
     )  # fmt: skip
     lines = [ln for ln in (r.stdout + r.stderr).splitlines() if ln.strip()]
     assert r.returncode == 2 and len(lines) == 1 and "actor" in lines[0] and "Traceback" not in r.stderr
+
+
+def test_the_mavsdk_actors_observation_is_the_simulations_at_the_same_vehicle_state() -> None:
+    """Issue 32, parity: a drone flown in the simulation, its state sent as `iarl sitl` sends it (LOCAL_POSITION_NED,
+    ATTITUDE, DISTANCE_SENSOR in whole centimetres), placed back by the actor's entry frame and encoded by the
+    actor's `Episodes.observe`, gives the policy the observation the simulation gives it, feature by feature:
+    the velocity in the heading frame, the three ranges (to the sensor's centimetre), the goal angle, the depth."""
+    from types import SimpleNamespace
+
+    pytest.importorskip("pymavlink")
+    from iarl.mavlink.vehicle import EmulatedVehicle
+    from iarl.sim import scenarios as scen
+    from iarl.sim.env import NavigationEnv
+    from services.actor.mavsdk_episodes import Episode, Episodes
+
+    scene = scen.subset(scen.generate(), "test")[0]
+    env = NavigationEnv(scenes=[scene])
+    rng = np.random.default_rng(4)
+    env.reset(seed=0, options={"scene": scene})
+    vehicle = EmulatedVehicle(lambda _b: None, world=env.world)
+    # the actor's frame, fixed where it first took the vehicle: here the simulation's start (the vehicle's origin)
+    n0, e0, d0, *_ = vehicle.ned()
+    frame = frames.EntryFrame(
+        n0, e0, d0, vehicle.attitude()[2], env.cfg.start, env.cfg.heading, env.cfg.height
+    )
+    actor = Episodes(SimpleNamespace(seed=0, actor="a"), None, None, 0, {}, lambda _c: None)
+    actor.episode = Episode(recorder=None, frame=frame, goal=frame.point(12.0, 0.0))
+    assert actor.episode.goal == pytest.approx(env.cfg.goal)  # the actor's goal is the simulation's
+    compared = 0
+    for step in range(60):
+        _obs, _r, term, trunc, _ = env.step(np.clip(rng.normal([0.4, 0.0], 0.5), -1, 1))
+        if term or trunc:
+            break
+        s = env.drone.s
+        vehicle.drone.s = dataclasses.replace(
+            s, z=s.z - env.cfg.height
+        )  # the vehicle's z is above its origin
+        north, east, down, vn, ve, vd = vehicle.ned()
+        roll, pitch, yaw = vehicle.attitude()
+        placed = frame.state(north, east, down, vn, ve, vd, roll, pitch, yaw)
+        for name in ("x", "y", "z", "vx", "vy", "roll", "pitch"):
+            assert getattr(placed, name) == pytest.approx(getattr(s, name), abs=1e-9), (step, name)
+        assert frames.wrap_pi(placed.yaw - s.yaw) == pytest.approx(0.0, abs=1e-9)
+        ranges_cm = [int(r * 100) for r in env.world.ultrasonic(s)]  # DISTANCE_SENSOR's current_distance
+        depth = env.world.depth(s)  # what `iarl sitl` renders and publishes at the vehicle's pose
+        theirs = actor.observe(placed, tuple(c / 100.0 for c in ranges_cm), depth)
+        ours = env.sensors.observe(s)
+        assert np.array_equal(theirs["depth"], ours["depth"])
+        bins = N_BINS
+        f_theirs, f_ours = theirs["features"].reshape(6, -1), ours["features"].reshape(6, -1)
+        np.testing.assert_allclose(f_theirs[[0, 1, 5]], f_ours[[0, 1, 5]], atol=1e-6)  # velocity, goal angle
+        # the ranges, to the centimetre the sensor message carries: one bin holds ultrasonic_max / (bins - 1)
+        np.testing.assert_allclose(
+            f_theirs[2:5], f_ours[2:5], atol=0.01 * (bins - 1) / env.cfg.ultrasonic_max
+        )
+        compared += 1
+    env.close()
+    assert compared >= 30
