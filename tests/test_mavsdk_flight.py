@@ -323,4 +323,4 @@ def test_pilot_hands_back_with_the_switch_and_the_actor_never_arms_unasked(clust
     moved = a_ref[a_ref.any(axis=1)]
     assert len(moved) >= g.sum() - 2 and np.allclose(moved, sticks[0], atol=1e-4)
     m = try_scrape(switch["metrics"])
-    assert m is not None and sample_value(m, "iarl_actor_interventions", actor="switch") == g.sum()
+    assert m is not None and sample_value(m, "iarl_actor_intervened_frames", actor="switch") == g.sum()
