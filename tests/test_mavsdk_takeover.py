@@ -12,6 +12,7 @@ waits, and every process is stopped by its PID.
 
 from __future__ import annotations
 
+import re
 import time
 
 import pytest
@@ -175,7 +176,9 @@ def test_every_one_of_20_takeovers_at_a_10hz_rc_stream_is_decided_within_200ms(t
     rec, text = twenty["rec"], twenty["log"]
     rc = [e for e in rec if e["type"] == "interval" and e["message"] == 65]
     assert rc and rc[0]["us"] == pytest.approx(50_000)  # the actor asked for 20 Hz ...
-    assert "RC_CHANNELS arrive at 10 Hz though 20 Hz was asked" in text  # ... and the vehicle kept 10 Hz
+    # ... and the vehicle kept 10 Hz (measured over 20 arrivals: their jitter can round it to 9 or 11)
+    said = re.search(r"RC_CHANNELS arrive at (\d+) Hz though 20 Hz was asked", text)
+    assert said and 8 <= int(said.group(1)) <= 12, text[-2000:]
     takes = [e for e in rec if e["type"] == "takeover"]
     seen = takeovers_seen(text)
     assert len(takes) == TAKEOVERS
