@@ -153,22 +153,33 @@ def initial_weights(algo, path: str | Path) -> dict[str, Any]:
     """Load a checkpoint's (or a study pair's final_weights.npz's) policy and value nets into `algo`, and its
     value normaliser where both have one; nothing else (optimizers, counters) carries over. Returns what was
     loaded. Raises ValueError (one line) for a file that does not hold this model."""
+    from iarl.algos import CheckpointError, load_checkpoint
     from iarl.export import ExportError, load_policy
 
-    try:
-        source = load_policy(path)
-    except ExportError as e:
-        raise ValueError(str(e)) from None
-    algo.model.load_weights(source.weights)
+    path = Path(path)
     norm = None
-    if source.kind == "checkpoint" and getattr(algo, "value_norm", None) is not None:
-        from iarl.algos import load_checkpoint
-
-        extra = load_checkpoint(path)["state"].get("extra") or {}
+    if path.suffix.lower() == ".pt":
+        # read once: the nets and, where both have one, the value normaliser
+        try:
+            ckpt = load_checkpoint(path, model=algo.model)
+        except CheckpointError as e:
+            raise ValueError(str(e)) from None
+        algo.model.load_weights({k: v.detach().cpu().numpy() for k, v in ckpt["state"]["model"].items()})
+        extra = ckpt["state"].get("extra") or {}
         norm = extra.get("value_norm") if isinstance(extra, dict) else None
-        if isinstance(norm, dict):
+        if isinstance(norm, dict) and getattr(algo, "value_norm", None) is not None:
             algo.value_norm.load_state_dict(norm)
-    return {"path": str(path), "kind": source.kind, "version": source.version, "value_norm": norm is not None}
+        else:
+            norm = None
+        kind, version = "checkpoint", int(ckpt["extra"].get("version", 0))
+    else:
+        try:
+            source = load_policy(path)
+        except ExportError as e:
+            raise ValueError(str(e)) from None
+        algo.model.load_weights(source.weights)
+        kind, version = source.kind, source.version
+    return {"path": str(path), "kind": kind, "version": version, "value_norm": norm is not None}
 
 
 def _errors(algo, batch, labelled) -> dict[str, float]:

@@ -356,6 +356,31 @@ def test_poisoned_chunks_and_a_flood_of_4mib_puts_do_not_break_a_live_learner(tm
 # --- the expert under a query flood -----------------------------------------------------------------------------
 
 
+def _ask_under_flood(ask, threads, stop, first_qid: int, seconds: float = 8.0):
+    """Start the flood's `threads`, ask the expert (`ask(qid)`) one query after the other for `seconds`, stop the
+    flood; the answered queries' latencies (each reply checked to be its query's) and the unanswered count."""
+    for t in threads:
+        t.start()
+    latencies, unanswered = [], 0
+    try:
+        end = time.monotonic() + seconds
+        qid = first_qid
+        while time.monotonic() < end:
+            t0 = time.perf_counter()
+            data = ask(qid)
+            if data is None:
+                unanswered += 1
+            else:
+                assert codec.decode_expert_reply(data, query_id=qid).query_id == qid
+                latencies.append(time.perf_counter() - t0)
+            qid += 1
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(timeout=5)
+    return np.array(latencies), unanswered
+
+
 def test_expert_answers_its_actor_within_the_deadline_during_a_flood_from_another_identity(
     tmp_path, default_gate
 ) -> None:
@@ -404,26 +429,7 @@ def test_expert_answers_its_actor_within_the_deadline_during_a_flood_from_anothe
                 time.sleep(0.001)  # ~1,000 rounds a second a thread: a flood, without starving this process
 
         threads = [threading.Thread(target=flood, args=(f,), daemon=True) for f in flooders for _ in range(2)]
-        for t in threads:
-            t.start()
-        latencies, unanswered = [], 0
-        try:
-            end = time.monotonic() + 8.0
-            qid = 1
-            while time.monotonic() < end:
-                t0 = time.perf_counter()
-                data = ask(actor, qid)
-                if data is None:
-                    unanswered += 1
-                else:
-                    assert codec.decode_expert_reply(data, query_id=qid).query_id == qid
-                    latencies.append(time.perf_counter() - t0)
-                qid += 1
-        finally:
-            stop.set()
-            for t in threads:
-                t.join(timeout=5)
-        lat = np.array(latencies)
+        lat, unanswered = _ask_under_flood(lambda qid: ask(actor, qid), threads, stop, first_qid=1)
         print(f"expert under a flood of {sent[0]} queries from 3 other identities: {len(lat)} answers, "
               f"{unanswered} unanswered, p50 {np.median(lat) * 1e3:.1f} ms, p99 {np.quantile(lat, 0.99) * 1e3:.1f} ms, "
               f"max {lat.max() * 1e3:.1f} ms")  # fmt: skip
@@ -499,26 +505,7 @@ def test_a_second_session_on_the_actors_own_login_cannot_starve_its_paired_exper
                     time.sleep(0.001)
 
         threads = [threading.Thread(target=flood, daemon=True) for _ in range(3)]
-        for t in threads:
-            t.start()
-        latencies, unanswered = [], 0
-        try:
-            end = time.monotonic() + 8.0
-            qid = 2
-            while time.monotonic() < end:
-                t0 = time.perf_counter()
-                data = ask(qid)
-                if data is None:
-                    unanswered += 1
-                else:
-                    assert codec.decode_expert_reply(data, query_id=qid).query_id == qid
-                    latencies.append(time.perf_counter() - t0)
-                qid += 1
-        finally:
-            stop.set()
-            for t in threads:
-                t.join(timeout=5)
-        lat = np.array(latencies)
+        lat, unanswered = _ask_under_flood(ask, threads, stop, first_qid=2)
         print(f"expert under a flood of {sent[0]} queries from a second session on its actor's login: {len(lat)} "
               f"answers, {unanswered} unanswered, p50 {np.median(lat) * 1e3:.1f} ms, max {lat.max() * 1e3:.1f} ms")  # fmt: skip
         assert sent[0] > 5000 and unanswered == 0 and lat.max() < 1.0

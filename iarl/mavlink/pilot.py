@@ -154,6 +154,11 @@ class EmulatedPilot:
         if v.mode not in PILOT_MODES:
             v.pilot_switch(self.pilot_mode, now)
         self.in_control = True
+        self._set_sticks(now)
+
+    def _set_sticks(self, now: float) -> None:
+        """The sticks on pi_ref's a_ref for the true state, and the stick event (with what RC_CHANNELS reads)."""
+        v = self.v
         a_ref = tuple(float(x) for x in self.sticks(v.state))
         v.set_sticks(a_ref)
         self.on_event(
@@ -189,16 +194,7 @@ class EmulatedPilot:
             v.set_sticks(None)
             return
         if want:
-            a_ref = tuple(float(x) for x in self.sticks(v.state))
-            v.set_sticks(a_ref)
-            self.on_event(
-                {
-                    "type": "stick",
-                    "t": now,
-                    "a_ref": list(a_ref),
-                    "a_ref_rc": list(v.stick.a_ref(v.rc) or (0.0, 0.0)),
-                }
-            )
+            self._set_sticks(now)
             return
         # hand back: sticks centred first, then the switch
         self.in_control = False

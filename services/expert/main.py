@@ -152,14 +152,14 @@ def _serve(args: argparse.Namespace, stop: threading.Event) -> int:
         """Check the actor's tag (one HMAC), then stamp and queue: never blocks zenoh's thread. A query without
         its actor's tag never takes a place in the queue; the stamp lets the worker skip the queries whose
         caller has already given up."""
+        payload = query.payload.to_bytes() if query.payload is not None else b""
         if pair_key is not None:
-            payload = query.payload.to_bytes() if query.payload is not None else b""
             attachment = query.attachment.to_bytes() if query.attachment is not None else None
             if not verify(pair_key, payload, attachment):
                 rejects.reject("bad_pair_tag", "a query without its actor's --pair-key tag")
                 query.drop()
                 return
-        q.offer((time.monotonic(), query))
+        q.offer((time.monotonic(), query, payload))
 
     queryable = session.declare_queryable(keys.expert(args.run, args.actor), direct(on_query))
     token = session.liveliness().declare_token(keys.alive(args.run, "expert", args.actor))
@@ -167,7 +167,7 @@ def _serve(args: argparse.Namespace, stop: threading.Event) -> int:
     try:
         while not stop.is_set():
             try:
-                arrived, query = q.get(timeout=0.2)
+                arrived, query, payload = q.get(timeout=0.2)
             except queue.Empty:
                 continue
             if time.monotonic() - arrived > args.max_query_age:
@@ -176,7 +176,6 @@ def _serve(args: argparse.Namespace, stop: threading.Event) -> int:
                 continue
             t0 = time.perf_counter()
             try:
-                payload = query.payload.to_bytes() if query.payload is not None else b""
                 req, single = decode_query(payload)
             except codec.WireError as e:
                 rejects.reject(e.reason, e.detail)
